@@ -1,0 +1,128 @@
+//! The effect library: physical terms the seed's model lacks, each switched on by its own
+//! parameters (all default to "off"). `diagnose` fits them; nothing here post-corrects
+//! outputs.
+//!
+//! Spindle torques from here join the resistant torque and obey its resistive-only hold
+//! logic. `top_load_friction` also loads the vertical axis with the axial force.
+//! `slowing_latency`, `torque_constant_scale` and `inertia_scale` act inside the model
+//! loop (reference generator, motor torque, inertia).
+
+use crate::params::Params;
+
+/// Names of the features of `data_driven_term`, in coefficient order. The resistant
+/// torque gains sum_k c_k phi_k [Nm] after contact.
+pub const DATA_DRIVEN_FEATURES: &[&str] = &[
+    "omega",       // head speed [rad/s]
+    "sign_omega",  // sign of the head speed [-]
+    "omega_sq",    // head speed squared [rad^2/s^2]
+    "f_theta",     // characteristic torque at the wrap angle [Nm]
+    "theta_wrap",  // wrap angle since contact [rad]
+    "sin_theta",   // sin(theta_wrap)
+    "cos_theta",   // cos(theta_wrap)
+    "sin_2theta",  // sin(2 theta_wrap)
+    "cos_2theta",  // cos(2 theta_wrap)
+    "compression", // head below the thread-driven cap height [m]
+];
+
+/// The state an effect may look at, per step.
+#[derive(Debug, Clone, Copy)]
+pub struct EffectState {
+    /// Head speed [rad/s], >= 0.
+    pub omega: f64,
+    /// Wrap angle since contact [rad].
+    pub theta_wrap: f64,
+    /// alpha-free characteristic f(theta_wrap - theta_eng) [Nm].
+    pub f_theta: f64,
+    /// Compression of the head-cap compliance [m], >= 0.
+    pub compression: f64,
+    /// Whether the cap is in contact (t >= t_contact).
+    pub contact: bool,
+    /// Whether the spindle has started turning (t >= t_rot_start).
+    pub rotating: bool,
+}
+
+/// Precomputed effect switches and coefficients of one run.
+#[derive(Debug, Clone)]
+pub struct Effects {
+    top_load_k: f64,
+    top_load_mu_r: f64,
+    viscous_b: f64,
+    coulomb_t: f64,
+    periodic_amp: f64,
+    periodic_k: f64,
+    periodic_phase: f64,
+    dd: Vec<f64>,
+    any_dd: bool,
+}
+
+impl Effects {
+    pub fn new(p: &Params, dd_coeffs: &[f64]) -> Self {
+        let mut dd = vec![0.0; DATA_DRIVEN_FEATURES.len()];
+        for (d, c) in dd.iter_mut().zip(dd_coeffs) {
+            *d = *c;
+        }
+        let any_dd = dd.iter().any(|c| *c != 0.0);
+        Self {
+            top_load_k: p.top_load_k,
+            top_load_mu_r: p.top_load_mu_r,
+            viscous_b: p.viscous_b,
+            coulomb_t: p.coulomb_t,
+            periodic_amp: p.periodic_amp,
+            periodic_k: p.periodic_harmonic,
+            periodic_phase: p.periodic_phase,
+            dd,
+            any_dd,
+        }
+    }
+
+    /// Axial force of the head on the cap [N], from the compliance (top_load_friction).
+    #[inline(always)]
+    pub fn axial_force(&self, compression: f64) -> f64 {
+        self.top_load_k * compression
+    }
+
+    /// Extra resistant torque on the spindle [Nm] (may be negative for the periodic term;
+    /// the caller clamps the total resistant torque at zero).
+    #[inline(always)]
+    pub fn spindle_torque(&self, s: &EffectState, f_axial: f64) -> f64 {
+        let mut tau = 0.0;
+        if s.rotating {
+            tau += self.coulomb_t + self.viscous_b * s.omega;
+        }
+        if s.contact {
+            tau += self.top_load_mu_r * f_axial;
+            if self.periodic_amp != 0.0 {
+                tau += self.periodic_amp * (self.periodic_k * s.theta_wrap + self.periodic_phase).sin();
+            }
+            if self.any_dd {
+                tau += self.data_driven(s);
+            }
+        }
+        tau
+    }
+
+    fn data_driven(&self, s: &EffectState) -> f64 {
+        let th = s.theta_wrap;
+        let phi = [
+            s.omega,
+            if s.omega > 0.0 { 1.0 } else { 0.0 },
+            s.omega * s.omega,
+            s.f_theta,
+            th,
+            th.sin(),
+            th.cos(),
+            (2.0 * th).sin(),
+            (2.0 * th).cos(),
+            s.compression,
+        ];
+        phi.iter().zip(&self.dd).map(|(a, b)| a * b).sum()
+    }
+}
+
+/// Height of the cap driven by the thread [m]: it sits at the contact height until the
+/// thread engages, then descends one pitch per turn, down to the neck ring at 0.
+/// `pitch_per_rad` is p / 2 pi [m/rad].
+#[inline(always)]
+pub fn cap_height(y_contact: f64, pitch_per_rad: f64, theta_wrap: f64, theta_eng: f64) -> f64 {
+    (y_contact - pitch_per_rad * (theta_wrap - theta_eng).max(0.0)).max(0.0)
+}
