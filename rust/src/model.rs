@@ -332,6 +332,14 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
     let j_vert = p.vert_j_motor + p.vert_mass * s_screw * s_screw;
     let j_rot = (p.rot_j_motor + p.rot_j_head) * p.inertia_scale;
     let kt_v = m_vert.k_t();
+    let dt_j_vert = dt / j_vert;
+    let dt_j_rot = dt / j_rot;
+    let weight = p.vert_mass * p.gravity;
+    let pitch_per_rad = p.thread_pitch / TAU;
+    let inv_s_screw = 1.0 / s_screw;
+    let pp_v = m_vert.pole_pairs;
+    let pp_r = m_rot.pole_pairs;
+    let kpp_v = p.vert_kpp * pp_v;
     let phi_contact = cam.first_down_crossing(p.y_contact).ok_or_else(|| {
         CoreError::invalid("y_contact", p.y_contact, "the cam never descends to the contact height")
     })?;
@@ -369,14 +377,13 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
 
     let mut t = 0.0;
     let mut until_out = out_every;
-    let inv_tau = 1.0 / TAU;
     for k in 0..=n_steps {
         if k > 0 {
             t = k as f64 * dt;
             // --- vertical reference and controllers (cascade P -> PI -> current) ---
             let y_ref = cam.height(p.cam_speed * t);
-            let om_e_ref_v = p.vert_kpp * m_vert.pole_pairs * (y_ref / s_screw - th_v);
-            let iq_ref_v = pi_vert.update(om_e_ref_v - m_vert.pole_pairs * om_v, dt);
+            let om_e_ref_v = kpp_v * (y_ref * inv_s_screw - th_v);
+            let iq_ref_v = pi_vert.update(om_e_ref_v - pp_v * om_v, dt);
 
             // --- rotational reference generator ---
             let rotating = t >= p.t_rot_start;
@@ -407,7 +414,7 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
             } else {
                 om_r
             };
-            let iq_ref_r = pi_rot.update(m_rot.pole_pairs * (om_ref - om_meas), dt);
+            let iq_ref_r = pi_rot.update(pp_r * (om_ref - om_meas), dt);
 
             // --- current loops and motor torques ---
             let [(iq_r, id_r), (iq_v_new, id_v_new)] = cl.step([iq_ref_r, iq_ref_v], [th_r, th_v], [om_r, om_v]);
@@ -422,7 +429,7 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
             let y = s_screw * th_v;
             let theta_wrap = if contact { th_r - th_at_contact } else { 0.0 };
             let f_theta = if contact { charac.eval(theta_wrap - p.theta_eng) } else { 0.0 };
-            let compression = (cap_height(p.y_contact, p.thread_pitch * inv_tau, theta_wrap, p.theta_eng) - y).max(0.0);
+            let compression = (cap_height(p.y_contact, pitch_per_rad, theta_wrap, p.theta_eng) - y).max(0.0);
             let f_ax = effects.axial_force(compression);
             let es = EffectState { omega: om_r, theta_wrap, f_theta, compression, contact, rotating };
             let mut tau_res = p.alpha * f_theta + effects.spindle_torque(&es, f_ax);
@@ -432,9 +439,9 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
             let tau_res = tau_res.max(0.0);
 
             // --- mechanics (semi-implicit Euler); resistive loads hold instead of reversing ---
-            om_v += dt * (t_vert + s_screw * (f_ax - p.vert_mass * p.gravity)) / j_vert;
+            om_v += dt_j_vert * (t_vert + s_screw * (f_ax - weight));
             th_v += dt * om_v;
-            let mut om_new = om_r + dt * (t_shaft - tau_res) / j_rot;
+            let mut om_new = om_r + dt_j_rot * (t_shaft - tau_res);
             let load = if om_new < 0.0 {
                 om_new = 0.0;
                 t_shaft.clamp(0.0, tau_res)

@@ -1,0 +1,175 @@
+"""Running the twin: :func:`simulate` and :func:`simulate_batch` over the Rust core.
+
+The core returns SI arrays and a summary; this module turns them into a pandas frame with
+engineering units in the column names (mm, deg, rpm), and a summary dict with units in
+the keys. The GIL is released inside the core while it runs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from capper_tune import _core
+from capper_tune.config import Config
+
+__all__ = [
+    "CoreException",
+    "DivergedError",
+    "InvalidParameterError",
+    "InvalidTableError",
+    "SimResult",
+    "design_speed_pi",
+    "simulate",
+    "simulate_batch",
+]
+
+CoreException = _core.CoreException
+InvalidParameterError = _core.InvalidParameterError
+InvalidTableError = _core.InvalidTableError
+DivergedError = _core.DivergedError
+
+_RAD2DEG = 180.0 / math.pi
+_RADS2RPM = 60.0 / (2.0 * math.pi)
+
+#: core channel -> (frame column, factor)
+_FRAME = {
+    "time_s": ("time_s", 1.0),
+    "height_m": ("head_height_mm", 1e3),
+    "height_ref_m": ("head_height_ref_mm", 1e3),
+    "vert_speed_m_s": ("head_vert_speed_mm_s", 1e3),
+    "head_angle_rad": ("head_angle_deg", _RAD2DEG),
+    "head_speed_rad_s": ("head_speed_rpm", _RADS2RPM),
+    "head_speed_meas_rad_s": ("head_speed_meas_rpm", _RADS2RPM),
+    "wrap_angle_rad": ("wrap_angle_deg", _RAD2DEG),
+    "rot_torque_Nm": ("rot_torque_Nm", 1.0),
+    "rot_shaft_torque_Nm": ("rot_shaft_torque_Nm", 1.0),
+    "vert_torque_Nm": ("vert_torque_Nm", 1.0),
+    "load_torque_Nm": ("load_torque_Nm", 1.0),
+    "iq_ref_rot_A": ("iq_ref_rot_A", 1.0),
+    "iq_ref_vert_A": ("iq_ref_vert_A", 1.0),
+    "iq_rot_A": ("iq_rot_A", 1.0),
+    "iq_vert_A": ("iq_vert_A", 1.0),
+    "rot_speed_ref_rad_s": ("rot_speed_ref_rpm", _RADS2RPM),
+    "axial_force_N": ("axial_force_N", 1.0),
+    "id_rot_A": ("id_rot_A", 1.0),
+}
+FRAME_COLUMNS = [_FRAME[n][0] for n in _core.OUTPUT_NAMES]
+_FACTORS = np.array([_FRAME[n][1] for n in _core.OUTPUT_NAMES])
+
+
+def design_speed_pi(
+    k_t: float, inertia: float, pole_pairs: float, t_i: float, t_omega: float, k_i: float = 1.0
+) -> tuple[float, float]:
+    """Symmetric-optimum speed PI (seed section 3.4), computed in the core.
+
+    Parameters
+    ----------
+    k_t : torque constant [Nm/A]
+    inertia : total inertia on the motor [kg m^2]
+    pole_pairs : P; the loop runs on electrical speed (H_omega = P)
+    t_i : current-loop time constant [s]
+    t_omega : speed-measurement time constant [s]
+    k_i : closed current-loop gain [-]
+
+    Returns
+    -------
+    (K_ps [A/(rad/s)], K_is [A/rad]): K_ps = 4/(9 K_g T_wi), K_is = 1/(27 K_g T_wi^2),
+    K_g = K_i K_t P / J, T_wi = T_omega + T_i.
+    """
+    return _core.design_speed_pi(k_t, inertia, pole_pairs, t_i, t_omega, k_i)
+
+
+def _summary(raw: dict[str, float]) -> dict[str, float]:
+    s = dict(raw)
+    out: dict[str, float] = {
+        "final_wrap_angle_deg": s.pop("final_wrap_angle_rad") * _RAD2DEG,
+        "closure_time_ms": s.pop("closure_time_s") * 1e3,
+        "closure_torque_Nm": s.pop("closure_torque_Nm"),
+        "max_vert_error_capping_mm": s.pop("max_vert_error_capping_m") * 1e3,
+        "stalled": bool(s.pop("stalled")),
+        "steps": int(s.pop("steps")),
+    }
+    out.update(s)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class SimResult:
+    """One run.
+
+    Attributes
+    ----------
+    config : the config that was run
+    fidelity : "averaged" or "switching"
+    summary : scalar results, units in the keys (NaN where an event did not happen)
+    data : (n, 19) float64 array in SI, columns ``_core.OUTPUT_NAMES``; None if the
+        run was made without outputs
+    """
+
+    config: Config
+    fidelity: str
+    summary: dict[str, Any]
+    data: np.ndarray | None
+
+    @property
+    def frame(self) -> pd.DataFrame:
+        """The outputs with engineering units (mm, deg, rpm) in the column names."""
+        if self.data is None:
+            raise ValueError("this run was made with outputs=False")
+        return pd.DataFrame(self.data * _FACTORS, columns=FRAME_COLUMNS)
+
+    def si(self, name: str) -> np.ndarray:
+        """One SI channel by its core name (see ``_core.OUTPUT_NAMES``)."""
+        if self.data is None:
+            raise ValueError("this run was made with outputs=False")
+        return self.data[:, _core.OUTPUT_NAMES.index(name)]
+
+
+def simulate(config: Config, fidelity: str | None = None) -> SimResult:
+    """Simulate one config.
+
+    Raises
+    ------
+    InvalidParameterError, InvalidTableError
+        A parameter or table is out of range; ``.name`` is the parameter.
+    DivergedError
+        NaN, inf or runaway; ``.t`` [s] and ``.signal`` tell where.
+    """
+    fid = fidelity or config.model.fidelity
+    r = _core.simulate(config.to_core(fid), fid, True)
+    return SimResult(config, fid, _summary(r["summary"]), r["data"])
+
+
+def simulate_batch(
+    configs: Sequence[Config],
+    fidelity: str | None = None,
+    threads: int | None = None,
+    outputs: bool = True,
+    return_exceptions: bool = False,
+) -> list[SimResult | Exception]:
+    """Simulate many configs in parallel in the core (rayon, GIL released).
+
+    Results keep the input order and are bit-identical whatever ``threads`` is. A run
+    that fails raises its core exception, or, with ``return_exceptions=True``, gives the
+    exception in its place.
+    """
+    if not configs:
+        return []
+    fid = fidelity or configs[0].model.fidelity
+    runs = [c.to_core(fid) for c in configs]
+    raw = _core.simulate_batch(runs, fid, threads, outputs)
+    out: list[SimResult | Exception] = []
+    for c, r in zip(configs, raw, strict=True):
+        if isinstance(r, BaseException):
+            if not return_exceptions:
+                raise r
+            out.append(r)
+        else:
+            out.append(SimResult(c, fid, _summary(r["summary"]), r.get("data")))
+    return out
