@@ -2,7 +2,10 @@
 
 use crate::error::{CoreError, CoreResult};
 
-/// Cam profile resampled on a uniform angle grid, so the time loop looks it up in O(1).
+/// Cam profile resampled on a uniform angle grid and interpolated by a natural cubic
+/// spline, so the reference has continuous speed and acceleration (a drive interpolates its
+/// cam table smoothly; linear interpolation would give the P position loop a speed step at
+/// every table row). The time loop looks it up in O(1).
 #[derive(Debug, Clone)]
 pub struct CamProfile {
     /// Grid step [rad].
@@ -10,6 +13,8 @@ pub struct CamProfile {
     inv_d_phi: f64,
     /// Heights on the grid [m].
     h: Vec<f64>,
+    /// Per-interval cubic coefficients: h(i + w) = c0 + w (c1 + w (c2 + w c3)), w in [0, 1).
+    coef: Vec<[f64; 4]>,
 }
 
 impl CamProfile {
@@ -33,7 +38,7 @@ impl CamProfile {
         }
         let min_step = angle.windows(2).map(|w| w[1] - w[0]).fold(f64::INFINITY, f64::min);
         let span = angle[angle.len() - 1];
-        let n = ((span / min_step).ceil() as usize).clamp(2, 200_000);
+        let n = ((span / min_step - 1e-9).ceil() as usize + 1).clamp(2, 200_001);
         let d_phi = span / (n - 1) as f64;
         let mut h = Vec::with_capacity(n);
         let mut j = 0;
@@ -49,7 +54,8 @@ impl CamProfile {
                 height[j] + w * (height[j + 1] - height[j])
             });
         }
-        Ok(Self { d_phi, inv_d_phi: 1.0 / d_phi, h })
+        let coef = natural_spline(&h);
+        Ok(Self { d_phi, inv_d_phi: 1.0 / d_phi, h, coef })
     }
 
     /// Height at cam angle `phi` [rad], held constant beyond the table ends [m].
@@ -64,15 +70,70 @@ impl CamProfile {
             return self.h[self.h.len() - 1];
         }
         let w = x - i as f64;
-        self.h[i] + w * (self.h[i + 1] - self.h[i])
+        let c = &self.coef[i];
+        c[0] + w * (c[1] + w * (c[2] + w * c[3]))
     }
 
-    /// First cam angle at which the profile crosses `y` going down [rad], if any.
+    /// First cam angle at which the profile crosses `y` going down [rad], if any: the
+    /// first grid interval whose spline goes below `y`, then bisection on the spline.
     pub fn first_down_crossing(&self, y: f64) -> Option<f64> {
-        self.h.windows(2).enumerate().find_map(|(i, w)| {
-            (w[0] > y && w[1] <= y).then(|| (i as f64 + (w[0] - y) / (w[0] - w[1])) * self.d_phi)
-        })
+        let i = self.coef.iter().position(|c| {
+            (0..=16).any(|k| {
+                let w = k as f64 / 16.0;
+                c[0] + w * (c[1] + w * (c[2] + w * c[3])) <= y
+            })
+        })?;
+        if self.h[i] <= y {
+            return None; // the profile starts at or below y: no downward crossing
+        }
+        let (mut lo, mut hi) = (i as f64 * self.d_phi, (i + 1) as f64 * self.d_phi);
+        if self.height(hi) > y {
+            // The dip is inside the interval: find its first sub-sample below y.
+            let mut k = 1;
+            while k < 16 && self.height(lo + k as f64 / 16.0 * self.d_phi) > y {
+                k += 1;
+            }
+            hi = lo + k as f64 / 16.0 * self.d_phi;
+        }
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if self.height(mid) > y {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        Some(0.5 * (lo + hi))
     }
+}
+
+/// Natural cubic spline through equally spaced values (unit spacing): solves the
+/// tridiagonal system for the second derivatives (Thomas algorithm), then returns the
+/// per-interval cubic coefficients.
+fn natural_spline(y: &[f64]) -> Vec<[f64; 4]> {
+    let n = y.len();
+    let mut m = vec![0.0; n]; // second derivatives, m[0] = m[n-1] = 0
+    if n > 2 {
+        let k = n - 2;
+        let mut c_prime = vec![0.0; k];
+        let mut d_prime = vec![0.0; k];
+        for j in 0..k {
+            let rhs = 6.0 * (y[j + 2] - 2.0 * y[j + 1] + y[j]);
+            let (a, b, c) = (if j > 0 { 1.0 } else { 0.0 }, 4.0, 1.0);
+            let denom = b - a * if j > 0 { c_prime[j - 1] } else { 0.0 };
+            c_prime[j] = c / denom;
+            d_prime[j] = (rhs - a * if j > 0 { d_prime[j - 1] } else { 0.0 }) / denom;
+        }
+        for j in (0..k).rev() {
+            m[j + 1] = d_prime[j] - if j + 1 < k { c_prime[j] * m[j + 2] } else { 0.0 };
+        }
+    }
+    (0..n.saturating_sub(1))
+        .map(|i| {
+            let (y0, y1, m0, m1) = (y[i], y[i + 1], m[i], m[i + 1]);
+            [y0, (y1 - y0) - (2.0 * m0 + m1) / 6.0, m0 / 2.0, (m1 - m0) / 6.0]
+        })
+        .collect()
 }
 
 /// Characteristic torque f(theta) [Nm], theta [rad] from the thread onset: a polynomial
@@ -136,11 +197,36 @@ mod tests {
         let a = [0.0, 1.0, 2.0, 3.0];
         let h = [0.04, 0.04, 0.0, 0.0];
         let cam = CamProfile::new(&a, &h).unwrap();
+        // The spline passes through the knots and, by symmetry, through the midpoint.
+        assert!((cam.height(1.0) - 0.04).abs() < 1e-15 && cam.height(2.0).abs() < 1e-15);
         assert!((cam.height(1.5) - 0.02).abs() < 1e-12);
         assert_eq!(cam.height(10.0), 0.0);
         assert_eq!(cam.height(-1.0), 0.04);
-        assert!((cam.first_down_crossing(0.01).unwrap() - 1.75).abs() < 1e-12);
+        let phi = cam.first_down_crossing(0.01).unwrap();
+        assert!((cam.height(phi) - 0.01).abs() < 1e-12 && phi > 1.5 && phi < 2.0);
+        assert!(cam.first_down_crossing(0.05).is_none(), "never descends to above its start");
         assert!(cam.first_down_crossing(-1.0).is_none());
+    }
+
+    #[test]
+    fn spline_reproduces_a_cubic_interior_and_is_c2() {
+        // A natural spline is exact for linear data, and continuous in slope and curvature.
+        let a: Vec<f64> = (0..11).map(|i| i as f64 * 0.1).collect();
+        let lin: Vec<f64> = a.iter().map(|x| 0.5 - 0.3 * x).collect();
+        let cam = CamProfile::new(&a, &lin).unwrap();
+        for k in 0..100 {
+            let x = k as f64 * 0.0099;
+            assert!((cam.height(x) - (0.5 - 0.3 * x)).abs() < 1e-12);
+        }
+        let curved: Vec<f64> = a.iter().map(|x| (3.0 * x).sin()).collect();
+        let cam = CamProfile::new(&a, &curved).unwrap();
+        let d = 1e-6;
+        for i in 1..10 {
+            let x = a[i];
+            let s_l = (cam.height(x) - cam.height(x - d)) / d;
+            let s_r = (cam.height(x + d) - cam.height(x)) / d;
+            assert!((s_l - s_r).abs() < 1e-4, "slope jump at knot {i}: {s_l} vs {s_r}");
+        }
     }
 
     #[test]

@@ -1,0 +1,202 @@
+"""The ``capper-tune`` command line. It parses arguments and calls the job modules.
+
+Exit codes: 0 ok, 2 bad input (one line naming the file, line, column or key), 3 a
+simulation failure (naming the time and the signal), 130 interrupted. ``--debug`` shows
+tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+
+from capper_tune.errors import InputError
+
+__all__ = ["entry", "main"]
+
+EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_INTERRUPT = 0, 2, 3, 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises instead of exiting, so main() owns the exit code."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise InputError(f"{self.prog}: {message}")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", metavar="DIR", help="lab campaign folder (default: the bundled one)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+
+
+def _fidelity(p: argparse.ArgumentParser, default: str = "averaged") -> None:
+    p.add_argument("--fidelity", choices=["averaged", "switching"], default=default)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="capper-tune", description="Digital twin and tuning engine for servo capping machines.")
+    ap.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("simulate", help="simulate one lab test's recipe (or a config file)")
+    s.add_argument("--test", type=int, help="lab test number")
+    s.add_argument("--config", metavar="FILE.toml", help="a machine config instead of a lab test")
+    _common(s)
+    _fidelity(s)
+    s.add_argument("--out", metavar="FILE.parquet|FILE.csv")
+    s.add_argument("--summary", metavar="FILE.json")
+    s.add_argument("--plot", metavar="FILE.png")
+
+    f = sub.add_parser("fit", help="fit slowing torque and alpha to a reference test")
+    f.add_argument("--test", type=int, default=6)
+    _common(f)
+    f.add_argument("--trials", type=int, default=None, help="total trials the study should reach")
+    _fidelity(f)
+    f.add_argument("--storage", metavar="URL", help="optuna storage URL or *.journal file (default sqlite:///studies/capper.db)")
+    f.add_argument("--study", metavar="NAME", help="study name (default fit-test-N)")
+    f.add_argument("--jobs", type=int, default=1, help="parallel optuna workers in this process")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--report", metavar="FILE.json", default=None)
+    f.add_argument("--plots", metavar="DIR", default=None)
+    f.add_argument("--no-validate", action="store_true", help="skip the 20-test validation (workers)")
+
+    d = sub.add_parser("diagnose", help="find the missing physical effect, add it, report before/after")
+    d.add_argument("--test", type=int, default=6)
+    _common(d)
+    d.add_argument("--storage", metavar="URL")
+    d.add_argument("--report", metavar="FILE.json", default=None)
+    d.add_argument("--plots", metavar="DIR", default=None)
+    d.add_argument("--max-effects", type=int, default=2)
+    d.add_argument("--trials", type=int, default=None, help="trials per candidate study")
+    d.add_argument("--seed", type=int, default=0)
+    _fidelity(d)
+
+    w = sub.add_parser("sweep", help="sweep capping recipes over many parallel runs")
+    w.add_argument("--spec", metavar="FILE.toml")
+    _common(w)
+    w.add_argument("--runs", type=int, default=None, help="number of recipes")
+    w.add_argument("--samples", type=int, default=None, help="Monte Carlo draws per recipe")
+    w.add_argument("--storage", metavar="URL")
+    w.add_argument("--study", metavar="NAME")
+    w.add_argument("--out", metavar="FILE.parquet")
+    w.add_argument("--jobs", type=int, default=None, help="threads in the core (default: all cores)")
+    w.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    w.add_argument("--report", metavar="FILE.json")
+    w.add_argument("--plots", metavar="DIR")
+    w.add_argument("--seed", type=int, default=0)
+
+    b = sub.add_parser("dashboard", help="open optuna-dashboard on the stored studies")
+    b.add_argument("--storage", metavar="URL")
+    b.add_argument("--host", default="127.0.0.1")
+    b.add_argument("--port", type=int, default=8080)
+    b.add_argument("--debug", action="store_true")
+    return ap
+
+
+def cmd_simulate(a: argparse.Namespace) -> int:
+    import capper_tune as ct
+    from capper_tune.paths import check_output
+    from capper_tune.plots import plot_simulation
+
+    if (a.test is None) == (a.config is None):
+        raise InputError("give exactly one of --test N or --config FILE.toml", key="--test")
+    inputs: list[Path] = []
+    if a.config is not None:
+        cfg = ct.load_config(a.config)
+        inputs.append(Path(a.config))
+    else:
+        lab = ct.load_lab(a.data)
+        inputs.append(lab.root)
+        cfg = ct.config_for_test(lab, a.test)
+    outs = {k: check_output(v, inputs, f"--{k}") for k, v in (("out", a.out), ("summary", a.summary), ("plot", a.plot)) if v}
+    res = ct.simulate(cfg, a.fidelity)
+    s = res.summary
+    print(f"{cfg.label} [{a.fidelity}]: {s['steps']} steps in {s['wall_time_s'] * 1e3:.1f} ms")
+    for k in ("final_wrap_angle_deg", "closure_time_ms", "closure_torque_Nm", "t_contact_s", "t_slowing_s", "t_stop_s",
+              "cycle_time_s", "peak_rot_torque_Nm", "peak_vert_torque_Nm", "max_vert_error_capping_mm"):
+        print(f"  {k:28s} {s[k]:10.4f}")
+    if a.fidelity == "switching":
+        print(f"  {'switching_freq_rot_hz':28s} {s['switching_freq_rot_hz']:10.0f}")
+    if "out" in outs:
+        p = outs["out"]
+        if p.suffix == ".csv":
+            res.frame.to_csv(p, index=False)
+        elif p.suffix == ".parquet":
+            res.frame.to_parquet(p, index=False)
+        else:
+            raise InputError("expected a .parquet or .csv file", path=p, key="--out")
+        print(f"wrote trace: {p}")
+    if "summary" in outs:
+        outs["summary"].write_text(json.dumps({k: (v if not isinstance(v, float) or v == v else None) for k, v in s.items()}, indent=2))
+        print(f"wrote summary: {outs['summary']}")
+    if "plot" in outs:
+        plot_simulation(res.frame, s, cfg.machine.container.thread_pitch_mm, outs["plot"], f"{cfg.label} [{a.fidelity}]")
+        print(f"wrote plot: {outs['plot']}")
+    return EXIT_OK
+
+
+def _dispatch(a: argparse.Namespace) -> int:
+    if a.command == "simulate":
+        return cmd_simulate(a)
+    if a.command == "fit":
+        from capper_tune.fit import fit_command
+
+        return fit_command(a)
+    if a.command == "diagnose":
+        try:
+            from capper_tune.diagnose import diagnose_command
+        except ModuleNotFoundError:
+            raise InputError("'diagnose' is not implemented yet") from None
+        return diagnose_command(a)
+    if a.command == "sweep":
+        try:
+            from capper_tune.sweep import sweep_command
+        except ModuleNotFoundError:
+            raise InputError("'sweep' is not implemented yet") from None
+        return sweep_command(a)
+    if a.command == "dashboard":
+        try:
+            from capper_tune.dashboard import dashboard_command
+        except ModuleNotFoundError:
+            raise InputError("'dashboard' is not implemented yet") from None
+        return dashboard_command(a)
+    raise InputError(f"unknown command {a.command!r}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (never raises for expected failures)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        a = build_parser().parse_args(argv)
+        return _dispatch(a)
+    except InputError as e:
+        if debug:
+            traceback.print_exc()
+        print(f"capper-tune: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("capper-tune: interrupted; stored results are intact", file=sys.stderr)
+        return EXIT_INTERRUPT
+    except Exception as e:  # the core's typed errors
+        from capper_tune import _core
+
+        if isinstance(e, _core.DivergedError):
+            code, what = EXIT_SIM, "simulation failed"
+        elif isinstance(e, _core.InvalidParameterError | _core.InvalidTableError):
+            code, what = EXIT_INPUT, "invalid parameter"
+        else:
+            raise
+        if debug:
+            traceback.print_exc()
+        print(f"capper-tune: {what}: {e}", file=sys.stderr)
+        return code
+
+
+def entry() -> None:
+    """Console-script entry point."""
+    sys.exit(main())
