@@ -283,6 +283,12 @@ class Config:
         }
 
 
+def poly_from_characteristic(ch: Any) -> tuple[float, ...]:
+    """Core polynomial (ascending from the constant term) of a fitted characteristic, whose
+    ``coeffs`` start at the linear term (f(0) = 0)."""
+    return (0.0, *(float(c) for c in ch.coeffs))
+
+
 def characteristic_for_lab(lab: Lab) -> Any:
     """f(theta) fitted to the lab's tester curves (cached per lab object)."""
     cached = getattr(lab, "_capper_characteristic", None)
@@ -312,7 +318,7 @@ def config_for_test(lab: Lab, test: int, *, model: ModelSettings | None = None) 
         cam_angle_rad=cam.angle_rad,
         cam_height_m=cam.height_m,
     )
-    cap = CapPair(poly_coeffs=tuple(ch.coeffs), theta_max_rad=ch.theta_max_rad)
+    cap = CapPair(poly_coeffs=poly_from_characteristic(ch), theta_max_rad=ch.theta_max_rad)
     return Config(machine=m, model=model or ModelSettings(), recipe=recipe, cap=cap, label=f"test {test}")
 
 
@@ -375,7 +381,7 @@ def load_config(path: str | Path) -> Config:
         if not files:
             raise InputError("no tester exports (*.txt) found", path=tdir, key="cap.tester_dir")
         ch = fit_characteristic([load_tester_curve(f) for f in files])
-        cdoc.setdefault("poly_coeffs", list(ch.coeffs))
+        cdoc.setdefault("poly_coeffs", list(poly_from_characteristic(ch)))
         cdoc.setdefault("theta_max_rad", ch.theta_max_rad)
     if "poly_coeffs" in cdoc and not isinstance(cdoc["poly_coeffs"], list):
         raise InputError("expected a list of numbers", path=path, key="cap.poly_coeffs")
