@@ -1,0 +1,379 @@
+"""Fitting the twin to a reference test (seed chapter 6.4): ``capper-tune fit``.
+
+1. Every lab test is aligned (:mod:`capper_tune.align`) and given its own recipe and its
+   own detected thread-engagement angle (a per-test nuisance taken from its own data).
+2. Settings the traces record directly, the same for every test of the machine, are read
+   off the reference trace: the rate limit of the speed reference and the speed sensor's
+   disturbance (amplitude and harmonic per revolution).
+3. An optuna study (CMA-ES, started at the nominal values) tunes the slowing torque and
+   alpha on the reference test with the ``averaged`` fidelity. The loss is a sum of squared
+   normalised errors: (final angle / 2 deg)^2 + (closure time / 5 ms)^2 +
+   (torque-angle RMS / 0.1 Nm)^2. The final angle and the closure time are what the two
+   parameters set (seed 6.4.1); the torque-angle RMS is weighted lower because the base
+   model cannot remove its structural part (that is ``diagnose``'s job), and at a higher
+   weight it would pull the two parameters away from the events they govern.
+4. The best parameters are verified once with ``switching``, and all tests are simulated
+   "before" (nominal alpha = 1, the configured slowing torque) and "after" (fitted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+import pandas as pd
+from tqdm import tqdm
+
+from capper_tune.align import Alignment, align_trace, speed_disturbance
+from capper_tune.config import Config, ModelSettings, config_for_test
+from capper_tune.errors import InputError
+from capper_tune.lab import Lab, Trace, load_lab
+from capper_tune.metrics import METRICS, Events, compare, measured_comparison, sim_comparison
+from capper_tune.paths import check_output, check_study_name
+from capper_tune.sim import DivergedError, SimResult, simulate, simulate_batch
+from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
+
+__all__ = [
+    "FIT_PARAMS",
+    "Case",
+    "DEFAULT_TRIALS",
+    "evaluate",
+    "fit_command",
+    "fit_loss",
+    "measured_settings",
+    "prepare_cases",
+    "run_fit",
+    "series_summary",
+]
+
+#: name -> (low, high, nominal-is-from-config) search ranges of the fitted parameters
+FIT_PARAMS: dict[str, tuple[float, float]] = {"slowing_torque_Nm": (0.2, 1.6), "alpha": (0.4, 2.5)}
+DEFAULT_TRIALS = 80
+#: loss scales: an error of this size counts 1
+LOSS_SCALES = {"final_angle_error_deg": 2.0, "closure_time_error_ms": 5.0, "torque_angle_rms_Nm": 0.1}
+_RPM = 60.0 / (2.0 * math.pi)
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+@dataclass(frozen=True, eq=False)
+class Case:
+    """One lab test made ready for comparison."""
+
+    test: int
+    series: str
+    alignment: Alignment
+    measured: tuple[pd.DataFrame, Events]
+    config: Config
+
+
+def measured_settings(trace: Trace, al: Alignment) -> dict[str, float]:
+    """Model settings the trace records directly: the reference rate limit [rpm/s] (fitted
+    on the rotation-start ramp) and the speed-sensor disturbance (amplitude [rpm], harmonic
+    per revolution)."""
+    f = trace.frame
+    t, ref = f["time_s"].to_numpy(), f["ref_rot_speed_rad_s"].to_numpy()
+    top = al.head_speed_rad_s if math.isfinite(al.head_speed_rad_s) else np.nanmax(ref)
+    i0 = int(np.searchsorted(t, al.t_rot_start_s))
+    seg = slice(max(i0 - 2, 0), i0 + 200)
+    ts, rs = t[seg], ref[seg]
+    m = (rs > 0.05 * top) & (rs < 0.95 * top)
+    out: dict[str, float] = {}
+    if m.sum() >= 3:
+        slope = float(np.polyfit(ts[m], rs[m], 1)[0])
+        if slope > 0:
+            out["rot_ref_ramp_rpm_per_s"] = slope * _RPM
+    try:
+        d = speed_disturbance(trace, al)
+        if d.get("relative_amplitude", 0.0) > 0.002:
+            out["speed_dist_amp_rpm"] = float(d["amplitude_rpm"])
+            out["speed_dist_per_rev"] = float(d["dominant_harmonic_per_rev"])
+    except InputError:
+        pass
+    return out
+
+
+def prepare_cases(lab: Lab, tests: Iterable[int] | None = None, model: ModelSettings | None = None, progress: bool = False) -> list[Case]:
+    """Align each test and build its config with its own detected engagement angle."""
+    out = []
+    tests = list(tests if tests is not None else lab.plan.tests)
+    for n in tqdm(tests, desc="aligning tests", unit="test", disable=not progress, leave=False):
+        row = lab.plan.row(n)
+        tr = lab.trace(n)
+        al = align_trace(tr, row, lab.machine, lab.cams[row.cam_sheet])
+        cfg = config_for_test(lab, n, model=model).replace(engagement_angle_deg=math.degrees(al.engagement_angle_rad))
+        out.append(Case(n, row.series, al, measured_comparison(tr, al), cfg))
+    return out
+
+
+def case_metrics(case: Case, res: SimResult) -> dict[str, float]:
+    return compare(sim_comparison(res), case.measured)
+
+
+def fit_loss(m: Mapping[str, float]) -> float:
+    """Sum of squared normalised errors; a missing event (NaN) costs 1e4."""
+    total = 0.0
+    for k, s in LOSS_SCALES.items():
+        v = m[k]
+        total += 1e4 if not math.isfinite(v) else (v / s) ** 2
+    return total
+
+
+def evaluate(cases: Sequence[Case], changes: Mapping[str, Any], fidelity: str = "averaged", threads: int | None = None) -> list[dict[str, float]]:
+    """Metrics of every case with ``changes`` applied (one batch in the core)."""
+    cfgs = [c.config.replace(**changes) for c in cases]
+    res = simulate_batch(cfgs, fidelity, threads=threads, return_exceptions=True)
+    out = []
+    for c, r in zip(cases, res, strict=True):
+        if isinstance(r, Exception):
+            out.append(dict.fromkeys(METRICS, float("nan")))
+        else:
+            out.append(case_metrics(c, r))
+    return out
+
+
+def series_summary(rows: Sequence[Mapping[str, Any]], key: str) -> dict[str, dict[str, float]]:
+    """Mean absolute value of each metric per series (and 'all')."""
+    out: dict[str, dict[str, float]] = {}
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(r["series"], []).append(r)
+    groups["all"] = list(rows)
+    for s, rs in groups.items():
+        out[s] = {m: float(np.nanmean([abs(r[key][m]) for r in rs])) for m in METRICS}
+    return out
+
+
+def _sampler(seed: int, x0: Mapping[str, float]) -> optuna.samplers.BaseSampler:
+    """CMA-ES suits 2-4 continuous parameters; it starts at the nominal point."""
+    sigma0 = min((hi - lo) / 6.0 for lo, hi in FIT_PARAMS.values())
+    with warnings.catch_warnings():  # x0/sigma0 are deprecated in recent optuna, still honoured
+        warnings.simplefilter("ignore")
+        return optuna.samplers.CmaEsSampler(x0=dict(x0), sigma0=sigma0, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+
+
+@dataclass
+class FitResult:
+    study: optuna.Study
+    fitted: dict[str, float]
+    nominal: dict[str, float]
+    reference: Case
+    settings: dict[str, float]
+    trials_run: int
+    wall_s: float
+
+
+def run_fit(
+    lab: Lab,
+    test: int,
+    *,
+    trials: int = DEFAULT_TRIALS,
+    fidelity: str = "averaged",
+    storage: str | None = None,
+    study_name: str | None = None,
+    jobs: int = 1,
+    seed: int = 0,
+    progress: bool = True,
+    model: ModelSettings | None = None,
+) -> FitResult:
+    """Run (or resume) the fit study on one reference test."""
+    t0 = time.perf_counter()
+    name = check_study_name(study_name or f"fit-test-{test}")
+    if trials < 1:
+        raise InputError("must be >= 1", key="--trials")
+    row = lab.plan.row(test)
+    tr = lab.trace(test)
+    al = align_trace(tr, row, lab.machine, lab.cams[row.cam_sheet])
+    settings = measured_settings(tr, al)
+    model = (model or ModelSettings()).__class__(**{**(model or ModelSettings()).__dict__, **settings})
+    ref = prepare_cases(lab, [test], model=model)[0]
+    nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha}
+    x0 = {k: float(np.clip(v, *FIT_PARAMS[k])) for k, v in nominal.items()}
+    study = open_study(storage, name, _sampler(seed, x0))
+    study.set_user_attr("reference_test", test)
+    study.set_user_attr("kind", "fit")
+    study.set_user_attr("measured_settings", settings)
+
+    def objective(trial: optuna.Trial) -> float:
+        tag_trial(trial)
+        ch = {k: trial.suggest_float(k, lo, hi) for k, (lo, hi) in FIT_PARAMS.items()}
+        res = simulate(ref.config.replace(**ch), fidelity)
+        m = case_metrics(ref, res)
+        for k, v in m.items():
+            trial.set_user_attr(k, v if math.isfinite(v) else None)
+        return fit_loss(m)
+
+    done = count_trials(study)
+    remaining = trials - done
+    if remaining > 0:
+        bar = tqdm(total=trials, initial=done, desc=f"fit {name}", unit="trial", disable=not progress)
+        try:
+            study.optimize(objective, n_trials=remaining, n_jobs=jobs, callbacks=[TrialCounter(trials, bar)], catch=(DivergedError,))
+        finally:
+            bar.close()
+    if count_trials(study) == 0:
+        raise InputError("the study has no completed trial", key="--study")
+    best = study.best_trial
+    fitted = {k: float(best.params[k]) for k in FIT_PARAMS}
+    study.set_user_attr("fitted", fitted)
+    return FitResult(study, fitted, nominal, ref, settings, max(remaining, 0), time.perf_counter() - t0)
+
+
+def _rows(cases: Sequence[Case], before: Sequence[Mapping[str, float]], after: Sequence[Mapping[str, float]]) -> list[dict[str, Any]]:
+    return [
+        {"test": c.test, "series": c.series, "engagement_angle_deg": math.degrees(c.alignment.engagement_angle_rad), "before": dict(b), "after": dict(a)}
+        for c, b, a in zip(cases, before, after, strict=True)
+    ]
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe: NaN/inf become None."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _print_table(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Mapping[str, Mapping[str, float]]]) -> None:
+    short = {"final_angle_error_deg": "angle[deg]", "closure_time_error_ms": "closure[ms]", "torque_angle_rms_Nm": "tq-ang[Nm]",
+             "vertical_position_rms_mm": "vert[mm]", "speed_rms_rpm": "speed[rpm]"}
+    head = " test series " + " ".join(f"{short[m]:>21s}" for m in METRICS)
+    print(head)
+    print("             " + " ".join(f"{'before':>10s} {'after':>10s}" for _ in METRICS))
+    for r in rows:
+        print(f" {r['test']:4d} {r['series']:>6s} " + " ".join(f"{r['before'][m]:10.3f} {r['after'][m]:10.3f}" for m in METRICS))
+    for s, v in summary.items():
+        print(f" mean|.| {s:>4s} " + " ".join(f"{v['before'][m]:10.3f} {v['after'][m]:10.3f}" for m in METRICS))
+
+
+def validation(cases: Sequence[Case], nominal: Mapping[str, float], fitted: Mapping[str, float], fidelity: str = "averaged", extra: Mapping[str, Any] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-test before/after metrics and the per-series summary."""
+    before = evaluate(cases, nominal, fidelity)
+    after = evaluate(cases, {**fitted, **(extra or {})}, fidelity)
+    rows = _rows(cases, before, after)
+    sb, sa = series_summary(rows, "before"), series_summary(rows, "after")
+    return rows, {s: {"before": sb[s], "after": sa[s]} for s in sb}
+
+
+def fit_plots(cases: Sequence[Case], nominal: Mapping[str, float], fitted: Mapping[str, float], study: optuna.Study, rows: list[dict[str, Any]], ref_test: int, outdir: Path, pitch_mm: float) -> list[Path]:
+    """Overlays for the reference and one test of another series, the error table, the
+    trials of the study."""
+    from capper_tune.plots import plot_error_table, plot_overlay
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    ref = next(c for c in cases if c.test == ref_test)
+    other = [c for c in cases if c.series != ref.series]
+    picks = [ref] + ([other[len(other) // 2]] if other else [])
+    for c in picks:
+        sims = []
+        for label, ch in (("before (nominal)", nominal), ("after (fitted)", fitted)):
+            sims.append((label, sim_comparison(simulate(c.config.replace(**ch)))[0]))
+        meas = c.measured[0]
+        win = lambda f: f[(f["t_s"] >= c.measured[1].t_contact_s - 0.05) & (f["t_s"] <= c.measured[1].t_stop_s + 0.1)]  # noqa: E731
+        shifted = [(n, _from_contact(win(f), c.measured[1].t_contact_s)) for n, f in sims]
+        p = outdir / f"overlay_test_{c.test:02d}.png"
+        plot_overlay(_from_contact(win(meas), c.measured[1].t_contact_s), shifted, pitch_mm, p, f"test {c.test} ({c.series}): measured vs simulated")
+        paths.append(p)
+    p = outdir / "error_table.png"
+    plot_error_table(rows, METRICS, p, "simulation - measurement, before and after the fit")
+    paths.append(p)
+    p = outdir / "trials.png"
+    _plot_trials(study, p)
+    paths.append(p)
+    return paths
+
+
+def _from_contact(f: pd.DataFrame, t_contact: float) -> pd.DataFrame:
+    g = f.copy()
+    g["t_s"] = g["t_s"] - t_contact
+    return g
+
+
+def _plot_trials(study: optuna.Study, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    tr = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    x = [t.params["slowing_torque_Nm"] for t in tr]
+    y = [t.params["alpha"] for t in tr]
+    v = [math.log10(max(t.value, 1e-6)) for t in tr]
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    sc = axs[0].scatter(x, y, c=v, cmap="viridis_r", s=18)
+    b = study.best_trial
+    axs[0].plot(b.params["slowing_torque_Nm"], b.params["alpha"], "r*", ms=14, label="best")
+    axs[0].set_xlabel("slowing torque [Nm]")
+    axs[0].set_ylabel("alpha [-]")
+    axs[0].legend()
+    fig.colorbar(sc, ax=axs[0], label="log10 loss")
+    vals = [t.value for t in tr]
+    axs[1].semilogy(range(len(vals)), vals, ".", alpha=0.5, label="trial")
+    axs[1].semilogy(range(len(vals)), np.minimum.accumulate(vals), "r-", label="best so far")
+    axs[1].set_xlabel("trial")
+    axs[1].set_ylabel("loss")
+    axs[1].legend()
+    fig.suptitle(f"study {study.study_name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fit_command(a: argparse.Namespace) -> int:
+    """``capper-tune fit``: study, switching check, validation on all tests, report, plots."""
+    lab = load_lab(a.data)
+    name = check_study_name(a.study or f"fit-test-{a.test}")
+    report_path = check_output(a.report or f"out/{name}/report.json", [lab.root], "--report")
+    plots_dir = Path(a.plots or f"out/{name}/plots")
+    check_output(plots_dir / "x.png", [lab.root], "--plots")
+    lab.plan.row(a.test)
+    trials = a.trials if a.trials is not None else DEFAULT_TRIALS
+    fr = run_fit(lab, a.test, trials=trials, fidelity=a.fidelity, storage=a.storage, study_name=name, jobs=a.jobs, seed=a.seed)
+    st = fr.study
+    n_done = count_trials(st)
+    print(f"study '{name}' in {a.storage or 'sqlite:///studies/capper.db'}: {n_done} trials"
+          + (f" ({fr.trials_run} new)" if fr.trials_run else " (finished earlier; stored result)"))
+    print(f"measured settings from test {a.test}: " + ", ".join(f"{k} = {v:.4g}" for k, v in fr.settings.items()))
+    print(f"fitted: slowing_torque_Nm = {fr.fitted['slowing_torque_Nm']:.4f}, alpha = {fr.fitted['alpha']:.4f} (loss {st.best_value:.4g})")
+    ref = fr.reference
+    m_avg = case_metrics(ref, simulate(ref.config.replace(**fr.fitted), "averaged"))
+    sw = simulate(ref.config.replace(**fr.fitted), "switching")
+    m_sw = case_metrics(ref, sw)
+    print(f"switching check on test {a.test}: " + ", ".join(f"{k} = {m_sw[k]:+.3f}" for k in LOSS_SCALES)
+          + f"  ({sw.summary['wall_time_s'] * 1e3:.0f} ms, {sw.summary['switching_freq_rot_hz'] / 1e3:.1f} kHz)")
+    report: dict[str, Any] = {
+        "reference_test": a.test,
+        "fitted": fr.fitted,
+        "nominal": fr.nominal,
+        "study": {"storage": a.storage or "sqlite:///studies/capper.db", "name": name, "trials": n_done, "best_loss": st.best_value, "sampler": "CmaEsSampler", "seed": a.seed},
+        "measured_settings": fr.settings,
+        "switching_check": {"test": a.test, "averaged": m_avg, "switching": m_sw, "wall_time_s": sw.summary["wall_time_s"], "switching_freq_rot_hz": sw.summary["switching_freq_rot_hz"]},
+    }
+    if not a.no_validate:
+        cases = prepare_cases(lab, model=ref.config.model, progress=True)
+        rows, summary = validation(cases, fr.nominal, fr.fitted)
+        _print_table(rows, summary)
+        report["tests"] = rows
+        report["summary"] = summary
+        from capper_tune.config import characteristic_for_lab
+
+        ch = characteristic_for_lab(lab)
+        report["characteristic"] = {"degree": ch.degree, "theta_max_deg": math.degrees(ch.theta_max_rad), "alphas": ch.alphas, "alpha_std": ch.alpha_std}
+        paths = fit_plots(cases, fr.nominal, fr.fitted, st, rows, a.test, plots_dir, lab.machine.container.thread_pitch_mm)
+        for p in paths:
+            print(f"wrote plot: {p}")
+    report["wall_time_s"] = fr.wall_s
+    report_path.write_text(json.dumps(_clean(report), indent=2))
+    print(f"wrote report: {report_path}")
+    return 0

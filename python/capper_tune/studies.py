@@ -1,0 +1,133 @@
+"""optuna storages and study bookkeeping shared by fit, diagnose and sweep.
+
+- ``sqlite:///...`` (the default, ``studies/capper.db``) for one process;
+- a ``*.journal`` file for several processes on one machine (optuna's JournalStorage with
+  a file backend, which takes file locks instead of SQLite's database lock);
+- any RDB URL, e.g. ``postgresql://user@host/db``, for several machines.
+
+Durability: RDB storages run optuna heartbeats, so a killed worker's RUNNING trial is
+failed after the grace period and retried (RetryFailedTrialCallback). Every storage also
+gets an immediate check at start: a RUNNING trial owned by a process of this host that no
+longer exists is failed and its parameters are enqueued again.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.storages import RetryFailedTrialCallback
+from optuna.trial import TrialState
+
+from capper_tune.errors import InputError
+from capper_tune.paths import check_study_name, storage_url
+
+__all__ = ["HEARTBEAT_S", "TrialCounter", "count_trials", "make_storage", "open_study", "recover_stale_trials", "tag_trial"]
+
+HEARTBEAT_S = 2
+GRACE_S = 8
+_HOST = socket.gethostname()
+
+
+def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
+    """The optuna storage for a ``--storage`` value."""
+    url = storage_url(storage)
+    if url.endswith(".journal") and "://" not in url:
+        from optuna.storages.journal import JournalFileBackend
+
+        return optuna.storages.JournalStorage(JournalFileBackend(str(Path(url).expanduser())))
+    engine: dict[str, Any] = {}
+    if url.startswith("sqlite"):
+        engine = {"connect_args": {"timeout": 60}}
+    try:
+        with warnings.catch_warnings():  # heartbeat API names move between optuna versions
+            warnings.simplefilter("ignore")
+            return optuna.storages.RDBStorage(
+                url,
+                engine_kwargs=engine,
+                heartbeat_interval=HEARTBEAT_S,
+                grace_period=GRACE_S,
+                failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
+            )
+    except Exception as e:  # sqlalchemy / driver errors: a bad URL or an unreachable server
+        raise InputError(f"cannot open storage: {str(e).splitlines()[0]}", key="--storage") from None
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def tag_trial(trial: optuna.trial.Trial) -> None:
+    """Record which process runs a trial, for :func:`recover_stale_trials`."""
+    trial.set_user_attr("worker_host", _HOST)
+    trial.set_user_attr("worker_pid", os.getpid())
+
+
+def recover_stale_trials(study: optuna.Study) -> int:
+    """Fail RUNNING trials whose worker process (on this host) is gone and re-enqueue
+    their parameters. Returns how many were recovered."""
+    n = 0
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        host, pid = t.user_attrs.get("worker_host"), t.user_attrs.get("worker_pid")
+        if host != _HOST or not isinstance(pid, int) or _pid_alive(pid) and pid != os.getpid():
+            continue
+        try:
+            study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+        except Exception:  # another worker got there first
+            continue
+        if t.params:
+            study.enqueue_trial(t.params, user_attrs={"retried_from": t.number}, skip_if_exists=False)
+        n += 1
+    return n
+
+
+def open_study(
+    storage: str | None,
+    name: str,
+    sampler: optuna.samplers.BaseSampler,
+    direction: str | list[str] = "minimize",
+) -> optuna.Study:
+    """Create or load a study; recovers stale trials of dead local workers."""
+    check_study_name(name)
+    st = make_storage(storage)
+    kw: dict[str, Any] = {"directions": direction} if isinstance(direction, list) else {"direction": direction}
+    study = optuna.create_study(storage=st, study_name=name, sampler=sampler, load_if_exists=True, **kw)
+    n = recover_stale_trials(study)
+    if n:
+        print(f"recovered {n} interrupted trial(s) of a killed worker; they will be retried")
+    return study
+
+
+def count_trials(study: optuna.Study, states: tuple[TrialState, ...] = (TrialState.COMPLETE,)) -> int:
+    return len(study.get_trials(deepcopy=False, states=states))
+
+
+class TrialCounter:
+    """A callback stopping the study once ``total`` trials are complete (across all
+    workers), and updating a progress bar."""
+
+    def __init__(self, total: int, bar: Any = None, on_trial: Callable[[optuna.trial.FrozenTrial], None] | None = None):
+        self.total = total
+        self.bar = bar
+        self.on_trial = on_trial
+
+    def __call__(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        done = count_trials(study)
+        if self.bar is not None:
+            self.bar.n = min(done, self.total)
+            self.bar.refresh()
+        if self.on_trial:
+            self.on_trial(trial)
+        if done >= self.total:
+            study.stop()
