@@ -1,0 +1,176 @@
+"""Benchmarks of the simulation core. Prints figures; asserts nothing (not a test).
+
+Run from the repository root, with the extension built in release mode::
+
+    python benches/bench_core.py [--reps 5] [--batch 64] [--window-ms 5] [--json FILE]
+
+Measured side by side in one run, each as the median of ``--reps`` repetitions:
+
+1. switching fidelity, the test-6 cycle (2 s, dt = 1 us): wall per cycle, ns per
+   dual-axis step (target <= 40 ns, i.e. <= 80 ms per cycle);
+2. averaged fidelity, the test-6 cycle (dt = 50 us): wall per cycle (target <= 1 ms);
+3. the plain-Python reference (``capper_tune.reference``) against the core on the same
+   short switching window (target: core >= 200x faster);
+4. ``simulate_batch`` of ``--batch`` averaged test-6 variants at threads = 1 and 2
+   (target speed-up >= 1.8x).
+
+"core" figures are the summary's ``wall_time_s`` (timed inside Rust, the time loop
+only); "python" figures are wall-clock around the Python call (config flattening,
+argument conversion, result arrays included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+from typing import Any
+
+import capper_tune as ct
+from capper_tune import _core
+from capper_tune.reference import simulate_reference
+
+
+def _median_timed(fn, reps: int) -> tuple[float, Any]:
+    """Median wall time [s] of fn() over reps calls, and the last result."""
+    times = []
+    out = None
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def bench(reps: int, n_batch: int, window_ms: float) -> dict[str, float]:
+    lab = ct.load_lab()
+    cfg = ct.config_for_test(lab, 6)
+    fig: dict[str, float] = {}
+
+    # Warm up (imports, page faults, the lab cache).
+    ct.simulate(cfg, "averaged")
+    ct.simulate(cfg.replace(t_end_s=0.01), "switching")
+
+    # 1. switching cycle
+    core_walls = []
+
+    def sw() -> Any:
+        r = ct.simulate(cfg, "switching")
+        core_walls.append(r.summary["wall_time_s"])
+        return r
+
+    py_wall, r = _median_timed(sw, reps)
+    steps = r.summary["steps"]
+    fig["switching_cycle_python_ms"] = 1e3 * py_wall
+    fig["switching_cycle_core_ms"] = 1e3 * statistics.median(core_walls)
+    fig["switching_ns_per_step"] = 1e9 * statistics.median(core_walls) / steps
+    fig["switching_steps"] = float(steps)
+
+    # 2. averaged cycle
+    core_walls = []
+
+    def av() -> Any:
+        r = ct.simulate(cfg, "averaged")
+        core_walls.append(r.summary["wall_time_s"])
+        return r
+
+    py_wall, r = _median_timed(av, max(reps, 20))
+    fig["averaged_cycle_python_ms"] = 1e3 * py_wall
+    fig["averaged_cycle_core_ms"] = 1e3 * statistics.median(core_walls)
+    fig["averaged_steps"] = float(r.summary["steps"])
+
+    # 3. reference vs core on the same short switching window (out_dt = 10 us)
+    t_w = window_ms * 1e-3
+    wcfg = cfg.replace(t_end_s=t_w, out_dt_s=1e-5, rotation_start_cam_deg=0.36)
+    run = wcfg.to_core("switching")
+    ref_wall, _ = _median_timed(lambda: simulate_reference(run, t_w), max(1, min(reps, 3)))
+    core_walls = []
+
+    def core_window() -> Any:
+        r = _core.simulate(run, "switching", True)
+        core_walls.append(r["summary"]["wall_time_s"])
+        return r
+
+    core_py, _ = _median_timed(core_window, max(reps, 20))
+    fig["window_ms"] = window_ms
+    fig["reference_window_s"] = ref_wall
+    fig["core_window_python_ms"] = 1e3 * core_py
+    fig["core_window_core_ms"] = 1e3 * statistics.median(core_walls)
+    fig["reference_over_core_python"] = ref_wall / core_py
+    fig["reference_over_core_core"] = ref_wall / statistics.median(core_walls)
+
+    # 4. batch scaling
+    cfgs = [cfg.replace(alpha=0.8 + 0.4 * i / n_batch) for i in range(n_batch)]
+    for threads in (1, 2):
+        core_sums: list[float] = []
+
+        def batch(threads: int = threads, sums: list[float] = core_sums) -> Any:
+            rs = ct.simulate_batch(cfgs, "averaged", threads=threads, outputs=True)
+            sums.append(sum(x.summary["wall_time_s"] for x in rs))
+            return rs
+
+        w, _ = _median_timed(batch, reps)
+        fig[f"batch{n_batch}_threads{threads}_ms"] = 1e3 * w
+        fig[f"batch{n_batch}_threads{threads}_core_sum_ms"] = 1e3 * statistics.median(core_sums)
+    fig["batch_speedup_2_over_1"] = fig[f"batch{n_batch}_threads1_ms"] / fig[f"batch{n_batch}_threads2_ms"]
+    fig["reps"] = float(reps)
+    fig["cpu_count"] = float(os.cpu_count() or 0)
+    return fig
+
+
+def _table(fig: dict[str, float], n_batch: int) -> str:
+    ok = lambda c: "ok" if c else "MISS"  # noqa: E731
+    rows = [
+        ("switching, test-6 cycle (core)", f"{fig['switching_cycle_core_ms']:.1f} ms", "<= 80 ms",
+         ok(fig["switching_cycle_core_ms"] <= 80)),
+        ("switching, test-6 cycle (python)", f"{fig['switching_cycle_python_ms']:.1f} ms", "", ""),
+        ("switching, per dual-axis step", f"{fig['switching_ns_per_step']:.1f} ns", "<= 40 ns",
+         ok(fig["switching_ns_per_step"] <= 40)),
+        ("averaged, test-6 cycle (core)", f"{fig['averaged_cycle_core_ms']:.3f} ms", "<= 1 ms",
+         ok(fig["averaged_cycle_core_ms"] <= 1)),
+        ("averaged, test-6 cycle (python)", f"{fig['averaged_cycle_python_ms']:.3f} ms", "", ""),
+        (f"reference, {fig['window_ms']:g} ms switching window", f"{fig['reference_window_s']:.3f} s", "", ""),
+        ("core, same window (core / python)",
+         f"{fig['core_window_core_ms']:.3f} / {fig['core_window_python_ms']:.3f} ms", "", ""),
+        ("reference / core (core timing)", f"{fig['reference_over_core_core']:.0f}x", ">= 200x",
+         ok(fig["reference_over_core_core"] >= 200)),
+        ("reference / core (python timing)", f"{fig['reference_over_core_python']:.0f}x", ">= 200x",
+         ok(fig["reference_over_core_python"] >= 200)),
+        (f"batch {n_batch} averaged, threads=1", f"{fig[f'batch{n_batch}_threads1_ms']:.1f} ms", "", ""),
+        (f"batch {n_batch} averaged, threads=2", f"{fig[f'batch{n_batch}_threads2_ms']:.1f} ms", "", ""),
+        ("batch speed-up 2 / 1 threads", f"{fig['batch_speedup_2_over_1']:.2f}x", ">= 1.8x",
+         ok(fig["batch_speedup_2_over_1"] >= 1.8)),
+    ]  # fmt: skip
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    lines = [f"{'figure':<{w0}}  {'median':>{w1}}  {'target':<8}  ", "-" * (w0 + w1 + 20)]
+    lines += [f"{a:<{w0}}  {b:>{w1}}  {c:<8}  {d}" for a, b, c, d in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--reps", type=int, default=5, help="repetitions per figure (median)")
+    ap.add_argument("--batch", type=int, default=64, help="configs in the batch figure")
+    ap.add_argument("--window-ms", type=float, default=5.0, help="reference-vs-core window [ms]")
+    ap.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
+    args = ap.parse_args(argv)
+    cmd = " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
+    fig = bench(args.reps, args.batch, args.window_ms)
+    print(f"command: {cmd}")
+    print(f"python {platform.python_version()}, {platform.machine()}, {os.cpu_count()} cpus, reps {args.reps}")
+    print(_table(fig, args.batch))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump({"command": cmd, "figures": fig}, f, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
