@@ -44,12 +44,14 @@ EFFECTS: dict[str, EffectSpec] = {
     for e in (
         EffectSpec(
             "top_load_friction",
-            "Axial force of the head on the cap through a compliance, F = k (z_cap - y)+, "
-            "with z_cap descending one pitch per turn; it adds mu_r F of friction torque on "
-            "the spindle and loads the vertical screw with its reaction.",
+            "Axial force of the head on the cap through a preloaded compliance, from contact: "
+            "F = F0 + k (z_cap - y)+, with z_cap descending one pitch per turn once the "
+            "thread engages. It adds mu_r F of friction torque on the spindle while the "
+            "thread is engaged, and loads the vertical screw with its reaction.",
             (
                 ParamSpec("stiffness_N_per_m", "top_load_k", 5e3, 5e5, 0.0, "N/m", log=True),
                 ParamSpec("mu_r_m", "top_load_mu_r", 1e-4, 2e-2, 0.0, "m", log=True),
+                ParamSpec("preload_N", "top_load_preload", 0.0, 300.0, 0.0, "N"),
             ),
         ),
         EffectSpec(

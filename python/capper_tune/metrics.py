@@ -83,10 +83,14 @@ def measured_comparison(trace: Trace, al: Alignment) -> tuple[pd.DataFrame, Even
 
 def sim_comparison(res: SimResult) -> tuple[pd.DataFrame, Events]:
     """Comparison frame and events of a simulation run."""
+    t = res.si("time_s")
+    head = res.si("head_angle_rad")
+    # head angle since contact, negative before it, as for a measured trace
+    wrap = head - np.interp(res.summary["t_contact_s"], t, head)
     cf = pd.DataFrame(
         {
-            "t_s": res.si("time_s"),
-            "wrap_deg": res.si("wrap_angle_rad") * _R2D,
+            "t_s": t,
+            "wrap_deg": wrap * _R2D,
             "speed_rpm": res.si("head_speed_rad_s") * _RPM,
             "torque_Nm": res.si("rot_torque_Nm"),
             "height_mm": res.si("height_m") * 1e3,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sqlite3
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -23,6 +24,8 @@ from typing import Any
 import optuna
 from optuna.storages import RetryFailedTrialCallback
 from optuna.trial import TrialState
+from sqlalchemy import event
+from sqlalchemy.engine import Engine
 
 from capper_tune.errors import InputError
 from capper_tune.paths import check_study_name, storage_url
@@ -32,6 +35,18 @@ __all__ = ["HEARTBEAT_S", "TrialCounter", "count_trials", "make_storage", "open_
 HEARTBEAT_S = 2
 GRACE_S = 8
 _HOST = socket.gethostname()
+
+
+@event.listens_for(Engine, "connect")
+def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
+    """SQLite in WAL mode with synchronous=NORMAL: a commit is one WAL append, durable
+    across process kills (the case that matters here), and much faster than the default
+    rollback journal with a full fsync per write."""
+    if isinstance(dbapi_conn, sqlite3.Connection):
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.close()
 
 
 def make_storage(storage: str | None) -> optuna.storages.BaseStorage:

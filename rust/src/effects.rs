@@ -37,6 +37,8 @@ pub struct EffectState {
     pub compression: f64,
     /// Whether the cap is in contact (t >= t_contact).
     pub contact: bool,
+    /// Whether the thread is engaged (theta_wrap >= theta_eng).
+    pub engaged: bool,
     /// Whether the spindle has started turning (t >= t_rot_start).
     pub rotating: bool,
 }
@@ -46,6 +48,7 @@ pub struct EffectState {
 pub struct Effects {
     top_load_k: f64,
     top_load_mu_r: f64,
+    top_load_preload: f64,
     viscous_b: f64,
     coulomb_t: f64,
     periodic_amp: f64,
@@ -65,6 +68,7 @@ impl Effects {
         Self {
             top_load_k: p.top_load_k,
             top_load_mu_r: p.top_load_mu_r,
+            top_load_preload: p.top_load_preload,
             viscous_b: p.viscous_b,
             coulomb_t: p.coulomb_t,
             periodic_amp: p.periodic_amp,
@@ -75,10 +79,15 @@ impl Effects {
         }
     }
 
-    /// Axial force of the head on the cap [N], from the compliance (top_load_friction).
+    /// Axial force of the head on the cap [N] (top_load_friction): the head spring's
+    /// preload once the head touches the cap, plus its stiffness times the compression.
     #[inline(always)]
-    pub fn axial_force(&self, compression: f64) -> f64 {
-        self.top_load_k * compression
+    pub fn axial_force(&self, compression: f64, contact: bool) -> f64 {
+        if contact {
+            self.top_load_preload + self.top_load_k * compression
+        } else {
+            0.0
+        }
     }
 
     /// Extra resistant torque on the spindle [Nm] (may be negative for the periodic term;
@@ -90,7 +99,10 @@ impl Effects {
             tau += self.coulomb_t + self.viscous_b * s.omega;
         }
         if s.contact {
-            tau += self.top_load_mu_r * f_axial;
+            if s.engaged {
+                // The axial force loads the engaged thread flanks.
+                tau += self.top_load_mu_r * f_axial;
+            }
             if self.periodic_amp != 0.0 {
                 tau += self.periodic_amp * (self.periodic_k * s.theta_wrap + self.periodic_phase).sin();
             }

@@ -430,8 +430,9 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
             let theta_wrap = if contact { th_r - th_at_contact } else { 0.0 };
             let f_theta = if contact { charac.eval(theta_wrap - p.theta_eng) } else { 0.0 };
             let compression = (cap_height(p.y_contact, pitch_per_rad, theta_wrap, p.theta_eng) - y).max(0.0);
-            let f_ax = effects.axial_force(compression);
-            let es = EffectState { omega: om_r, theta_wrap, f_theta, compression, contact, rotating };
+            let f_ax = effects.axial_force(compression, contact);
+            let engaged = contact && theta_wrap >= p.theta_eng;
+            let es = EffectState { omega: om_r, theta_wrap, f_theta, compression, contact, engaged, rotating };
             let mut tau_res = p.alpha * f_theta + effects.spindle_torque(&es, f_ax);
             if rotating && !slowed {
                 tau_res += p.rot_t_noload;

@@ -146,6 +146,8 @@ params! {
     top_load_k: "top_load_k" = 0.0, NonNeg;
     /// Effect top_load_friction: friction coefficient times effective radius [m].
     top_load_mu_r: "top_load_mu_r" = 0.0, NonNeg;
+    /// Effect top_load_friction: preload of the head spring, acting from contact [N].
+    top_load_preload: "top_load_preload" = 0.0, NonNeg;
     /// Effect viscous_friction: b [Nm s/rad].
     viscous_b: "viscous_b" = 0.0, NonNeg;
     /// Effect coulomb_friction: T_c [Nm], while the head turns.

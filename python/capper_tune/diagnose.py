@@ -1,0 +1,616 @@
+"""Closing the loop: ``capper-tune diagnose`` (DESIGN.md, "Closing the loop").
+
+1. **Base.** The fit of :mod:`capper_tune.fit` on the reference test (its stored study is
+   reused): this is "before".
+2. **Residuals.** Every test is simulated with the base; residuals (simulation minus
+   measurement) are formed in time and against the wrap angle for the rotational torque,
+   the angle, the speed, the vertical torque and the vertical position, and the torque
+   residual is correlated with candidate regressors (speed, its sign, periodic terms in
+   the wrap angle, the axial load seen by the measured vertical torque, the time since
+   the slowing, the acceleration).
+3. **Candidates.** Each effect of the library (:mod:`capper_tune.effects`, model code in
+   the Rust core) is fitted *together with the base parameters* on the reference test, in
+   its own optuna study (CMA-ES, batched through ``simulate_batch``). The loss adds the
+   vertical torque to the fit loss, so an effect that couples the axes must also explain
+   the vertical channel: (angle/2 deg)^2 + (closure/5 ms)^2 + (torque-angle RMS/0.03 Nm)^2
+   + (vertical-torque RMS/0.03 Nm)^2. ``data_driven_term`` is a sparse regression
+   (scikit-learn LassoCV) of the reference test's torque residual on features of the
+   measured signals, after which the base parameters are refitted around it.
+4. **Evidence.** A candidate is scored on the tests it was *not* fitted on: evidence =
+   1 - L_heldout(candidate) / L_heldout(current model), the relative drop of the mean
+   held-out loss. It must also win on an information criterion on the reference test:
+   delta-BIC = BIC(candidate) - BIC(current) from the normalised residual vector (torque
+   against angle per 5 deg, vertical torque every 10 ms, the two event errors), with k
+   the number of fitted parameters.
+5. **Acceptance.** The best candidate is accepted only if evidence >= 0.25 *and*
+   delta-BIC <= -10 ("very strong" on the Kass-Raftery scale). ``data_driven_term`` is the
+   fallback for what the library does not name: it is tried in a round only when no named
+   effect clears the bar. The search repeats with the accepted effects kept (and
+   refitted), up to ``--max-effects``. If nothing clears the bar, the report says "no
+   missing effect found".
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+import pandas as pd
+from tqdm import tqdm
+
+from capper_tune import _core
+from capper_tune.config import characteristic_for_lab
+from capper_tune.effects import EFFECTS
+from capper_tune.errors import InputError
+from capper_tune.fit import (
+    FIT_PARAMS,
+    Case,
+    _clean,
+    _print_table,
+    case_metrics,
+    measured_settings,
+    prepare_cases,
+    run_fit,
+    series_summary,
+)
+from capper_tune.align import align_trace
+from capper_tune.lab import Lab, load_lab
+from capper_tune.metrics import METRICS, sim_comparison
+from capper_tune.paths import check_output, check_study_name
+from capper_tune.sim import SimResult, simulate, simulate_batch
+from capper_tune.studies import open_study
+
+__all__ = ["ACCEPT_EVIDENCE", "ACCEPT_DBIC", "CandidateResult", "diagnose_command", "run_diagnose"]
+
+ACCEPT_EVIDENCE = 0.25
+ACCEPT_DBIC = -10.0
+DEFAULT_TRIALS = 96
+BATCH = 8
+DIAG_SCALES = {"final_angle_error_deg": 2.0, "closure_time_error_ms": 5.0, "torque_angle_rms_Nm": 0.03, "vert_torque_rms_Nm": 0.03}
+_R2D = 180.0 / math.pi
+
+
+def vert_residual(case: Case, res: SimResult, step_s: float | None = None) -> np.ndarray:
+    """Vertical-torque residual (sim - meas) over the measured capping window [Nm], taken
+    relative to its mean over the 50 ms before contact. The reference level removes what
+    the axial force cannot explain (a holding torque that differs from the nominal m g s),
+    so the channel tests the axial reaction of the cap."""
+    cm, em = case.measured
+    cs, _ = sim_comparison(res)
+    t = cm["t_s"].to_numpy()
+    d = np.interp(t, cs["t_s"], cs["vert_torque_Nm"]) - cm["vert_torque_Nm"].to_numpy()
+    pre = (t >= em.t_contact_s - 0.05) & (t < em.t_contact_s)
+    m = (t >= em.t_contact_s) & (t <= em.t_stop_s)
+    r = d[m] - (d[pre].mean() if pre.any() else 0.0)
+    if step_s:
+        k = max(int(round(step_s / max(np.median(np.diff(t)), 1e-6))), 1)
+        r = r[::k]
+    return r
+
+
+def vert_torque_rms(case: Case, res: SimResult) -> float:
+    """RMS of :func:`vert_residual` [Nm]."""
+    r = vert_residual(case, res)
+    return float(np.sqrt(np.mean(r * r))) if len(r) else float("nan")
+
+
+def diag_metrics(case: Case, res: SimResult) -> dict[str, float]:
+    m = case_metrics(case, res)
+    m["vert_torque_rms_Nm"] = vert_torque_rms(case, res)
+    return m
+
+
+def diag_loss(m: Mapping[str, float]) -> float:
+    return sum(1e4 if not math.isfinite(m[k]) else (m[k] / s) ** 2 for k, s in DIAG_SCALES.items())
+
+
+@dataclass
+class Model:
+    """A model variant: base parameters and the effects switched on."""
+
+    base: dict[str, float]
+    effects: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def changes(self) -> dict[str, Any]:
+        return {**self.base, "effects": self.effects}
+
+    @property
+    def k(self) -> int:
+        n = len(self.base)
+        for name, p in self.effects.items():
+            n += len(p.get("coeffs", {})) if name == "data_driven_term" else len(p)
+        return n
+
+
+@dataclass
+class CandidateResult:
+    name: str
+    model: Model
+    ref_loss: float
+    heldout_loss: float
+    evidence: float
+    delta_bic: float
+    accepted: bool = False
+    equation: str | None = None
+
+    def as_report(self) -> dict[str, Any]:
+        d = {
+            "name": self.name,
+            "params": self.model.effects.get(self.name, {}),
+            "base": self.model.base,
+            "evidence": self.evidence,
+            "delta_bic": self.delta_bic,
+            "ref_loss": self.ref_loss,
+            "heldout_loss": self.heldout_loss,
+            "accepted": self.accepted,
+        }
+        if self.equation:
+            d["equation"] = self.equation
+        return d
+
+
+def _run(cases: Sequence[Case], model: Model) -> list[SimResult | Exception]:
+    cfgs = [c.config.replace(**model.changes()) for c in cases]
+    return simulate_batch(cfgs, "averaged", return_exceptions=True)
+
+
+def _losses(cases: Sequence[Case], model: Model) -> tuple[list[dict[str, float]], list[SimResult | Exception]]:
+    res = _run(cases, model)
+    out = []
+    for c, r in zip(cases, res, strict=True):
+        out.append(dict.fromkeys((*METRICS, "vert_torque_rms_Nm"), float("nan")) if isinstance(r, Exception) else diag_metrics(c, r))
+    return out, res
+
+
+def residual_vector(case: Case, res: SimResult) -> np.ndarray:
+    """Normalised residuals on the reference test for the information criterion."""
+    from capper_tune.metrics import torque_angle_curve
+
+    cs, es = sim_comparison(res)
+    cm, em = case.measured
+    a, b = torque_angle_curve(cs, es), torque_angle_curve(cm, em)
+    common = a.index.intersection(b.index)
+    r_tq = (a[common] - b[common]).to_numpy() / 0.03
+    r_v = vert_residual(case, res, step_s=0.01) / 0.03
+    ev = np.array([(es.final_wrap_deg - em.final_wrap_deg) / 2.0, (es.closure_time_ms - em.closure_time_ms) / 5.0])
+    v = np.concatenate([r_tq, r_v, ev])
+    return np.where(np.isfinite(v), v, 100.0)
+
+
+def bic(case: Case, res: SimResult, k: int) -> float:
+    r = residual_vector(case, res)
+    n = len(r)
+    return float(n * math.log(max(float(np.sum(r * r)) / n, 1e-12)) + k * math.log(n))
+
+
+# --------------------------------------------------------------------------------------
+# candidate fitting
+# --------------------------------------------------------------------------------------
+
+
+def _space(model: Model, name: str, fixed: Mapping[str, float]) -> list[tuple[str, float, float, bool, float]]:
+    """(key, low, high, log, x0) of every free parameter: base, accepted effects, candidate."""
+    sp = [(f"base.{k}", lo, hi, False, float(np.clip(model.base[k], lo, hi))) for k, (lo, hi) in FIT_PARAMS.items()]
+    for eff in [*model.effects, *([name] if name else [])]:
+        if eff == "data_driven_term":
+            continue
+        for p in EFFECTS[eff].params:
+            if p.name in fixed and eff == name:
+                continue
+            cur = model.effects.get(eff, {}).get(p.name)
+            if cur is None:
+                cur = math.sqrt(p.low * p.high) if p.log else p.low + 0.1 * (p.high - p.low)
+            sp.append((f"{eff}.{p.name}", p.low, p.high, p.log, float(np.clip(cur, p.low, p.high))))
+    return sp
+
+
+def _to_model(params: Mapping[str, float], template: Model, name: str, fixed: Mapping[str, float]) -> Model:
+    base = dict(template.base)
+    eff = {k: dict(v) for k, v in template.effects.items()}
+    if name and name != "data_driven_term":
+        eff.setdefault(name, {}).update(fixed)
+    for key, v in params.items():
+        grp, p = key.split(".", 1)
+        if grp == "base":
+            base[p] = v
+        else:
+            eff.setdefault(grp, {})[p] = v
+    return Model(base, eff)
+
+
+def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, seed: int, storage: str | None, study_name: str, fixed: Mapping[str, float] | None = None, progress: bool = True) -> tuple[Model, float]:
+    """Fit ``name`` together with the base (and already accepted) parameters on the reference
+    test; returns the best model and its reference loss."""
+    fixed = dict(fixed or {})
+    sp = _space(model, name, fixed)
+    # the study is keyed by everything that defines it, so a stored one is reused only
+    # when it is the same search (resume), never a stale one
+    key = json.dumps([sp, model.base, model.effects, fixed, ref.test, ref.config.cap.engagement_angle_deg, trials, seed], sort_keys=True, default=str)
+    study_name = f"{study_name}-{hashlib.sha1(key.encode()).hexdigest()[:8]}"
+    x0 = {k: x for k, _, _, _, x in sp}
+    sigma0 = 0.15
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sampler = optuna.samplers.CmaEsSampler(x0=x0, sigma0=sigma0 * min(hi - lo for _, lo, hi, log, _ in sp if not log), seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+    study = open_study(storage, study_name, sampler)
+    if not study.trials:
+        # Evaluate the starting point exactly (the candidate at its "off" value where that is
+        # inside its range), so a candidate can never end worse on the reference test than
+        # the model it extends.
+        start = {k: x for k, _, _, _, x in sp}
+        if name and name != "data_driven_term":
+            for p in EFFECTS[name].params:
+                k = f"{name}.{p.name}"
+                if k in start and p.low <= p.off <= p.high:
+                    start[k] = p.off
+        study.enqueue_trial(start)
+    done = len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
+    bar = tqdm(total=trials, initial=done, desc=f"  {name or 'refit current model'}", unit="trial", disable=not progress, leave=False)
+    warnings.filterwarnings("ignore", message="Heartbeat of storage")  # ask/tell: heartbeats need optimize()
+    while done < trials:
+        batch = [study.ask() for _ in range(min(BATCH, trials - done))]
+        models = []
+        for t in batch:
+            ps = {k: t.suggest_float(k, lo, hi, log=log) for k, lo, hi, log, _ in sp}
+            models.append(_to_model(ps, model, name, fixed))
+        res = simulate_batch([ref.config.replace(**m.changes()) for m in models], "averaged", return_exceptions=True)
+        for t, r in zip(batch, res, strict=True):
+            if isinstance(r, Exception):
+                study.tell(t, state=optuna.trial.TrialState.FAIL)
+                continue
+            study.tell(t, diag_loss(diag_metrics(ref, r)))
+        done = len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
+        bar.n = min(done, trials)
+        bar.refresh()
+    bar.close()
+    best = study.best_trial
+    return _to_model(best.params, model, name, fixed), float(best.value)
+
+
+# --------------------------------------------------------------------------------------
+# residual analysis and the data-driven term
+# --------------------------------------------------------------------------------------
+
+
+def _features(case: Case, lab: Lab) -> tuple[pd.DataFrame, np.ndarray]:
+    """Measured-signal features (as in ``_core.DATA_DRIVEN_FEATURES``) on the moving part of
+    the capping window, and the mask of usable samples (away from the slowing transient)."""
+    cm, em = case.measured
+    ch = characteristic_for_lab(lab)
+    th = np.radians(cm["wrap_deg"].to_numpy())
+    om = cm["speed_rpm"].to_numpy() * 2 * math.pi / 60
+    eng = math.radians(case.config.cap.engagement_angle_deg)
+    pitch = lab.machine.container.thread_pitch_mm * 1e-3 * lab.machine.container.thread_starts
+    y = cm["height_mm"].to_numpy() * 1e-3
+    zc = np.maximum(case.config.recipe.contact_height_mm * 1e-3 - pitch / (2 * math.pi) * np.maximum(th - eng, 0.0), 0.0)
+    feats = pd.DataFrame(
+        {
+            "omega": om,
+            "sign_omega": (om > 0.5).astype(float),
+            "omega_sq": om * om,
+            "f_theta": ch.evaluate(th - eng),
+            "theta_wrap": th,
+            "sin_theta": np.sin(th),
+            "cos_theta": np.cos(th),
+            "sin_2theta": np.sin(2 * th),
+            "cos_2theta": np.cos(2 * th),
+            "compression": np.maximum(zc - y, 0.0),
+        }
+    )
+    t = cm["t_s"].to_numpy()
+    mask = (t >= em.t_contact_s) & (t <= em.t_stop_s - 0.005) & ~((t > em.t_slowing_s - 0.005) & (t < em.t_slowing_s + 0.04))
+    return feats, mask
+
+
+def _torque_residual(case: Case, res: SimResult) -> np.ndarray:
+    cm, _ = case.measured
+    cs, _ = sim_comparison(res)
+    return np.interp(cm["t_s"], cs["t_s"], cs["torque_Nm"]) - cm["torque_Nm"].to_numpy()
+
+
+def data_driven_coeffs(ref: Case, res: SimResult, lab: Lab) -> tuple[dict[str, float], str]:
+    """Sparse regression (LassoCV) of the missing torque (measured - simulated) on measured
+    features; returns coefficients in feature units and the equation."""
+    from sklearn.linear_model import LassoCV
+
+    feats, mask = _features(ref, lab)
+    target = -_torque_residual(ref, res)[mask]
+    X = feats[mask].to_numpy()
+    mu, sd = X.mean(axis=0), X.std(axis=0)
+    sd[sd == 0] = 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reg = LassoCV(cv=5, random_state=0, max_iter=20000).fit((X - mu) / sd, target)
+    coef = reg.coef_ / sd
+    intercept = float(reg.intercept_ - np.sum(coef * mu))
+    names = list(_core.DATA_DRIVEN_FEATURES)
+    out = {n: float(c) for n, c in zip(names, coef, strict=True) if abs(c) > 1e-12}
+    # the intercept acts while the cap turns: carry it on sign_omega
+    out["sign_omega"] = out.get("sign_omega", 0.0) + intercept
+    eq = "tau_dd [Nm] = " + " + ".join(f"{c:.4g}*{n}" for n, c in out.items() if abs(c) > 1e-12)
+    return out, eq
+
+
+def residual_analysis(cases: Sequence[Case], results: Sequence[SimResult | Exception], lab: Lab) -> dict[str, Any]:
+    """Correlations of the torque residual with candidate regressors, pooled over tests."""
+    rows: dict[str, list[np.ndarray]] = {}
+    resid: list[np.ndarray] = []
+    s = lab.machine.vertical.mechanics.screw_lead_mm * 1e-3 / (2 * math.pi)
+    for c, r in zip(cases, results, strict=True):
+        if isinstance(r, Exception):
+            continue
+        feats, mask = _features(c, lab)
+        cm, em = c.measured
+        cs, _ = sim_comparison(r)
+        t = cm["t_s"].to_numpy()
+        tq = _torque_residual(c, r)[mask]
+        vres = np.interp(t, cs["t_s"], cs["vert_torque_Nm"]) - cm["vert_torque_Nm"].to_numpy()
+        om = feats["omega"].to_numpy()
+        acc = np.gradient(pd.Series(om).rolling(15, center=True, min_periods=1).mean().to_numpy(), t)
+        reg = {
+            "speed": om,
+            "sign_speed": feats["sign_omega"].to_numpy(),
+            **{f"sin_{k}theta": np.sin(k * np.radians(cm["wrap_deg"].to_numpy())) for k in (1, 2, 3, 4)},
+            **{f"cos_{k}theta": np.cos(k * np.radians(cm["wrap_deg"].to_numpy())) for k in (1, 2, 3, 4)},
+            "axial_load_from_vertical_torque_N": vres / s,
+            "time_since_slowing_s": np.maximum(t - em.t_slowing_s, 0.0),
+            "acceleration": acc,
+            "f_theta": feats["f_theta"].to_numpy(),
+        }
+        for k, v in reg.items():
+            rows.setdefault(k, []).append(v[mask])
+        resid.append(tq)
+    y = np.concatenate(resid) if resid else np.zeros(0)
+    corr = {}
+    for k, vs in rows.items():
+        x = np.concatenate(vs)
+        corr[k] = float(np.corrcoef(x, y)[0, 1]) if len(y) > 2 and np.std(x) > 0 and np.std(y) > 0 else 0.0
+    harm = {k: math.hypot(corr[f"sin_{k}theta"], corr[f"cos_{k}theta"]) for k in (1, 2, 3, 4)}
+    return {"torque_residual_correlation": corr, "periodic_strength_by_harmonic": harm, "torque_residual_rms_Nm": float(np.sqrt(np.mean(y * y))) if len(y) else float("nan")}
+
+
+# --------------------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------------------
+
+
+def run_diagnose(
+    lab: Lab,
+    test: int = 6,
+    *,
+    max_effects: int = 2,
+    trials: int = DEFAULT_TRIALS,
+    seed: int = 0,
+    storage: str | None = None,
+    fit_trials: int | None = None,
+    candidates: Sequence[str] | None = None,
+    progress: bool = True,
+    log: Any = print,
+) -> dict[str, Any]:
+    """The whole loop; returns the report (see module docstring)."""
+    t0 = time.perf_counter()
+    fr = run_fit(lab, test, storage=storage, seed=seed, progress=progress, **({"trials": fit_trials} if fit_trials else {}))
+    ref_model = fr.reference.config.model
+    cases = prepare_cases(lab, model=ref_model, progress=progress)
+    ref = next(c for c in cases if c.test == test)
+    held = [c for c in cases if c.test != test]
+    current = Model(dict(fr.fitted))
+    base_model = Model(dict(fr.fitted))
+    log(f"base fit (study fit-test-{test}): slowing_torque_Nm = {fr.fitted['slowing_torque_Nm']:.4f}, alpha = {fr.fitted['alpha']:.4f}")
+    held_m, _ = _losses(held, current)
+    cur_held = float(np.mean([diag_loss(m) for m in held_m]))
+    cur_res = simulate(ref.config.replace(**current.changes()))
+    cur_bic = bic(ref, cur_res, current.k)
+    _, base_results = _losses(cases, current)
+    analysis_before = residual_analysis(cases, base_results, lab)
+    names = list(candidates or EFFECTS)
+    accepted: list[str] = []
+    all_cands: list[dict[str, Any]] = []
+    rounds = []
+    for rnd in range(1, max_effects + 1):
+        pool = [n for n in names if n not in accepted]
+        if not pool:
+            break
+        # The round's baseline: the current model refitted with the same budget, so that a
+        # candidate's evidence is what its effect adds, not a luckier optimiser run.
+        null, _ = fit_candidate(ref, current, None, trials=trials, seed=seed, storage=storage, study_name=check_study_name(f"diagnose-test-{test}-r{rnd}-current"), progress=progress)
+        hm, _ = _losses(held, null)
+        null_held = float(np.mean([diag_loss(m) for m in hm]))
+        if null_held < cur_held:
+            current, cur_held = null, null_held
+            cur_bic = bic(ref, simulate(ref.config.replace(**current.changes())), current.k)
+        log(f"round {rnd}: current model refitted, held-out loss {cur_held:.4g}; testing {len(pool)} candidates")
+        results: list[CandidateResult] = []
+        analysis = residual_analysis(cases, _losses(cases, current)[1], lab) if rnd > 1 else analysis_before
+        named = [n for n in pool if n != "data_driven_term"]
+        for name in named + (["data_driven_term"] if "data_driven_term" in pool else []):
+            if name == "data_driven_term" and any(r.evidence >= ACCEPT_EVIDENCE and r.delta_bic <= ACCEPT_DBIC for r in results):
+                log("  data_driven_term          skipped: a named effect clears the threshold")
+                continue
+            eq = None
+            sname = check_study_name(f"diagnose-test-{test}-r{rnd}-{name}")
+            if name == "data_driven_term":
+                coeffs, eq = data_driven_coeffs(ref, simulate(ref.config.replace(**current.changes())), lab)
+                seeded = Model(dict(current.base), {**current.effects, "data_driven_term": {"coeffs": coeffs}})
+                cand, ref_loss = fit_candidate(ref, seeded, name, trials=max(trials // 2, 16), seed=seed, storage=storage, study_name=sname, progress=progress)
+            else:
+                fixed = {}
+                if name == "angle_periodic_torque":
+                    harm = analysis["periodic_strength_by_harmonic"]
+                    fixed = {"harmonic_per_rev": float(max(harm, key=harm.get))}
+                cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, progress=progress)
+            hm, _ = _losses(held, cand)
+            h = float(np.mean([diag_loss(m) for m in hm]))
+            b = bic(ref, simulate(ref.config.replace(**cand.changes())), cand.k) - cur_bic
+            ev = 1.0 - h / cur_held if cur_held > 0 else 0.0
+            results.append(CandidateResult(name, cand, ref_loss, h, ev, b, equation=eq))
+            log(f"  {name:24s} evidence {ev:+.3f}  dBIC {b:+9.1f}  held-out loss {h:.4g}")
+        best = max(results, key=lambda r: r.evidence)
+        ok = best.evidence >= ACCEPT_EVIDENCE and best.delta_bic <= ACCEPT_DBIC
+        best.accepted = ok
+        for r in results:
+            d = r.as_report()
+            d["round"] = rnd
+            all_cands.append(d)
+        rounds.append({"round": rnd, "heldout_loss_before": cur_held, "best": best.name, "accepted": ok})
+        if not ok:
+            log(f"  best candidate {best.name} does not clear the threshold (evidence >= {ACCEPT_EVIDENCE}, dBIC <= {ACCEPT_DBIC})")
+            break
+        accepted.append(best.name)
+        current = best.model
+        cur_held = best.heldout_loss
+        cur_bic = bic(ref, simulate(ref.config.replace(**current.changes())), current.k)
+        log(f"  accepted {best.name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in current.effects[best.name].items() if not isinstance(v, dict)))
+    if not accepted:
+        log("no missing effect found")
+    before_m, _ = _losses(cases, base_model)
+    after_m, after_res = _losses(cases, current)
+    rows = [
+        {"test": c.test, "series": c.series, "before": {k: b[k] for k in METRICS}, "after": {k: a[k] for k in METRICS},
+         "vert_torque_rms_Nm": {"before": b["vert_torque_rms_Nm"], "after": a["vert_torque_rms_Nm"]}}
+        for c, b, a in zip(cases, before_m, after_m, strict=True)
+    ]
+    sb, sa = series_summary(rows, "before"), series_summary(rows, "after")
+    return {
+        "reference_test": test,
+        "accepted": accepted,
+        "message": None if accepted else "no missing effect found",
+        "final_model": {"base": current.base, "effects": current.effects},
+        "base_fit": fr.fitted,
+        "candidates": all_cands,
+        "rounds": rounds,
+        "thresholds": {"evidence": ACCEPT_EVIDENCE, "delta_bic": ACCEPT_DBIC},
+        "residual_analysis": {"before": analysis_before, "after": residual_analysis(cases, after_res, lab)},
+        "tests": rows,
+        "summary": {s: {"before": sb[s], "after": sa[s]} for s in sb},
+        "wall_time_s": time.perf_counter() - t0,
+        "_cases": cases,
+        "_models": (base_model, current),
+    }
+
+
+def diagnose_plots(rep: dict[str, Any], lab: Lab, outdir: Path) -> list[Path]:
+    """Residuals before/after, torque against wrap angle for measured and both models, the
+    evidence of each candidate, residual correlations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    cases: list[Case] = rep["_cases"]
+    base, final = rep["_models"]
+    paths: list[Path] = []
+    res_b = _run(cases, base)
+    res_a = _run(cases, final)
+    chans = [("torque_Nm", "rotational torque [Nm]"), ("wrap_deg", "wrap angle [deg]"), ("speed_rpm", "head speed [rpm]"),
+             ("vert_torque_Nm", "vertical torque [Nm]"), ("height_mm", "vertical position [mm]")]
+    fig, axs = plt.subplots(len(chans), 2, figsize=(13, 15), sharex="col")
+    for j, (label, results) in enumerate((("before (base fit)", res_b), ("after (with accepted effects)", res_a))):
+        for c, r in zip(cases, results, strict=True):
+            if isinstance(r, Exception):
+                continue
+            cm, em = c.measured
+            cs, _ = sim_comparison(r)
+            m = (cm["t_s"] >= em.t_rot_start_s) & (cm["t_s"] <= em.t_stop_s + 0.05)
+            t = cm["t_s"][m].to_numpy()
+            for i, (col, yl) in enumerate(chans):
+                d = np.interp(t, cs["t_s"], cs[col]) - cm[col][m].to_numpy()
+                axs[i, j].plot(t - em.t_contact_s, d, lw=0.6, color="C0" if c.series == "low" else "C3", alpha=0.6)
+                axs[i, j].set_ylabel(f"sim - meas\n{yl}", fontsize=8)
+        axs[0, j].set_title(label)
+        axs[-1, j].set_xlabel("time since contact [s] (blue: low series, red: high)")
+    for ax in axs.flat:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p = outdir / "residuals_time.png"
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    paths.append(p)
+
+    from capper_tune.metrics import torque_angle_curve
+
+    show = [c for c in cases if c.test == rep["reference_test"]] + [c for c in cases if c.series != cases[0].series][:1]
+    show += [c for c in cases if c.series == cases[0].series and c.test != rep["reference_test"]][:1]
+    fig, axs = plt.subplots(1, len(show), figsize=(6 * len(show), 4.5))
+    for ax, c in zip(np.atleast_1d(axs), show, strict=True):
+        for lbl, results, style in (("measured", None, "k-"), ("base fit", res_b, "C0-"), ("with effects", res_a, "C1-")):
+            if results is None:
+                cf, ev = c.measured
+            else:
+                r = results[cases.index(c)]
+                if isinstance(r, Exception):
+                    continue
+                cf, ev = sim_comparison(r)
+            cur = torque_angle_curve(cf, ev)
+            ax.plot(cur.index * 5.0 + 2.5, cur.to_numpy(), style, label=lbl, lw=1.2)
+        ax.set_title(f"test {c.test} ({c.series})")
+        ax.set_xlabel("wrap angle [deg]")
+        ax.set_ylabel("rotational torque [Nm]")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    p = outdir / "torque_vs_angle.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axs = plt.subplots(1, 2, figsize=(13, 4.5))
+    cands = rep["candidates"]
+    labels = [f"r{c['round']} {c['name']}" for c in cands]
+    ev = [c["evidence"] for c in cands]
+    colors = ["C2" if c["accepted"] else "C7" for c in cands]
+    axs[0].barh(labels, ev, color=colors)
+    axs[0].axvline(ACCEPT_EVIDENCE, color="r", ls="--", label=f"threshold {ACCEPT_EVIDENCE}")
+    axs[0].set_xlabel("evidence = held-out loss reduction")
+    axs[0].legend()
+    axs[1].barh(labels, [c["delta_bic"] for c in cands], color=colors)
+    axs[1].axvline(ACCEPT_DBIC, color="r", ls="--", label=f"threshold {ACCEPT_DBIC}")
+    axs[1].set_xlabel("delta BIC on the reference test")
+    axs[1].set_xscale("symlog")
+    axs[1].legend()
+    fig.tight_layout()
+    p = outdir / "evidence.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    corr = rep["residual_analysis"]["before"]["torque_residual_correlation"]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ax.barh(list(corr), list(corr.values()))
+    ax.set_xlabel("correlation with the torque residual (base fit, all tests)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p = outdir / "residual_correlations.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def diagnose_command(a: argparse.Namespace) -> int:
+    lab = load_lab(a.data)
+    lab.plan.row(a.test)
+    report_path = check_output(a.report or f"out/diagnose-test-{a.test}/report.json", [lab.root], "--report")
+    plots_dir = Path(a.plots or f"out/diagnose-test-{a.test}/plots")
+    check_output(plots_dir / "x.png", [lab.root], "--plots")
+    if a.max_effects < 0:
+        raise InputError("must be >= 0", key="--max-effects")
+    rep = run_diagnose(lab, a.test, max_effects=a.max_effects, trials=a.trials or DEFAULT_TRIALS, seed=a.seed, storage=a.storage)
+    _print_table(rep["tests"], rep["summary"])
+    for p in diagnose_plots(rep, lab, plots_dir):
+        print(f"wrote plot: {p}")
+    out = {k: v for k, v in rep.items() if not k.startswith("_")}
+    report_path.write_text(json.dumps(_clean(out), indent=2))
+    print(f"wrote report: {report_path}")
+    return 0
