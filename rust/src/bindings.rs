@@ -13,17 +13,43 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use std::collections::BTreeMap;
 
-create_exception!(_core, CoreException, PyException, "Base class of the core's errors.");
-create_exception!(_core, InvalidParameterError, CoreException, "A parameter is out of range, unknown or missing.");
-create_exception!(_core, InvalidTableError, CoreException, "A table input (cam, polynomial) is malformed.");
-create_exception!(_core, DivergedError, CoreException, "The simulation diverged (NaN, inf or runaway).");
+create_exception!(
+    _core,
+    CoreException,
+    PyException,
+    "Base class of the core's errors."
+);
+create_exception!(
+    _core,
+    InvalidParameterError,
+    CoreException,
+    "A parameter is out of range, unknown or missing."
+);
+create_exception!(
+    _core,
+    InvalidTableError,
+    CoreException,
+    "A table input (cam, polynomial) is malformed."
+);
+create_exception!(
+    _core,
+    DivergedError,
+    CoreException,
+    "The simulation diverged (NaN, inf or runaway)."
+);
 
 fn to_py(e: CoreError) -> PyErr {
     Python::with_gil(|py| {
         let (err, attrs): (PyErr, Vec<(&str, PyObject)>) = match &e {
             CoreError::InvalidParameter { name, value, .. } => (
                 InvalidParameterError::new_err(e.to_string()),
-                vec![("name", name.into_pyobject(py).unwrap().into_any().unbind()), ("value", value.into_pyobject(py).unwrap().into_any().unbind())],
+                vec![
+                    ("name", name.into_pyobject(py).unwrap().into_any().unbind()),
+                    (
+                        "value",
+                        value.into_pyobject(py).unwrap().into_any().unbind(),
+                    ),
+                ],
             ),
             CoreError::UnknownParameter { name } | CoreError::MissingParameter { name } => (
                 InvalidParameterError::new_err(e.to_string()),
@@ -37,8 +63,14 @@ fn to_py(e: CoreError) -> PyErr {
                 DivergedError::new_err(e.to_string()),
                 vec![
                     ("t", t.into_pyobject(py).unwrap().into_any().unbind()),
-                    ("signal", signal.into_pyobject(py).unwrap().into_any().unbind()),
-                    ("value", value.into_pyobject(py).unwrap().into_any().unbind()),
+                    (
+                        "signal",
+                        signal.into_pyobject(py).unwrap().into_any().unbind(),
+                    ),
+                    (
+                        "value",
+                        value.into_pyobject(py).unwrap().into_any().unbind(),
+                    ),
                 ],
             ),
         };
@@ -62,7 +94,8 @@ struct PyRun<'py> {
 }
 
 fn to_inputs(r: &PyRun<'_>) -> PyResult<RunInputs> {
-    let params = Params::from_pairs(r.params.iter().map(|(k, v)| (k.as_str(), *v))).map_err(to_py)?;
+    let params =
+        Params::from_pairs(r.params.iter().map(|(k, v)| (k.as_str(), *v))).map_err(to_py)?;
     let vec = |a: &PyReadonlyArray1<'_, f64>| -> PyResult<Vec<f64>> { Ok(a.as_array().to_vec()) };
     Ok(RunInputs {
         params,
@@ -73,7 +106,11 @@ fn to_inputs(r: &PyRun<'_>) -> PyResult<RunInputs> {
     })
 }
 
-fn result_to_py<'py>(py: Python<'py>, out: SimOutput, with_outputs: bool) -> PyResult<Bound<'py, PyDict>> {
+fn result_to_py<'py>(
+    py: Python<'py>,
+    out: SimOutput,
+    with_outputs: bool,
+) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let summary = PyDict::new(py);
     for (k, v) in out.summary.pairs() {
@@ -92,10 +129,17 @@ fn result_to_py<'py>(py: Python<'py>, out: SimOutput, with_outputs: bool) -> PyR
 /// simulate(run: dict, fidelity: str, outputs: bool = True) -> dict
 #[pyfunction]
 #[pyo3(signature = (run, fidelity = "averaged", outputs = true))]
-fn simulate<'py>(py: Python<'py>, run: PyRun<'py>, fidelity: &str, outputs: bool) -> PyResult<Bound<'py, PyDict>> {
+fn simulate<'py>(
+    py: Python<'py>,
+    run: PyRun<'py>,
+    fidelity: &str,
+    outputs: bool,
+) -> PyResult<Bound<'py, PyDict>> {
     let fid = Fidelity::parse(fidelity).map_err(to_py)?;
     let inputs = to_inputs(&run)?;
-    let out = py.allow_threads(|| model::simulate(&inputs, fid)).map_err(to_py)?;
+    let out = py
+        .allow_threads(|| model::simulate(&inputs, fid))
+        .map_err(to_py)?;
     result_to_py(py, out, outputs)
 }
 
@@ -128,16 +172,44 @@ fn simulate_batch<'py>(
 /// design_speed_pi(k_t, inertia, pole_pairs, t_i, t_omega, k_i=1.0) -> (kp, ki)
 #[pyfunction]
 #[pyo3(signature = (k_t, inertia, pole_pairs, t_i, t_omega, k_i = 1.0))]
-fn design_speed_pi(k_t: f64, inertia: f64, pole_pairs: f64, t_i: f64, t_omega: f64, k_i: f64) -> PyResult<(f64, f64)> {
-    for (n, v) in [("k_t", k_t), ("inertia", inertia), ("pole_pairs", pole_pairs), ("k_i", k_i)] {
+fn design_speed_pi(
+    k_t: f64,
+    inertia: f64,
+    pole_pairs: f64,
+    t_i: f64,
+    t_omega: f64,
+    k_i: f64,
+) -> PyResult<(f64, f64)> {
+    for (n, v) in [
+        ("k_t", k_t),
+        ("inertia", inertia),
+        ("pole_pairs", pole_pairs),
+        ("k_i", k_i),
+    ] {
         if !(v.is_finite() && v > 0.0) {
             return Err(to_py(CoreError::invalid(n, v, "must be finite and > 0")));
         }
     }
-    if !(t_i.is_finite() && t_omega.is_finite() && t_i >= 0.0 && t_omega >= 0.0 && t_i + t_omega > 0.0) {
-        return Err(to_py(CoreError::invalid("t_i", t_i, "t_i, t_omega must be >= 0 with a positive sum")));
+    if !(t_i.is_finite()
+        && t_omega.is_finite()
+        && t_i >= 0.0
+        && t_omega >= 0.0
+        && t_i + t_omega > 0.0)
+    {
+        return Err(to_py(CoreError::invalid(
+            "t_i",
+            t_i,
+            "t_i, t_omega must be >= 0 with a positive sum",
+        )));
     }
-    Ok(so_design(&SoDesign { k_t, inertia, pole_pairs, k_i, t_i, t_omega }))
+    Ok(so_design(&SoDesign {
+        k_t,
+        inertia,
+        pole_pairs,
+        k_i,
+        t_i,
+        t_omega,
+    }))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -149,7 +221,10 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PARAM_NAMES", PARAM_NAMES.to_vec())?;
     m.add("DATA_DRIVEN_FEATURES", DATA_DRIVEN_FEATURES.to_vec())?;
     m.add("CoreException", py.get_type::<CoreException>())?;
-    m.add("InvalidParameterError", py.get_type::<InvalidParameterError>())?;
+    m.add(
+        "InvalidParameterError",
+        py.get_type::<InvalidParameterError>(),
+    )?;
     m.add("InvalidTableError", py.get_type::<InvalidTableError>())?;
     m.add("DivergedError", py.get_type::<DivergedError>())?;
     Ok(())

@@ -18,7 +18,12 @@ pub struct PiController {
 
 impl PiController {
     pub fn new(kp: f64, ki: f64, limit: f64) -> Self {
-        Self { kp, ki, limit, integ: 0.0 }
+        Self {
+            kp,
+            ki,
+            limit,
+            integ: 0.0,
+        }
     }
 
     /// One controller update over `dt` [s]; returns the clamped output.
@@ -81,7 +86,14 @@ mod tests {
 
     #[test]
     fn so_design_closed_form() {
-        let d = SoDesign { k_t: 0.9, inertia: 3.1e-4, pole_pairs: 5.0, k_i: 1.0, t_i: 1e-4, t_omega: 0.0 };
+        let d = SoDesign {
+            k_t: 0.9,
+            inertia: 3.1e-4,
+            pole_pairs: 5.0,
+            k_i: 1.0,
+            t_i: 1e-4,
+            t_omega: 0.0,
+        };
         let (kp, ki) = design_speed_pi(&d);
         let k_g = 0.9 * 5.0 / 3.1e-4;
         assert!((kp - 4.0 / (9.0 * k_g * 1e-4)).abs() < 1e-12);

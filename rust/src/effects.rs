@@ -104,7 +104,8 @@ impl Effects {
                 tau += self.top_load_mu_r * f_axial;
             }
             if self.periodic_amp != 0.0 {
-                tau += self.periodic_amp * (self.periodic_k * s.theta_wrap + self.periodic_phase).sin();
+                tau += self.periodic_amp
+                    * (self.periodic_k * s.theta_wrap + self.periodic_phase).sin();
             }
             if self.any_dd {
                 tau += self.data_driven(s);

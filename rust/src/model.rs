@@ -43,25 +43,25 @@ impl Fidelity {
 /// Output channels, SI units, one row per output sample. Channels marked "mean" are
 /// averaged over the output interval (as a drive's logged estimate would be).
 pub const OUTPUT_NAMES: &[&str] = &[
-    "time_s",              // time since cam angle 0
-    "height_m",            // head height y
-    "height_ref_m",        // cam reference y_ref
-    "vert_speed_m_s",      // head vertical speed
-    "head_angle_rad",      // head angle theta (rotor angle, direct drive)
-    "head_speed_rad_s",    // head speed omega
+    "time_s",                // time since cam angle 0
+    "height_m",              // head height y
+    "height_ref_m",          // cam reference y_ref
+    "vert_speed_m_s",        // head vertical speed
+    "head_angle_rad",        // head angle theta (rotor angle, direct drive)
+    "head_speed_rad_s",      // head speed omega
     "head_speed_meas_rad_s", // speed sensor output, with its disturbance
-    "wrap_angle_rad",      // head angle since contact
-    "rot_torque_Nm",       // mean drive torque estimate K_t,nom i_q (what the drive logs)
-    "rot_shaft_torque_Nm", // mean electromagnetic torque on the shaft
-    "vert_torque_Nm",      // mean vertical drive torque estimate
-    "load_torque_Nm",      // mean resistant torque actually applied
-    "iq_ref_rot_A",        // mean rotational i_q reference
-    "iq_ref_vert_A",       // mean vertical i_q reference
-    "iq_rot_A",            // mean rotational i_q
-    "iq_vert_A",           // mean vertical i_q
-    "rot_speed_ref_rad_s", // rotational speed reference
-    "axial_force_N",       // mean axial force of the head on the cap
-    "id_rot_A",            // mean rotational i_d
+    "wrap_angle_rad",        // head angle since contact
+    "rot_torque_Nm",         // mean drive torque estimate K_t,nom i_q (what the drive logs)
+    "rot_shaft_torque_Nm",   // mean electromagnetic torque on the shaft
+    "vert_torque_Nm",        // mean vertical drive torque estimate
+    "load_torque_Nm",        // mean resistant torque actually applied
+    "iq_ref_rot_A",          // mean rotational i_q reference
+    "iq_ref_vert_A",         // mean vertical i_q reference
+    "iq_rot_A",              // mean rotational i_q
+    "iq_vert_A",             // mean vertical i_q
+    "rot_speed_ref_rad_s",   // rotational speed reference
+    "axial_force_N",         // mean axial force of the head on the cap
+    "id_rot_A",              // mean rotational i_d
 ];
 
 const N_OUT: usize = 19;
@@ -102,7 +102,10 @@ impl Summary {
             ("cycle_time_s", self.cycle_time_s),
             ("peak_rot_torque_Nm", self.peak_rot_torque_nm),
             ("peak_vert_torque_Nm", self.peak_vert_torque_nm),
-            ("slowing_torque_at_trigger_Nm", self.slowing_torque_at_trigger_nm),
+            (
+                "slowing_torque_at_trigger_Nm",
+                self.slowing_torque_at_trigger_nm,
+            ),
             ("max_vert_error_capping_m", self.max_vert_error_capping_m),
             ("switching_freq_rot_hz", self.switching_freq_rot_hz),
             ("switching_freq_vert_hz", self.switching_freq_vert_hz),
@@ -126,7 +129,11 @@ pub struct SimOutput {
 impl SimOutput {
     pub fn col(&self, name: &str) -> Option<Vec<f64>> {
         let j = OUTPUT_NAMES.iter().position(|n| *n == name)?;
-        Some((0..self.n_rows).map(|i| self.data[i * self.n_cols + j]).collect())
+        Some(
+            (0..self.n_rows)
+                .map(|i| self.data[i * self.n_cols + j])
+                .collect(),
+        )
     }
 }
 
@@ -159,8 +166,8 @@ struct LagLoop {
 impl CurrentLoop for LagLoop {
     #[inline(always)]
     fn step(&mut self, iq_ref: [f64; 2], _th: [f64; 2], _om: [f64; 2]) -> [(f64, f64); 2] {
-        for k in 0..2 {
-            self.iq[k] += (iq_ref[k] - self.iq[k]) * self.a;
+        for (iq, r) in self.iq.iter_mut().zip(iq_ref) {
+            *iq += (r - *iq) * self.a;
         }
         [(self.iq[0], 0.0), (self.iq[1], 0.0)]
     }
@@ -210,7 +217,7 @@ impl HysteresisAxis {
         self.k = self.k.wrapping_add(1);
         let delta = theta_e - self.theta_e_last;
         // Exact re-synchronisation periodically, and whenever the angle jumps (first step).
-        if self.k & 4095 == 0 || !(delta.abs() < 0.05) {
+        if self.k & 4095 == 0 || delta.is_nan() || delta.abs() >= 0.05 {
             let (s, c) = theta_e.sin_cos();
             self.s = s;
             self.c = c;
@@ -260,7 +267,10 @@ struct SwitchingLoop {
 impl CurrentLoop for SwitchingLoop {
     #[inline(always)]
     fn step(&mut self, iq_ref: [f64; 2], th: [f64; 2], om: [f64; 2]) -> [(f64, f64); 2] {
-        [self.axes[0].step(iq_ref[0], th[0], om[0]), self.axes[1].step(iq_ref[1], th[1], om[1])]
+        [
+            self.axes[0].step(iq_ref[0], th[0], om[0]),
+            self.axes[1].step(iq_ref[1], th[1], om[1]),
+        ]
     }
     fn toggles(&self) -> [u64; 2] {
         [self.axes[0].toggles, self.axes[1].toggles]
@@ -269,8 +279,20 @@ impl CurrentLoop for SwitchingLoop {
 
 fn motor_params(p: &Params) -> (PmsmParams, PmsmParams) {
     (
-        PmsmParams { pole_pairs: p.rot_pole_pairs, r: p.rot_r, l_d: p.rot_l_d, l_q: p.rot_l_q, lambda: p.rot_lambda },
-        PmsmParams { pole_pairs: p.vert_pole_pairs, r: p.vert_r, l_d: p.vert_l_d, l_q: p.vert_l_q, lambda: p.vert_lambda },
+        PmsmParams {
+            pole_pairs: p.rot_pole_pairs,
+            r: p.rot_r,
+            l_d: p.rot_l_d,
+            l_q: p.rot_l_q,
+            lambda: p.rot_lambda,
+        },
+        PmsmParams {
+            pole_pairs: p.vert_pole_pairs,
+            r: p.vert_r,
+            l_d: p.vert_l_d,
+            l_q: p.vert_l_q,
+            lambda: p.vert_lambda,
+        },
     )
 }
 
@@ -283,15 +305,23 @@ pub fn simulate(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<SimOutput> {
     m_vert.validate("vert")?;
     let cam = CamProfile::new(&inp.cam_angle, &inp.cam_height)?;
     let charac = Characteristic::new(&inp.poly, p.poly_theta_max)?;
-    if inp.dd_coeffs.len() > crate::effects::DATA_DRIVEN_FEATURES.len() || inp.dd_coeffs.iter().any(|c| !c.is_finite()) {
-        return Err(CoreError::InvalidTable { name: "dd_coeffs".into(), reason: "too many or non-finite coefficients".into() });
+    if inp.dd_coeffs.len() > crate::effects::DATA_DRIVEN_FEATURES.len()
+        || inp.dd_coeffs.iter().any(|c| !c.is_finite())
+    {
+        return Err(CoreError::InvalidTable {
+            name: "dd_coeffs".into(),
+            reason: "too many or non-finite coefficients".into(),
+        });
     }
     let s_screw = p.vert_lead / TAU;
     let g_hold = p.vert_mass * p.gravity * s_screw / m_vert.k_t();
     match fidelity {
         Fidelity::Averaged => {
             let a = 1.0 - (-p.dt / p.current_tau).exp();
-            let lp = LagLoop { a, iq: [0.0, g_hold] };
+            let lp = LagLoop {
+                a,
+                iq: [0.0, g_hold],
+            };
             run(inp, &cam, &charac, lp)
         }
         Fidelity::Switching => {
@@ -316,7 +346,12 @@ fn lag_coeff(dt: f64, tau: f64) -> f64 {
     }
 }
 
-fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristic, mut cl: L) -> CoreResult<SimOutput> {
+fn run<L: CurrentLoop>(
+    inp: &RunInputs,
+    cam: &CamProfile,
+    charac: &Characteristic,
+    mut cl: L,
+) -> CoreResult<SimOutput> {
     let wall = Instant::now();
     let p = &inp.params;
     let (m_rot, m_vert) = motor_params(p);
@@ -341,7 +376,11 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
     let pp_r = m_rot.pole_pairs;
     let kpp_v = p.vert_kpp * pp_v;
     let phi_contact = cam.first_down_crossing(p.y_contact).ok_or_else(|| {
-        CoreError::invalid("y_contact", p.y_contact, "the cam never descends to the contact height")
+        CoreError::invalid(
+            "y_contact",
+            p.y_contact,
+            "the cam never descends to the contact height",
+        )
     })?;
     let t_contact = phi_contact / p.cam_speed;
 
@@ -368,7 +407,11 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
     let mut tq_at_trigger = f64::NAN;
     let b1 = lag_coeff(dt, p.torque_filter);
     let b2 = lag_coeff(dt, p.slowing_filter);
-    let ramp_step = if p.rot_ref_ramp > 0.0 { p.rot_ref_ramp * dt } else { f64::INFINITY };
+    let ramp_step = if p.rot_ref_ramp > 0.0 {
+        p.rot_ref_ramp * dt
+    } else {
+        f64::INFINITY
+    };
     let dist_on = p.speed_dist_amp != 0.0;
     let mut iq_v = g_hold;
     let mut acc = [0.0f64; 10];
@@ -410,14 +453,18 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
             om_ref += (target - om_ref).clamp(-ramp_step, ramp_step);
             let om_meas = if dist_on {
                 om_r + p.speed_dist_amp
-                    * (TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th_r + p.speed_dist_phase).sin()
+                    * (TAU * p.speed_dist_freq * t
+                        + p.speed_dist_per_rev * th_r
+                        + p.speed_dist_phase)
+                        .sin()
             } else {
                 om_r
             };
             let iq_ref_r = pi_rot.update(pp_r * (om_ref - om_meas), dt);
 
             // --- current loops and motor torques ---
-            let [(iq_r, id_r), (iq_v_new, id_v_new)] = cl.step([iq_ref_r, iq_ref_v], [th_r, th_v], [om_r, om_v]);
+            let [(iq_r, id_r), (iq_v_new, id_v_new)] =
+                cl.step([iq_ref_r, iq_ref_v], [th_r, th_v], [om_r, om_v]);
             iq_v = iq_v_new;
             let t_shaft = p.kt_scale * m_rot.torque(iq_r, id_r);
             let t_vert = m_vert.torque(iq_v, id_v_new);
@@ -428,11 +475,24 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
             // --- resistant torque and the head-cap compliance ---
             let y = s_screw * th_v;
             let theta_wrap = if contact { th_r - th_at_contact } else { 0.0 };
-            let f_theta = if contact { charac.eval(theta_wrap - p.theta_eng) } else { 0.0 };
-            let compression = (cap_height(p.y_contact, pitch_per_rad, theta_wrap, p.theta_eng) - y).max(0.0);
+            let f_theta = if contact {
+                charac.eval(theta_wrap - p.theta_eng)
+            } else {
+                0.0
+            };
+            let compression =
+                (cap_height(p.y_contact, pitch_per_rad, theta_wrap, p.theta_eng) - y).max(0.0);
             let f_ax = effects.axial_force(compression, contact);
             let engaged = contact && theta_wrap >= p.theta_eng;
-            let es = EffectState { omega: om_r, theta_wrap, f_theta, compression, contact, engaged, rotating };
+            let es = EffectState {
+                omega: om_r,
+                theta_wrap,
+                f_theta,
+                compression,
+                contact,
+                engaged,
+                rotating,
+            };
             let mut tau_res = p.alpha * f_theta + effects.spindle_torque(&es, f_ax);
             if rotating && !slowed {
                 tau_res += p.rot_t_noload;
@@ -452,7 +512,18 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
             om_r = om_new;
             th_r += dt * om_r;
 
-            let vals = [tq_est, t_shaft, kt_v * iq_v, load, iq_ref_r, iq_ref_v, iq_r, iq_v, f_ax, id_r];
+            let vals = [
+                tq_est,
+                t_shaft,
+                kt_v * iq_v,
+                load,
+                iq_ref_r,
+                iq_ref_v,
+                iq_r,
+                iq_v,
+                f_ax,
+                id_r,
+            ];
             for (a, v) in acc.iter_mut().zip(vals) {
                 *a += v;
             }
@@ -470,7 +541,11 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
         let y = s_screw * th_v;
         let om_meas = om_r
             + if dist_on {
-                p.speed_dist_amp * (TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th_r + p.speed_dist_phase).sin()
+                p.speed_dist_amp
+                    * (TAU * p.speed_dist_freq * t
+                        + p.speed_dist_per_rev * th_r
+                        + p.speed_dist_phase)
+                        .sin()
             } else {
                 0.0
             };
@@ -533,13 +608,21 @@ fn run<L: CurrentLoop>(inp: &RunInputs, cam: &CamProfile, charac: &Characteristi
 fn check_row(row: &[f64; N_OUT], t: f64, om_max: f64, i_max: f64) -> CoreResult<()> {
     for (j, v) in row.iter().enumerate() {
         if !v.is_finite() {
-            return Err(CoreError::Diverged { t, signal: OUTPUT_NAMES[j].into(), value: *v });
+            return Err(CoreError::Diverged {
+                t,
+                signal: OUTPUT_NAMES[j].into(),
+                value: *v,
+            });
         }
     }
     let limits = [(5, om_max), (14, i_max), (15, i_max), (1, 10.0)];
     for (j, lim) in limits {
         if row[j].abs() > lim {
-            return Err(CoreError::Diverged { t, signal: OUTPUT_NAMES[j].into(), value: row[j] });
+            return Err(CoreError::Diverged {
+                t,
+                signal: OUTPUT_NAMES[j].into(),
+                value: row[j],
+            });
         }
     }
     Ok(())
@@ -556,14 +639,22 @@ fn summarise(out: &mut SimOutput, p: &Params, t_contact: f64) {
     s.final_wrap_angle_rad = wrap_final;
     // Stopped: the wrap angle moved less than 0.1 deg over the last 20 ms.
     let tail = ((0.02 / p.out_dt).round() as usize).clamp(1, n - 1);
-    s.stalled = if (wrap_final - at(n - 1 - tail, 7)).abs() < 0.1f64.to_radians() { 1.0 } else { 0.0 };
+    s.stalled = if (wrap_final - at(n - 1 - tail, 7)).abs() < 0.1f64.to_radians() {
+        1.0
+    } else {
+        0.0
+    };
     // Stop time: first time the wrap angle reaches final - 0.5 deg (angle is monotone).
     if s.stalled > 0.0 {
         let thr = wrap_final - 0.5f64.to_radians();
         for i in 1..n {
             if at(i, 0) >= t_contact && at(i, 7) >= thr {
                 let (a, b) = (at(i - 1, 7), at(i, 7));
-                let w = if b > a { ((thr - a) / (b - a)).clamp(0.0, 1.0) } else { 1.0 };
+                let w = if b > a {
+                    ((thr - a) / (b - a)).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
                 s.t_stop_s = at(i - 1, 0) + w * (at(i, 0) - at(i - 1, 0));
                 break;
             }
@@ -586,7 +677,8 @@ fn summarise(out: &mut SimOutput, p: &Params, t_contact: f64) {
     for i in 0..n {
         let t = at(i, 0);
         if t >= t_contact && t <= t_bottom {
-            s.max_vert_error_capping_m = s.max_vert_error_capping_m.max((at(i, 1) - at(i, 2)).abs());
+            s.max_vert_error_capping_m =
+                s.max_vert_error_capping_m.max((at(i, 1) - at(i, 2)).abs());
         }
     }
 }

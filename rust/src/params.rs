@@ -179,7 +179,11 @@ impl Params {
         for (name, value) in pairs {
             match p.slot(name) {
                 Some(slot) => *slot = value,
-                None => return Err(CoreError::UnknownParameter { name: name.to_string() }),
+                None => {
+                    return Err(CoreError::UnknownParameter {
+                        name: name.to_string(),
+                    })
+                }
             }
             if let Some(i) = PARAM_NAMES.iter().position(|n| *n == name) {
                 given[i] = true;
@@ -187,7 +191,9 @@ impl Params {
         }
         for (i, name) in PARAM_NAMES.iter().enumerate() {
             if DEFAULTS[i].is_nan() && !given[i] {
-                return Err(CoreError::MissingParameter { name: name.to_string() });
+                return Err(CoreError::MissingParameter {
+                    name: name.to_string(),
+                });
             }
         }
         p.validate()?;
@@ -218,10 +224,27 @@ impl Params {
             return Err(CoreError::invalid("t_end", self.t_end, "must be >= out_dt"));
         }
         if self.t_end / self.dt > 2.0e9 {
-            return Err(CoreError::invalid("dt", self.dt, "too many steps for t_end"));
+            return Err(CoreError::invalid(
+                "dt",
+                self.dt,
+                "too many steps for t_end",
+            ));
+        }
+        // The output table holds t_end / out_dt rows of 19 channels; cap it at 5e6 rows
+        // (about 760 MB) so a bad request is an error, not an aborted allocation.
+        if self.t_end / self.out_dt > 5.0e6 {
+            return Err(CoreError::invalid(
+                "out_dt",
+                self.out_dt,
+                "too many output rows for t_end (max 5e6)",
+            ));
         }
         if self.omega_closure > self.omega_head {
-            return Err(CoreError::invalid("omega_closure", self.omega_closure, "must not exceed omega_head"));
+            return Err(CoreError::invalid(
+                "omega_closure",
+                self.omega_closure,
+                "must not exceed omega_head",
+            ));
         }
         Ok(())
     }
@@ -229,7 +252,11 @@ impl Params {
     /// The check of the switching fidelity: one step of the steepest current slope must stay
     /// inside half the band, or the hysteresis loop cannot hold the band.
     pub fn check_switching_step(&self) -> CoreResult<()> {
-        let l_min = self.rot_l_d.min(self.rot_l_q).min(self.vert_l_d).min(self.vert_l_q);
+        let l_min = self
+            .rot_l_d
+            .min(self.rot_l_q)
+            .min(self.vert_l_d)
+            .min(self.vert_l_q);
         let di_step = self.v_dc * self.dt / l_min;
         if self.dt > 1.0e-6 + 1e-15 || di_step > 0.5 * self.band {
             return Err(CoreError::invalid(
@@ -252,13 +279,23 @@ mod tests {
     #[test]
     fn unknown_name_is_rejected() {
         let e = Params::from_pairs([("rot_RR", 1.0)]).unwrap_err();
-        assert_eq!(e, CoreError::UnknownParameter { name: "rot_RR".into() });
+        assert_eq!(
+            e,
+            CoreError::UnknownParameter {
+                name: "rot_RR".into()
+            }
+        );
     }
 
     #[test]
     fn missing_required_is_named() {
         let e = Params::from_pairs([]).unwrap_err();
-        assert_eq!(e, CoreError::MissingParameter { name: "rot_pole_pairs".into() });
+        assert_eq!(
+            e,
+            CoreError::MissingParameter {
+                name: "rot_pole_pairs".into()
+            }
+        );
     }
 
     #[test]

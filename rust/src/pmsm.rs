@@ -32,7 +32,11 @@ impl PmsmParams {
         ];
         for (n, v) in checks {
             if !(v.is_finite() && v > 0.0) {
-                return Err(CoreError::invalid(&format!("{prefix}_{n}"), v, "must be finite and > 0"));
+                return Err(CoreError::invalid(
+                    &format!("{prefix}_{n}"),
+                    v,
+                    "must be finite and > 0",
+                ));
             }
         }
         Ok(())
@@ -93,7 +97,13 @@ mod tests {
     use super::*;
 
     fn motor() -> PmsmParams {
-        PmsmParams { pole_pairs: 5.0, r: 6.0, l_d: 0.03, l_q: 0.03, lambda: 0.12 }
+        PmsmParams {
+            pole_pairs: 5.0,
+            r: 6.0,
+            l_d: 0.03,
+            l_q: 0.03,
+            lambda: 0.12,
+        }
     }
 
     #[test]

@@ -20,7 +20,10 @@ pub struct CamProfile {
 impl CamProfile {
     /// `angle` [rad], strictly increasing from >= 0; `height` [m].
     pub fn new(angle: &[f64], height: &[f64]) -> CoreResult<Self> {
-        let bad = |reason: &str| CoreError::InvalidTable { name: "cam".into(), reason: reason.into() };
+        let bad = |reason: &str| CoreError::InvalidTable {
+            name: "cam".into(),
+            reason: reason.into(),
+        };
         if angle.len() != height.len() {
             return Err(bad("angle and height lengths differ"));
         }
@@ -36,7 +39,10 @@ impl CamProfile {
         if angle[0] < 0.0 {
             return Err(bad("angles must start at >= 0"));
         }
-        let min_step = angle.windows(2).map(|w| w[1] - w[0]).fold(f64::INFINITY, f64::min);
+        let min_step = angle
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .fold(f64::INFINITY, f64::min);
         let span = angle[angle.len() - 1];
         let n = ((span / min_step - 1e-9).ceil() as usize + 1).clamp(2, 200_001);
         let d_phi = span / (n - 1) as f64;
@@ -55,20 +61,26 @@ impl CamProfile {
             });
         }
         let coef = natural_spline(&h);
-        Ok(Self { d_phi, inv_d_phi: 1.0 / d_phi, h, coef })
+        Ok(Self {
+            d_phi,
+            inv_d_phi: 1.0 / d_phi,
+            h,
+            coef,
+        })
     }
 
     /// Height at cam angle `phi` [rad], held constant beyond the table ends [m].
     #[inline(always)]
     pub fn height(&self, phi: f64) -> f64 {
         let x = phi * self.inv_d_phi;
-        if x <= 0.0 {
+        if x <= 0.0 || x.is_nan() {
             return self.h[0];
         }
-        let i = x as usize;
-        if i + 1 >= self.h.len() {
+        // Compare as floats before the cast: a huge x would saturate the usize.
+        if x >= (self.h.len() - 1) as f64 {
             return self.h[self.h.len() - 1];
         }
+        let i = x as usize;
         let w = x - i as f64;
         let c = &self.coef[i];
         c[0] + w * (c[1] + w * (c[2] + w * c[3]))
@@ -125,13 +137,23 @@ fn natural_spline(y: &[f64]) -> Vec<[f64; 4]> {
             d_prime[j] = (rhs - a * if j > 0 { d_prime[j - 1] } else { 0.0 }) / denom;
         }
         for j in (0..k).rev() {
-            m[j + 1] = d_prime[j] - if j + 1 < k { c_prime[j] * m[j + 2] } else { 0.0 };
+            m[j + 1] = d_prime[j]
+                - if j + 1 < k {
+                    c_prime[j] * m[j + 2]
+                } else {
+                    0.0
+                };
         }
     }
     (0..n.saturating_sub(1))
         .map(|i| {
             let (y0, y1, m0, m1) = (y[i], y[i + 1], m[i], m[i + 1]);
-            [y0, (y1 - y0) - (2.0 * m0 + m1) / 6.0, m0 / 2.0, (m1 - m0) / 6.0]
+            [
+                y0,
+                (y1 - y0) - (2.0 * m0 + m1) / 6.0,
+                m0 / 2.0,
+                (m1 - m0) / 6.0,
+            ]
         })
         .collect()
 }
@@ -155,7 +177,12 @@ impl Characteristic {
                 reason: "needs 1 to 16 finite coefficients".into(),
             });
         }
-        let mut c = Self { coeffs: coeffs.to_vec(), theta_max, f_max: 0.0, slope_max: 0.0 };
+        let mut c = Self {
+            coeffs: coeffs.to_vec(),
+            theta_max,
+            f_max: 0.0,
+            slope_max: 0.0,
+        };
         c.f_max = c.poly(theta_max);
         c.slope_max = c.dpoly(theta_max).max(0.0);
         Ok(c)
@@ -204,7 +231,10 @@ mod tests {
         assert_eq!(cam.height(-1.0), 0.04);
         let phi = cam.first_down_crossing(0.01).unwrap();
         assert!((cam.height(phi) - 0.01).abs() < 1e-12 && phi > 1.5 && phi < 2.0);
-        assert!(cam.first_down_crossing(0.05).is_none(), "never descends to above its start");
+        assert!(
+            cam.first_down_crossing(0.05).is_none(),
+            "never descends to above its start"
+        );
         assert!(cam.first_down_crossing(-1.0).is_none());
     }
 
@@ -221,11 +251,13 @@ mod tests {
         let curved: Vec<f64> = a.iter().map(|x| (3.0 * x).sin()).collect();
         let cam = CamProfile::new(&a, &curved).unwrap();
         let d = 1e-6;
-        for i in 1..10 {
-            let x = a[i];
+        for (i, &x) in a.iter().enumerate().take(10).skip(1) {
             let s_l = (cam.height(x) - cam.height(x - d)) / d;
             let s_r = (cam.height(x + d) - cam.height(x)) / d;
-            assert!((s_l - s_r).abs() < 1e-4, "slope jump at knot {i}: {s_l} vs {s_r}");
+            assert!(
+                (s_l - s_r).abs() < 1e-4,
+                "slope jump at knot {i}: {s_l} vs {s_r}"
+            );
         }
     }
 

@@ -1,3 +1,4 @@
+#![allow(clippy::type_complexity)] // test tables are clearer inline
 //! Physics tests of the core, without Python.
 //!
 //! Every test builds `Params` / `RunInputs` directly from the lab data sheet
