@@ -1,0 +1,53 @@
+"""Type stub of the Rust extension ``capper_tune._core`` (kept by hand; checked by
+``python -m mypy.stubtest capper_tune._core`` in the tests)."""
+
+from typing import Any, TypedDict
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "CoreException",
+    "DATA_DRIVEN_FEATURES",
+    "DivergedError",
+    "InvalidParameterError",
+    "InvalidTableError",
+    "OUTPUT_NAMES",
+    "PARAM_NAMES",
+    "design_speed_pi",
+    "simulate",
+    "simulate_batch",
+]
+
+OUTPUT_NAMES: list[str]
+PARAM_NAMES: list[str]
+DATA_DRIVEN_FEATURES: list[str]
+
+class CoreException(Exception): ...
+class InvalidParameterError(CoreException): ...
+class InvalidTableError(CoreException): ...
+class DivergedError(CoreException): ...
+
+class _Run(TypedDict):
+    params: dict[str, float]
+    cam_angle: npt.NDArray[np.float64]
+    cam_height: npt.NDArray[np.float64]
+    poly: npt.NDArray[np.float64]
+    dd_coeffs: npt.NDArray[np.float64]
+
+def simulate(run: _Run | dict[str, Any], fidelity: str = "averaged", outputs: bool = True) -> dict[str, Any]:
+    """One run. Returns ``{"summary": dict[str, float], "data": (n, 19) float64 array}``
+    (no ``data`` when ``outputs`` is false)."""
+
+def simulate_batch(
+    runs: list[_Run] | list[dict[str, Any]],
+    fidelity: str = "averaged",
+    threads: int | None = None,
+    outputs: bool = True,
+) -> list[dict[str, Any] | CoreException]:
+    """Runs in parallel (rayon, GIL released); a failed run gives its exception in place."""
+
+def design_speed_pi(
+    k_t: float, inertia: float, pole_pairs: float, t_i: float, t_omega: float, k_i: float = 1.0
+) -> tuple[float, float]:
+    """Symmetric-optimum speed PI gains (K_ps [A/(rad/s)], K_is [A/rad])."""
