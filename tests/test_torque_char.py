@@ -121,7 +121,7 @@ def test_fit_recovers_alphas_and_shape() -> None:
     curves = _synthetic_curves(alphas, seed=3)
     ch = fit_characteristic(curves)
     assert ch.degree == 3  # the CV picks the true degree (smallest within 2 % of the best)
-    assert set(ch.cv_rmse_by_degree) == set(range(1, 8))
+    assert set(ch.cv_rmse_by_degree) == set(range(1, 11))
     assert np.mean(list(ch.alphas.values())) == pytest.approx(1.0, abs=1e-12)
     for k, v in alphas.items():
         assert ch.alphas[k] == pytest.approx(v, abs=0.005)
@@ -182,7 +182,7 @@ def test_real_tester_data() -> None:
     assert np.mean(list(ch.alphas.values())) == pytest.approx(1.0, abs=1e-12)
     assert all(0.8 < a < 1.2 for a in ch.alphas.values())
     assert 0 < ch.alpha_std < 0.1
-    assert 1 <= ch.degree <= 7
+    assert 1 <= ch.degree <= 10
     # the common range: every curve runs ~570 deg past its onset (to 2.6 Nm)
     assert math.radians(540) < ch.theta_max_rad < math.radians(600)
     th = np.linspace(0, ch.theta_max_rad, 500)

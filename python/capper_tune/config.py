@@ -147,6 +147,8 @@ class CapPair:
     theta_max_rad: float = _f(1.0, "pos")
     alpha: float = _f(1.0, "nonneg")
     engagement_angle_deg: float = _f(0.0, "nonneg")
+    #: calibration of the engagement detector against the model's onset of f [deg]
+    engagement_offset_deg: float = _f(0.0, "fin")
 
     def __post_init__(self) -> None:
         _kinds(self)
@@ -265,7 +267,7 @@ class Config:
             "y_contact": r.contact_height_mm * 1e-3,
             "thread_pitch": m.container.thread_pitch_mm * 1e-3 * m.container.thread_starts,
             "alpha": c.alpha,
-            "theta_eng": c.engagement_angle_deg * _DEG,
+            "theta_eng": max(c.engagement_angle_deg + c.engagement_offset_deg, 0.0) * _DEG,
             "poly_theta_max": c.theta_max_rad,
             "speed_dist_amp": ms.speed_dist_amp_rpm * _RPM,
             "speed_dist_freq": ms.speed_dist_freq_hz,
@@ -284,9 +286,9 @@ class Config:
 
 
 def poly_from_characteristic(ch: Any) -> tuple[float, ...]:
-    """Core polynomial (ascending from the constant term) of a fitted characteristic, whose
-    ``coeffs`` start at the linear term (f(0) = 0)."""
-    return (0.0, *(float(c) for c in ch.coeffs))
+    """Core polynomial (ascending from the constant term c_0, the step at the onset) of a
+    fitted characteristic, whose ``coeffs`` start at the linear term."""
+    return (float(getattr(ch, "c0", 0.0)), *(float(c) for c in ch.coeffs))
 
 
 def characteristic_for_lab(lab: Lab) -> Any:

@@ -238,10 +238,11 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
     key = json.dumps([sp, model.base, model.effects, fixed, ref.test, ref.config.cap.engagement_angle_deg, trials, seed], sort_keys=True, default=str)
     study_name = f"{study_name}-{hashlib.sha1(key.encode()).hexdigest()[:8]}"
     x0 = {k: x for k, _, _, _, x in sp}
-    sigma0 = 0.15
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sampler = optuna.samplers.CmaEsSampler(x0=x0, sigma0=sigma0 * min(hi - lo for _, lo, hi, log, _ in sp if not log), seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+        # optuna's CMA-ES works in the search space scaled to [0, 1] per parameter, so
+        # sigma0 = 0.1 is a tenth of every range.
+        sampler = optuna.samplers.CmaEsSampler(x0=x0, sigma0=0.1, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
     study = open_study(storage, study_name, sampler)
     if not study.trials:
         # Evaluate the starting point exactly (the candidate at its "off" value where that is

@@ -33,7 +33,7 @@ import optuna
 import pandas as pd
 from tqdm import tqdm
 
-from capper_tune.align import Alignment, align_trace, speed_disturbance
+from capper_tune.align import Alignment, align_trace
 from capper_tune.config import Config, ModelSettings, config_for_test
 from capper_tune.errors import InputError
 from capper_tune.lab import Lab, Trace, load_lab
@@ -56,7 +56,14 @@ __all__ = [
 ]
 
 #: name -> (low, high, nominal-is-from-config) search ranges of the fitted parameters
-FIT_PARAMS: dict[str, tuple[float, float]] = {"slowing_torque_Nm": (0.2, 1.6), "alpha": (0.4, 2.5)}
+FIT_PARAMS: dict[str, tuple[float, float]] = {
+    "slowing_torque_Nm": (0.2, 1.6),
+    "alpha": (0.4, 2.5),
+    # nuisance: the offset between the engagement detector and the model's onset of f,
+    # common to all tests (the final angle moves one-for-one with the engagement angle,
+    # so a detector bias would otherwise be absorbed into alpha)
+    "engagement_offset_deg": (-30.0, 30.0),
+}
 DEFAULT_TRIALS = 80
 #: loss scales: an error of this size counts 1
 LOSS_SCALES = {"final_angle_error_deg": 2.0, "closure_time_error_ms": 5.0, "torque_angle_rms_Nm": 0.1}
@@ -75,10 +82,37 @@ class Case:
     config: Config
 
 
+def sensor_disturbance(trace: Trace, al: Alignment, max_harmonic: int = 4) -> dict[str, float] | None:
+    """The speed sensor's error, measured as the sensor's speed minus the derivative of the
+    angle counter, against the head angle since rotation start, on the constant-speed
+    stretch before engagement: the dominant harmonic k, amplitude [rpm] and phase [rad] of
+    A sin(k theta + phase). The difference of two measurements of one speed, so the speed
+    loop's reaction to the disturbance cancels out."""
+    f = trace.frame
+    t = f["time_s"].to_numpy()
+    th = f["rot_angle_rad"].to_numpy()
+    w = f["rot_speed_rad_s"].to_numpy()
+    m = (t > al.t_rot_start_s + 0.08) & (t < al.t_engage_s - 0.005)
+    if m.sum() < 50:
+        return None
+    x = th[m] - np.interp(al.t_rot_start_s, t, th)
+    if x[-1] - x[0] < 2 * math.pi:
+        return None
+    d = w[m] - np.gradient(th, t)[m]
+    cols = [np.ones_like(x)] + [g(k * x) for k in range(1, max_harmonic + 1) for g in (np.sin, np.cos)]
+    c, *_ = np.linalg.lstsq(np.column_stack(cols), d, rcond=None)
+    amps = [math.hypot(c[2 * k - 1], c[2 * k]) for k in range(1, max_harmonic + 1)]
+    k = int(np.argmax(amps)) + 1
+    resid = d - np.column_stack(cols) @ c
+    if amps[k - 1] < 3.0 * float(np.std(resid)) / math.sqrt(len(d) / 2):  # not significant
+        return None
+    return {"speed_dist_amp_rpm": amps[k - 1] * _RPM, "speed_dist_per_rev": float(k), "speed_dist_phase_rad": math.atan2(c[2 * k], c[2 * k - 1])}
+
+
 def measured_settings(trace: Trace, al: Alignment) -> dict[str, float]:
     """Model settings the trace records directly: the reference rate limit [rpm/s] (fitted
-    on the rotation-start ramp) and the speed-sensor disturbance (amplitude [rpm], harmonic
-    per revolution)."""
+    on the rotation-start ramp) and the speed-sensor disturbance
+    (:func:`sensor_disturbance`)."""
     f = trace.frame
     t, ref = f["time_s"].to_numpy(), f["ref_rot_speed_rad_s"].to_numpy()
     top = al.head_speed_rad_s if math.isfinite(al.head_speed_rad_s) else np.nanmax(ref)
@@ -91,13 +125,9 @@ def measured_settings(trace: Trace, al: Alignment) -> dict[str, float]:
         slope = float(np.polyfit(ts[m], rs[m], 1)[0])
         if slope > 0:
             out["rot_ref_ramp_rpm_per_s"] = slope * _RPM
-    try:
-        d = speed_disturbance(trace, al)
-        if d.get("relative_amplitude", 0.0) > 0.002:
-            out["speed_dist_amp_rpm"] = float(d["amplitude_rpm"])
-            out["speed_dist_per_rev"] = float(d["dominant_harmonic_per_rev"])
-    except InputError:
-        pass
+    d = sensor_disturbance(trace, al)
+    if d:
+        out.update(d)
     return out
 
 
@@ -154,10 +184,10 @@ def series_summary(rows: Sequence[Mapping[str, Any]], key: str) -> dict[str, dic
 
 def _sampler(seed: int, x0: Mapping[str, float]) -> optuna.samplers.BaseSampler:
     """CMA-ES suits 2-4 continuous parameters; it starts at the nominal point."""
-    sigma0 = min((hi - lo) / 6.0 for lo, hi in FIT_PARAMS.values())
     with warnings.catch_warnings():  # x0/sigma0 are deprecated in recent optuna, still honoured
         warnings.simplefilter("ignore")
-        return optuna.samplers.CmaEsSampler(x0=dict(x0), sigma0=sigma0, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+        # sigma0 is in the search space scaled to [0, 1]: a sixth of each range
+        return optuna.samplers.CmaEsSampler(x0=dict(x0), sigma0=1.0 / 6.0, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
 
 
 @dataclass
@@ -195,7 +225,7 @@ def run_fit(
     settings = measured_settings(tr, al)
     model = (model or ModelSettings()).__class__(**{**(model or ModelSettings()).__dict__, **settings})
     ref = prepare_cases(lab, [test], model=model)[0]
-    nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha}
+    nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha, "engagement_offset_deg": 0.0}
     x0 = {k: float(np.clip(v, *FIT_PARAMS[k])) for k, v in nominal.items()}
     study = open_study(storage, name, _sampler(seed, x0))
     study.set_user_attr("reference_test", test)
@@ -345,7 +375,7 @@ def fit_command(a: argparse.Namespace) -> int:
     print(f"study '{name}' in {a.storage or 'sqlite:///studies/capper.db'}: {n_done} trials"
           + (f" ({fr.trials_run} new)" if fr.trials_run else " (finished earlier; stored result)"))
     print(f"measured settings from test {a.test}: " + ", ".join(f"{k} = {v:.4g}" for k, v in fr.settings.items()))
-    print(f"fitted: slowing_torque_Nm = {fr.fitted['slowing_torque_Nm']:.4f}, alpha = {fr.fitted['alpha']:.4f} (loss {st.best_value:.4g})")
+    print("fitted: " + ", ".join(f"{k} = {v:.4f}" for k, v in fr.fitted.items()) + f" (loss {st.best_value:.4g})")
     ref = fr.reference
     m_avg = case_metrics(ref, simulate(ref.config.replace(**fr.fitted), "averaged"))
     sw = simulate(ref.config.replace(**fr.fitted), "switching")

@@ -228,8 +228,8 @@ class Characteristic:
     Attributes
     ----------
     coeffs
-        c_1..c_n of f(theta) = sum c_k theta^k, ascending powers of theta [rad], f in Nm
-        (so c_k is in Nm/rad^k). No constant term: f(0) = 0.
+        c_1..c_n of f(theta) = c_0 + sum c_k theta^k for theta >= 0, ascending powers of
+        theta [rad], f in Nm (so c_k is in Nm/rad^k).
     degree
         n.
     theta_max_rad
@@ -244,6 +244,8 @@ class Characteristic:
         In-sample RMS error of the final fit [Nm].
     onsets_rad
         Per tester sample, the detected onset [rad from the instrument's start].
+    c0
+        The torque step at the onset [Nm] (f = 0 below the onset, c_0 just after it).
     """
 
     coeffs: tuple[float, ...]
@@ -254,6 +256,7 @@ class Characteristic:
     cv_rmse_by_degree: dict[int, float]
     rmse_Nm: float = float("nan")
     onsets_rad: dict[str, float] = field(default_factory=dict)
+    c0: float = 0.0
 
     def __post_init__(self) -> None:
         c = tuple(float(x) for x in self.coeffs)
@@ -268,7 +271,7 @@ class Characteristic:
             raise InputError("theta_max_rad must be positive", key="theta_max_rad")
 
     def _poly(self, theta: np.ndarray) -> np.ndarray:
-        return np.asarray(np.polynomial.polynomial.polyval(theta, (0.0, *self.coeffs)))
+        return np.asarray(np.polynomial.polynomial.polyval(theta, (self.c0, *self.coeffs)))
 
     def _dpoly(self, theta: np.ndarray) -> np.ndarray:
         d = [k * c for k, c in enumerate(self.coeffs, start=1)]
@@ -301,6 +304,7 @@ class Characteristic:
     def as_dict(self) -> dict[str, Any]:
         """Plain-data summary (for configs and reports)."""
         return {
+            "c0": self.c0,
             "coeffs": list(self.coeffs),
             "degree": self.degree,
             "theta_max_rad": self.theta_max_rad,
@@ -332,7 +336,9 @@ def _shifted(
 
 
 def _powers(x: np.ndarray, degree: int) -> np.ndarray:
-    return np.column_stack([x**k for k in range(1, degree + 1)])
+    """Columns x^0..x^degree on theta >= 0: the constant is the torque step at the onset
+    (the thread flanks meet), which a curve through f(0) = 0 would smear over the rise."""
+    return np.column_stack([x**k for k in range(0, degree + 1)])
 
 
 def _joint_fit(
@@ -344,7 +350,7 @@ def _joint_fit(
     # initial alphas: relative mean level of each curve on its range
     means = np.array([max(float(np.mean(y)), 1e-12) for y in ys])
     alpha = means / means.mean()
-    c = np.zeros(degree)
+    c = np.zeros(degree + 1)
     for _ in range(iters):
         a_mat = np.vstack([al * x for al, x in zip(alpha, xs, strict=True)])
         c = np.linalg.lstsq(a_mat, np.concatenate(ys), rcond=None)[0]
@@ -366,7 +372,8 @@ def _joint_fit(
 
 
 def _to_theta_coeffs(c_scaled: np.ndarray, scale: float) -> tuple[float, ...]:
-    return tuple(float(ck) / scale ** (k + 1) for k, ck in enumerate(c_scaled))
+    """c_1..c_n in theta [rad] from the scaled fit (the constant c_0 is returned apart)."""
+    return tuple(float(ck) / scale**k for k, ck in enumerate(c_scaled) if k > 0)
 
 
 def _cv_rmse(data: Sequence[tuple[np.ndarray, np.ndarray]], degree: int, scale: float) -> float:
@@ -395,7 +402,7 @@ def _cv_rmse(data: Sequence[tuple[np.ndarray, np.ndarray]], degree: int, scale: 
 
 def fit_characteristic(
     curves: Sequence[TesterCurve] | Mapping[str, TesterCurve],
-    degrees: Iterable[int] = range(1, 8),
+    degrees: Iterable[int] = range(1, 11),
 ) -> Characteristic:
     """Fit the characteristic f(theta) and the per-sample alphas to tester curves.
 
@@ -441,6 +448,7 @@ def fit_characteristic(
     std = float(np.std(alpha, ddof=1)) if len(alpha) > 1 else 0.0
     return Characteristic(
         coeffs=_to_theta_coeffs(c, scale),
+        c0=float(c[0]),
         degree=degree,
         theta_max_rad=float(theta_max),
         alphas={n: float(a) for n, a in zip(names, alpha, strict=True)},
