@@ -13,7 +13,9 @@
    its own optuna study (CMA-ES, batched through ``simulate_batch``). The loss adds the
    vertical torque to the fit loss, so an effect that couples the axes must also explain
    the vertical channel: (angle/2 deg)^2 + (closure/5 ms)^2 + (torque-angle RMS/0.03 Nm)^2
-   + (vertical-torque RMS/0.03 Nm)^2. ``data_driven_term`` is a sparse regression
+   + (vertical-torque RMS/0.03 Nm)^2. With ``slowing_latency`` the slowing torque is pinned
+   to the value set on the controller (a latency and a lower threshold are the same thing
+   on one test; only the set threshold plus the latency carries over to another speed). ``data_driven_term`` is a sparse regression
    (scikit-learn LassoCV) of the reference test's torque residual on features of the
    measured signals, after which the base parameters are refitted around it.
 4. **Evidence.** A candidate is scored on the tests it was *not* fitted on: evidence =
@@ -198,9 +200,18 @@ def bic(case: Case, res: SimResult, k: int) -> float:
 # --------------------------------------------------------------------------------------
 
 
-def _space(model: Model, name: str, fixed: Mapping[str, float]) -> list[tuple[str, float, float, bool, float]]:
+def _pins_slowing(model: Model, name: str | None) -> bool:
+    """With a slowing-logic latency in the model, the slowing torque is the value set on the
+    machine controller, not a free parameter: on one test a latency and a lower threshold
+    trigger at the same moment, and it is the set threshold plus the latency that carries
+    over to another speed."""
+    return name == "slowing_latency" or "slowing_latency" in model.effects
+
+
+def _space(model: Model, name: str | None, fixed: Mapping[str, float]) -> list[tuple[str, float, float, bool, float]]:
     """(key, low, high, log, x0) of every free parameter: base, accepted effects, candidate."""
-    sp = [(f"base.{k}", lo, hi, False, float(np.clip(model.base[k], lo, hi))) for k, (lo, hi) in FIT_PARAMS.items()]
+    pinned = {"slowing_torque_Nm"} if _pins_slowing(model, name) else set()
+    sp = [(f"base.{k}", lo, hi, False, float(np.clip(model.base[k], lo, hi))) for k, (lo, hi) in FIT_PARAMS.items() if k not in pinned]
     for eff in [*model.effects, *([name] if name else [])]:
         if eff == "data_driven_term":
             continue
@@ -232,6 +243,8 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
     """Fit ``name`` together with the base (and already accepted) parameters on the reference
     test; returns the best model and its reference loss."""
     fixed = dict(fixed or {})
+    if _pins_slowing(model, name):
+        model = Model({**model.base, "slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm}, model.effects)
     sp = _space(model, name, fixed)
     # the study is keyed by everything that defines it, so a stored one is reused only
     # when it is the same search (resume), never a stale one

@@ -3,8 +3,10 @@
 1. Every lab test is aligned (:mod:`capper_tune.align`) and given its own recipe and its
    own detected thread-engagement angle (a per-test nuisance taken from its own data).
 2. Settings the traces record directly, the same for every test of the machine, are read
-   off the reference trace: the rate limit of the speed reference and the speed sensor's
-   disturbance (amplitude and harmonic per revolution).
+   off the reference trace: the rate limit of the speed reference, the speed sensor's
+   error (sensor speed minus counter derivative: amplitude, harmonic, phase) and the
+   drive's own speed PI gains (identified from its logged current reference). The seed
+   designed its controller and said the real one differs; the log tells what it is.
 3. An optuna study (CMA-ES, started at the nominal values) tunes the slowing torque and
    alpha on the reference test with the ``averaged`` fidelity. The loss is a sum of squared
    normalised errors: (final angle / 2 deg)^2 + (closure time / 5 ms)^2 +
@@ -109,10 +111,31 @@ def sensor_disturbance(trace: Trace, al: Alignment, max_harmonic: int = 4) -> di
     return {"speed_dist_amp_rpm": amps[k - 1] * _RPM, "speed_dist_per_rev": float(k), "speed_dist_phase_rad": math.atan2(c[2 * k], c[2 * k - 1])}
 
 
-def measured_settings(trace: Trace, al: Alignment) -> dict[str, float]:
+def speed_pi_gains(trace: Trace, al: Alignment, pole_pairs: float, i_lim: float) -> dict[str, float] | None:
+    """The drive's own rotational speed PI, identified from its logged current reference:
+    i_q* = K_p e + K_i int(e) dt + c, with e = P (omega_ref - omega_meas) the electrical speed
+    error the controller sees, by least squares over the turning phase where the output is
+    not at its limit. Returned only when the law explains the log (R^2 > 0.98)."""
+    f = trace.frame
+    t = f["time_s"].to_numpy()
+    e = pole_pairs * (f["ref_rot_speed_rad_s"].to_numpy() - f["rot_speed_rad_s"].to_numpy())
+    iq = f["iq_ref_rot_A"].to_numpy()
+    ie = np.concatenate([[0.0], np.cumsum(0.5 * (e[1:] + e[:-1]) * np.diff(t))])
+    m = (t > al.t_rot_start_s + 0.05) & (t < al.t_stop_s - 0.003) & (np.abs(iq) < 0.95 * i_lim)
+    if m.sum() < 50:
+        return None
+    x = np.column_stack([e[m], ie[m], np.ones(m.sum())])
+    c, *_ = np.linalg.lstsq(x, iq[m], rcond=None)
+    r2 = 1.0 - float(np.var(iq[m] - x @ c)) / max(float(np.var(iq[m])), 1e-12)
+    if r2 < 0.98 or c[0] <= 0 or c[1] < 0:
+        return None
+    return {"rot_kp": float(c[0]), "rot_ki": float(c[1])}
+
+
+def measured_settings(trace: Trace, al: Alignment, machine: Any = None, i_lim: float | None = None) -> dict[str, float]:
     """Model settings the trace records directly: the reference rate limit [rpm/s] (fitted
-    on the rotation-start ramp) and the speed-sensor disturbance
-    (:func:`sensor_disturbance`)."""
+    on the rotation-start ramp), the speed-sensor disturbance (:func:`sensor_disturbance`)
+    and the drive's speed PI gains (:func:`speed_pi_gains`)."""
     f = trace.frame
     t, ref = f["time_s"].to_numpy(), f["ref_rot_speed_rad_s"].to_numpy()
     top = al.head_speed_rad_s if math.isfinite(al.head_speed_rad_s) else np.nanmax(ref)
@@ -128,6 +151,10 @@ def measured_settings(trace: Trace, al: Alignment) -> dict[str, float]:
     d = sensor_disturbance(trace, al)
     if d:
         out.update(d)
+    if machine is not None and i_lim is not None:
+        g = speed_pi_gains(trace, al, machine.rotational.motor.pole_pairs, i_lim)
+        if g:
+            out.update(g)
     return out
 
 
@@ -222,12 +249,19 @@ def run_fit(
     row = lab.plan.row(test)
     tr = lab.trace(test)
     al = align_trace(tr, row, lab.machine, lab.cams[row.cam_sheet])
-    settings = measured_settings(tr, al)
+    settings = measured_settings(tr, al, lab.machine, row.current_limit_rot_A)
     model = (model or ModelSettings()).__class__(**{**(model or ModelSettings()).__dict__, **settings})
     ref = prepare_cases(lab, [test], model=model)[0]
     nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha, "engagement_offset_deg": 0.0}
     x0 = {k: float(np.clip(v, *FIT_PARAMS[k])) for k, v in nominal.items()}
     study = open_study(storage, name, _sampler(seed, x0))
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))[:1]:
+        if set(t.params) != set(FIT_PARAMS):
+            raise InputError(
+                f"stored study '{name}' searched {sorted(t.params)}, this version fits {sorted(FIT_PARAMS)}; "
+                "choose another --study name",
+                key="--study",
+            )
     study.set_user_attr("reference_test", test)
     study.set_user_attr("kind", "fit")
     study.set_user_attr("measured_settings", settings)

@@ -91,7 +91,8 @@ def sim_comparison(res: SimResult) -> tuple[pd.DataFrame, Events]:
         {
             "t_s": t,
             "wrap_deg": wrap * _R2D,
-            "speed_rpm": res.si("head_speed_rad_s") * _RPM,
+            # the speed sensor's output, as the measured channel is (sensor error included)
+            "speed_rpm": res.si("head_speed_meas_rad_s") * _RPM,
             "torque_Nm": res.si("rot_torque_Nm"),
             "height_mm": res.si("height_m") * 1e3,
             "vert_torque_Nm": res.si("vert_torque_Nm"),
