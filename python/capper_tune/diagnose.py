@@ -13,16 +13,18 @@
    its own optuna study (CMA-ES, batched through ``simulate_batch``). The loss adds the
    vertical torque to the fit loss, so an effect that couples the axes must also explain
    the vertical channel: (angle/2 deg)^2 + (closure/5 ms)^2 + (torque-angle RMS/0.03 Nm)^2
-   + (vertical-torque RMS/0.03 Nm)^2. With ``slowing_latency`` the slowing torque is pinned
+   + (vertical-torque RMS/0.03 Nm)^2 + (torque at the slowing/0.02 Nm)^2 (the torque at
+   which the reference starts to drop: what the slowing logic's threshold and latency
+   show). With ``slowing_latency`` the slowing torque is pinned
    to the value set on the controller (a latency and a lower threshold are the same thing
    on one test; only the set threshold plus the latency carries over to another speed). ``data_driven_term`` is a sparse regression
    (scikit-learn LassoCV) of the reference test's torque residual on features of the
    measured signals, after which the base parameters are refitted around it.
 4. **Evidence.** A candidate is scored on the tests it was *not* fitted on: evidence =
    1 - L_heldout(candidate) / L_heldout(current model), the relative drop of the mean
-   held-out loss. It must also win on an information criterion on the reference test:
+   held-out loss (each test's loss capped at 100, since the closure phase is bimodal). It must also win on an information criterion on the reference test:
    delta-BIC = BIC(candidate) - BIC(current) from the normalised residual vector (torque
-   against angle per 5 deg, vertical torque every 10 ms, the two event errors), with k
+   against angle per 5 deg, vertical torque every 10 ms, the three event errors), with k
    the number of fitted parameters.
 5. **Acceptance.** The best candidate is accepted only if evidence >= 0.25 *and*
    delta-BIC <= -10 ("very strong" on the Kass-Raftery scale). ``data_driven_term`` is the
@@ -78,7 +80,13 @@ ACCEPT_EVIDENCE = 0.25
 ACCEPT_DBIC = -10.0
 DEFAULT_TRIALS = 96
 BATCH = 8
-DIAG_SCALES = {"final_angle_error_deg": 2.0, "closure_time_error_ms": 5.0, "torque_angle_rms_Nm": 0.03, "vert_torque_rms_Nm": 0.03}
+DIAG_SCALES = {
+    "final_angle_error_deg": 2.0,
+    "closure_time_error_ms": 5.0,
+    "torque_angle_rms_Nm": 0.03,
+    "vert_torque_rms_Nm": 0.03,
+    "slowing_torque_error_Nm": 0.02,
+}
 _R2D = 180.0 / math.pi
 
 
@@ -106,14 +114,40 @@ def vert_torque_rms(case: Case, res: SimResult) -> float:
     return float(np.sqrt(np.mean(r * r))) if len(r) else float("nan")
 
 
+def _torque_before(cf: pd.DataFrame, t: float, window: float = 0.003) -> float:
+    """Mean rotational torque over the ``window`` before ``t`` [Nm]."""
+    m = (cf["t_s"] > t - window) & (cf["t_s"] <= t)
+    return float(cf["torque_Nm"][m].mean()) if m.any() else float("nan")
+
+
+def slowing_torque_error(case: Case, res: SimResult) -> float:
+    """Torque at which the speed reference starts to drop, sim minus meas [Nm]: the
+    observable of the slowing logic (threshold plus any latency)."""
+    cs, es = sim_comparison(res)
+    cm, em = case.measured
+    return _torque_before(cs, es.t_slowing_s) - _torque_before(cm, em.t_slowing_s)
+
+
 def diag_metrics(case: Case, res: SimResult) -> dict[str, float]:
     m = case_metrics(case, res)
     m["vert_torque_rms_Nm"] = vert_torque_rms(case, res)
+    m["slowing_torque_error_Nm"] = slowing_torque_error(case, res)
     return m
 
 
 def diag_loss(m: Mapping[str, float]) -> float:
     return sum(1e4 if not math.isfinite(m[k]) else (m[k] / s) ** 2 for k, s in DIAG_SCALES.items())
+
+
+#: a held-out test's loss counts at most this much: the closure phase is bimodal (the head
+#: seats during the slowing ramp or after it), and one test flipping regime must not
+#: outweigh all the others
+HELDOUT_CAP = 100.0
+
+
+def heldout_loss(ms: Sequence[Mapping[str, float]]) -> float:
+    """Mean over held-out tests of the capped diagnose loss."""
+    return float(np.mean([min(diag_loss(m), HELDOUT_CAP) for m in ms]))
 
 
 @dataclass
@@ -170,7 +204,7 @@ def _losses(cases: Sequence[Case], model: Model) -> tuple[list[dict[str, float]]
     res = _run(cases, model)
     out = []
     for c, r in zip(cases, res, strict=True):
-        out.append(dict.fromkeys((*METRICS, "vert_torque_rms_Nm"), float("nan")) if isinstance(r, Exception) else diag_metrics(c, r))
+        out.append(dict.fromkeys((*METRICS, *DIAG_SCALES), float("nan")) if isinstance(r, Exception) else diag_metrics(c, r))
     return out, res
 
 
@@ -184,7 +218,8 @@ def residual_vector(case: Case, res: SimResult) -> np.ndarray:
     common = a.index.intersection(b.index)
     r_tq = (a[common] - b[common]).to_numpy() / 0.03
     r_v = vert_residual(case, res, step_s=0.01) / 0.03
-    ev = np.array([(es.final_wrap_deg - em.final_wrap_deg) / 2.0, (es.closure_time_ms - em.closure_time_ms) / 5.0])
+    ev = np.array([(es.final_wrap_deg - em.final_wrap_deg) / 2.0, (es.closure_time_ms - em.closure_time_ms) / 5.0,
+                   slowing_torque_error(case, res) / 0.02])
     v = np.concatenate([r_tq, r_v, ev])
     return np.where(np.isfinite(v), v, 100.0)
 
@@ -422,7 +457,7 @@ def run_diagnose(
     base_model = Model(dict(fr.fitted))
     log(f"base fit (study fit-test-{test}): slowing_torque_Nm = {fr.fitted['slowing_torque_Nm']:.4f}, alpha = {fr.fitted['alpha']:.4f}")
     held_m, _ = _losses(held, current)
-    cur_held = float(np.mean([diag_loss(m) for m in held_m]))
+    cur_held = heldout_loss(held_m)
     cur_res = simulate(ref.config.replace(**current.changes()))
     cur_bic = bic(ref, cur_res, current.k)
     _, base_results = _losses(cases, current)
@@ -439,7 +474,7 @@ def run_diagnose(
         # candidate's evidence is what its effect adds, not a luckier optimiser run.
         null, _ = fit_candidate(ref, current, None, trials=trials, seed=seed, storage=storage, study_name=check_study_name(f"diagnose-test-{test}-r{rnd}-current"), progress=progress)
         hm, _ = _losses(held, null)
-        null_held = float(np.mean([diag_loss(m) for m in hm]))
+        null_held = heldout_loss(hm)
         if null_held < cur_held:
             current, cur_held = null, null_held
             cur_bic = bic(ref, simulate(ref.config.replace(**current.changes())), current.k)
@@ -464,7 +499,7 @@ def run_diagnose(
                     fixed = {"harmonic_per_rev": float(max(harm, key=harm.get))}
                 cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, progress=progress)
             hm, _ = _losses(held, cand)
-            h = float(np.mean([diag_loss(m) for m in hm]))
+            h = heldout_loss(hm)
             b = bic(ref, simulate(ref.config.replace(**cand.changes())), cand.k) - cur_bic
             ev = 1.0 - h / cur_held if cur_held > 0 else 0.0
             results.append(CandidateResult(name, cand, ref_loss, h, ev, b, equation=eq))
@@ -487,6 +522,8 @@ def run_diagnose(
         log(f"  accepted {best.name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in current.effects[best.name].items() if not isinstance(v, dict)))
     if not accepted:
         log("no missing effect found")
+    if not accepted:
+        current = base_model  # nothing added: "after" is the base fit
     before_m, _ = _losses(cases, base_model)
     after_m, after_res = _losses(cases, current)
     rows = [
