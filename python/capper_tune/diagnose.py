@@ -78,7 +78,7 @@ __all__ = ["ACCEPT_EVIDENCE", "ACCEPT_DBIC", "CandidateResult", "diagnose_comman
 
 ACCEPT_EVIDENCE = 0.25
 ACCEPT_DBIC = -10.0
-DEFAULT_TRIALS = 96
+DEFAULT_TRIALS = 160
 BATCH = 8
 DIAG_SCALES = {
     "final_angle_error_deg": 2.0,

@@ -7,10 +7,11 @@
    error (sensor speed minus counter derivative: amplitude, harmonic, phase) and the
    drive's own speed PI gains (identified from its logged current reference). The seed
    designed its controller and said the real one differs; the log tells what it is.
-3. An optuna study (CMA-ES, started at the nominal values) tunes the slowing torque and
+3. An optuna study (a Sobol stage, then CMA-ES from its best point) tunes the slowing torque,
+   alpha and the engagement-detector offset (a nuisance common to all tests)
    alpha on the reference test with the ``averaged`` fidelity. The loss is a sum of squared
    normalised errors: (final angle / 2 deg)^2 + (closure time / 5 ms)^2 +
-   (torque-angle RMS / 0.1 Nm)^2. The final angle and the closure time are what the two
+   (torque-angle RMS / 0.05 Nm)^2. The final angle and the closure time are what the two
    parameters set (seed 6.4.1); the torque-angle RMS is weighted lower because the base
    model cannot remove its structural part (that is ``diagnose``'s job), and at a higher
    weight it would pull the two parameters away from the events they govern.
@@ -66,9 +67,9 @@ FIT_PARAMS: dict[str, tuple[float, float]] = {
     # so a detector bias would otherwise be absorbed into alpha)
     "engagement_offset_deg": (-30.0, 30.0),
 }
-DEFAULT_TRIALS = 80
+DEFAULT_TRIALS = 200
 #: loss scales: an error of this size counts 1
-LOSS_SCALES = {"final_angle_error_deg": 2.0, "closure_time_error_ms": 5.0, "torque_angle_rms_Nm": 0.1}
+LOSS_SCALES = {"final_angle_error_deg": 2.0, "closure_time_error_ms": 5.0, "torque_angle_rms_Nm": 0.05}
 _RPM = 60.0 / (2.0 * math.pi)
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -209,12 +210,23 @@ def series_summary(rows: Sequence[Mapping[str, Any]], key: str) -> dict[str, dic
     return out
 
 
+def _explore_count(trials: int) -> int:
+    """Trials of the global first stage (a scrambled Sobol sequence over the box)."""
+    return min(32, max(trials // 3, 1))
+
+
 def _sampler(seed: int, x0: Mapping[str, float]) -> optuna.samplers.BaseSampler:
-    """CMA-ES suits 2-4 continuous parameters; it starts at the nominal point."""
+    """Second stage: CMA-ES (suits 2-4 continuous parameters) around the best point found."""
     with warnings.catch_warnings():  # x0/sigma0 are deprecated in recent optuna, still honoured
         warnings.simplefilter("ignore")
-        # sigma0 is in the search space scaled to [0, 1]: a sixth of each range
-        return optuna.samplers.CmaEsSampler(x0=dict(x0), sigma0=1.0 / 6.0, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+        # sigma0 is in the search space scaled to [0, 1]: a tenth of each range
+        return optuna.samplers.CmaEsSampler(x0=dict(x0), sigma0=0.1, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+
+
+def _explorer(seed: int) -> optuna.samplers.BaseSampler:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return optuna.samplers.QMCSampler(qmc_type="sobol", scramble=True, seed=seed, warn_independent_sampling=False)
 
 
 @dataclass
@@ -254,7 +266,7 @@ def run_fit(
     ref = prepare_cases(lab, [test], model=model)[0]
     nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha, "engagement_offset_deg": 0.0}
     x0 = {k: float(np.clip(v, *FIT_PARAMS[k])) for k, v in nominal.items()}
-    study = open_study(storage, name, _sampler(seed, x0))
+    study = open_study(storage, name, _explorer(seed))
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))[:1]:
         if set(t.params) != set(FIT_PARAMS):
             raise InputError(
@@ -278,9 +290,20 @@ def run_fit(
     done = count_trials(study)
     remaining = trials - done
     if remaining > 0:
+        # The loss has several basins (alpha, the slowing torque and the engagement offset
+        # trade against each other on one test), so a quasi-random global stage comes first,
+        # then CMA-ES refines from the best point; the stage follows from the trial count,
+        # so a resumed study continues where it stopped.
         bar = tqdm(total=trials, initial=done, desc=f"fit {name}", unit="trial", disable=not progress)
         try:
-            study.optimize(objective, n_trials=remaining, n_jobs=jobs, callbacks=[TrialCounter(trials, bar)], catch=(DivergedError,))
+            n_explore = _explore_count(trials)
+            if done < n_explore:
+                study.optimize(objective, n_trials=n_explore - done, n_jobs=jobs, callbacks=[TrialCounter(n_explore, bar)], catch=(DivergedError,))
+            done = count_trials(study)
+            if done < trials:
+                best = study.best_trial.params if done else x0
+                study.sampler = _sampler(seed, {k: float(best[k]) for k in FIT_PARAMS})
+                study.optimize(objective, n_trials=trials - done, n_jobs=jobs, callbacks=[TrialCounter(trials, bar)], catch=(DivergedError,))
         finally:
             bar.close()
     if count_trials(study) == 0:
@@ -420,7 +443,7 @@ def fit_command(a: argparse.Namespace) -> int:
         "reference_test": a.test,
         "fitted": fr.fitted,
         "nominal": fr.nominal,
-        "study": {"storage": a.storage or "sqlite:///studies/capper.db", "name": name, "trials": n_done, "best_loss": st.best_value, "sampler": "CmaEsSampler", "seed": a.seed},
+        "study": {"storage": a.storage or "sqlite:///studies/capper.db", "name": name, "trials": n_done, "best_loss": st.best_value, "sampler": "QMCSampler(sobol) then CmaEsSampler", "seed": a.seed},
         "measured_settings": fr.settings,
         "switching_check": {"test": a.test, "averaged": m_avg, "switching": m_sw, "wall_time_s": sw.summary["wall_time_s"], "switching_freq_rot_hz": sw.summary["switching_freq_rot_hz"]},
     }
