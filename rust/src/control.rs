@@ -1,6 +1,8 @@
 //! Controllers: the speed PI with clamping and anti-windup, the P position loop, and the
 //! symmetric-optimum design of section 3.4.
 
+use crate::transforms::{clamp, Pair};
+
 /// Speed PI controller with output clamp and conditional-integration anti-windup.
 ///
 /// Input: electrical speed error [rad/s]; output: q-axis current reference [A].
@@ -36,9 +38,51 @@ impl PiController {
         let sat_hi = u >= self.limit && err > 0.0;
         let sat_lo = u <= -self.limit && err < 0.0;
         if !(sat_hi || sat_lo) {
-            self.integ = (self.integ + self.ki * err * dt).clamp(-self.limit, self.limit);
+            self.integ = clamp(self.integ + self.ki * err * dt, -self.limit, self.limit);
         }
-        (self.kp * err + self.integ).clamp(-self.limit, self.limit)
+        clamp(self.kp * err + self.integ, -self.limit, self.limit)
+    }
+}
+
+/// The speed PIs of both axes side by side, lanes [rotational, vertical]: lane for lane
+/// the operations of [`PiController::update`], without branches (the anti-windup hold is
+/// a lane mask), so the two controllers cost one pass of two-wide instructions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PiPair {
+    /// K_ps [A/(rad/s)].
+    kp: Pair,
+    /// K_is [A/rad].
+    ki: Pair,
+    /// Output limit [A].
+    limit: Pair,
+    /// -limit [A].
+    neg_limit: Pair,
+    /// Integrator states [A].
+    pub integ: Pair,
+}
+
+impl PiPair {
+    pub fn new(rot: &PiController, vert: &PiController) -> Self {
+        Self {
+            kp: Pair::new(rot.kp, vert.kp),
+            ki: Pair::new(rot.ki, vert.ki),
+            limit: Pair::new(rot.limit, vert.limit),
+            neg_limit: Pair::new(-rot.limit, -vert.limit),
+            integ: Pair::new(rot.integ, vert.integ),
+        }
+    }
+
+    /// One update of both controllers over `dt` [s]; returns the clamped outputs [A].
+    #[inline(always)]
+    pub fn update(&mut self, err: Pair, dt: Pair) -> Pair {
+        let kp_err = self.kp * err;
+        let u = kp_err + self.integ;
+        let zero = Pair::ZERO;
+        let sat_hi = u.ge(self.limit).and(err.gt(zero));
+        let sat_lo = u.le(self.neg_limit).and(err.lt(zero));
+        let integ = (self.integ + self.ki * err * dt).clamp(self.neg_limit, self.limit);
+        self.integ = Pair::select(sat_hi.or(sat_lo), self.integ, integ);
+        (kp_err + self.integ).clamp(self.neg_limit, self.limit)
     }
 }
 
@@ -82,6 +126,27 @@ mod tests {
         // Error reverses: output must leave saturation at once, not after unwinding.
         let u = pi.update(-30.0, 1e-4);
         assert!(u < 2.0, "u = {u}");
+    }
+
+    #[test]
+    fn pair_matches_two_scalar_controllers() {
+        let mut r = PiController::new(0.3, 0.025, 2.1);
+        let mut v = PiController::new(0.24, 201.0, 8.0);
+        v.integ = 1.3;
+        let mut pair = PiPair::new(&r, &v);
+        let dt = 5e-5;
+        for k in 0..20_000 {
+            // Errors that drive both into and out of saturation, both signs.
+            let x = k as f64 * 1e-3;
+            let (er, ev) = (
+                400.0 * x.sin() + 30.0 * (7.0 * x).cos(),
+                90.0 * (3.0 * x).sin(),
+            );
+            let out = pair.update(Pair::new(er, ev), Pair::new(dt, dt));
+            assert_eq!(out.rot().to_bits(), r.update(er, dt).to_bits());
+            assert_eq!(out.vert().to_bits(), v.update(ev, dt).to_bits());
+            assert_eq!(pair.integ, Pair::new(r.integ, v.integ));
+        }
     }
 
     #[test]

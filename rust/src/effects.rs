@@ -79,6 +79,18 @@ impl Effects {
         }
     }
 
+    /// Every effect of the library is off: the axial force and the extra spindle torque
+    /// are exact zeros.
+    pub fn all_off(&self) -> bool {
+        self.top_load_k == 0.0
+            && self.top_load_mu_r == 0.0
+            && self.top_load_preload == 0.0
+            && self.viscous_b == 0.0
+            && self.coulomb_t == 0.0
+            && self.periodic_amp == 0.0
+            && !self.any_dd
+    }
+
     /// Axial force of the head on the cap [N] (top_load_friction): the head spring's
     /// preload once the head touches the cap, plus its stiffness times the compression.
     #[inline(always)]

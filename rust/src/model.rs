@@ -10,13 +10,13 @@
 //! - `Averaged`: an ideal current loop, a first-order lag of time constant `current_tau`
 //!   with the same current limits, and no switching (dt about 50 us).
 
-use crate::control::PiController;
+use crate::control::{PiController, PiPair};
 use crate::effects::{cap_height, EffectState, Effects};
 use crate::error::{CoreError, CoreResult};
 use crate::params::Params;
-use crate::pmsm::{DqStepper, PmsmParams};
+use crate::pmsm::{DqPair, DqStepper, PmsmParams, TorquePair};
 use crate::tables::{CamProfile, Characteristic};
-use crate::transforms::{phase_trig, rotate_small};
+use crate::transforms::{clamp, phase_trig, rotate_small, Lane, Mask, Pair};
 use std::f64::consts::TAU;
 use std::time::Instant;
 
@@ -65,6 +65,9 @@ pub const OUTPUT_NAMES: &[&str] = &[
 ];
 
 const N_OUT: usize = 19;
+
+/// Steps of the vertical reference looked up ahead at a time.
+const REF_BLOCK: usize = 64;
 
 /// Scalar results of one run. NaN marks an event that did not happen.
 #[derive(Debug, Clone, PartialEq)]
@@ -150,102 +153,141 @@ pub struct RunInputs {
     pub dd_coeffs: Vec<f64>,
 }
 
-/// A current loop advances the q/d currents of both axes by one step.
+/// A current loop advances the q/d currents of both axes by one step, lanes
+/// [rotational, vertical].
 trait CurrentLoop {
-    /// `iq_ref`, `theta_m`, `omega_m` per axis [rot, vert]; returns (i_q, i_d) per axis.
-    fn step(&mut self, iq_ref: [f64; 2], theta_m: [f64; 2], omega_m: [f64; 2]) -> [(f64, f64); 2];
+    /// i_d is identically zero (the torque is K_t i_q, and the i_d mean is 0).
+    const ZERO_ID: bool;
+    /// Given i_q,ref [A], the rotor angles theta_m [rad] and speeds omega_m [rad/s],
+    /// returns (i_q, i_d) [A].
+    fn step(&mut self, iq_ref: Pair, theta_m: Pair, omega_m: Pair) -> (Pair, Pair);
+    /// Leg toggles so far per axis.
     fn toggles(&self) -> [u64; 2];
 }
 
-/// Ideal current loop: first-order lag, i_d = 0.
+/// Ideal current loop: first-order lag i_q += (i_q,ref - i_q) a, a = 1 - exp(-dt/tau);
+/// i_d = 0.
 struct LagLoop {
-    a: f64,
-    iq: [f64; 2],
+    a: Pair,
+    iq: Pair,
 }
 
 impl CurrentLoop for LagLoop {
+    const ZERO_ID: bool = true;
     #[inline(always)]
-    fn step(&mut self, iq_ref: [f64; 2], _th: [f64; 2], _om: [f64; 2]) -> [(f64, f64); 2] {
-        for (iq, r) in self.iq.iter_mut().zip(iq_ref) {
-            *iq += (r - *iq) * self.a;
-        }
-        [(self.iq[0], 0.0), (self.iq[1], 0.0)]
+    fn step(&mut self, iq_ref: Pair, _th: Pair, _om: Pair) -> (Pair, Pair) {
+        self.iq = self.iq + (iq_ref - self.iq) * self.a;
+        (self.iq, Pair::ZERO)
     }
     fn toggles(&self) -> [u64; 2] {
         [0, 0]
     }
 }
 
-/// One axis of the switching fidelity: a two-level inverter under per-phase hysteresis.
-struct HysteresisAxis {
-    stepper: DqStepper,
-    pole_pairs: f64,
-    half_band: f64,
+/// The switching fidelity for both axes: two-level inverters under per-phase hysteresis
+/// (band/2 per phase, i_d* = 0), Park of the leg voltages, and the exact-exponential dq
+/// step, lanes [rotational, vertical].
+struct HysteresisLoop {
+    stepper: DqPair,
+    pole_pairs: Pair,
+    /// band/2 [A].
+    half_band: Pair,
+    /// -band/2 [A].
+    neg_half_band: Pair,
     /// 2/3 * V_dc/2: Park of the leg voltages +-V_dc/2 (the zero sequence drops out).
-    v_scale: f64,
-    c: f64,
-    s: f64,
-    theta_e_last: f64,
-    legs: [f64; 3],
-    i_q: f64,
-    i_d: f64,
-    toggles: u64,
+    v_scale: Pair,
+    /// (cos, sin) theta_e.
+    c: Pair,
+    s: Pair,
+    theta_e_last: Pair,
+    /// Leg states per phase: the mask is set where the leg sits at -V_dc/2.
+    legs: [Mask; 3],
+    i_q: Pair,
+    i_d: Pair,
+    /// Toggle counts per axis, as wrapping sums of the (all-ones = -1) change masks.
+    neg_toggles: [u64; 2],
     k: u32,
 }
 
-impl HysteresisAxis {
-    fn new(m: PmsmParams, dt: f64, band: f64, v_dc: f64, i_q0: f64) -> Self {
+impl HysteresisLoop {
+    fn new(m: [PmsmParams; 2], dt: f64, band: f64, v_dc: f64, i_q0: Pair) -> Self {
+        let v_scale = (2.0 / 3.0) * 0.5 * v_dc;
+        let (up, down) = (Mask::NONE, Mask([!0, !0]));
         Self {
-            stepper: DqStepper::new(m, dt),
-            pole_pairs: m.pole_pairs,
-            half_band: 0.5 * band,
-            v_scale: (2.0 / 3.0) * 0.5 * v_dc,
-            c: 1.0,
-            s: 0.0,
-            theta_e_last: f64::NAN,
-            legs: [1.0, -1.0, -1.0],
+            stepper: DqPair::new(&DqStepper::new(m[0], dt), &DqStepper::new(m[1], dt)),
+            pole_pairs: Pair::new(m[0].pole_pairs, m[1].pole_pairs),
+            half_band: Pair::splat(0.5 * band),
+            neg_half_band: Pair::splat(-(0.5 * band)),
+            v_scale: Pair::splat(v_scale),
+            c: Pair::splat(1.0),
+            s: Pair::ZERO,
+            theta_e_last: Pair::splat(f64::NAN),
+            legs: [up, down, down],
             i_q: i_q0,
-            i_d: 0.0,
-            toggles: 0,
+            i_d: Pair::ZERO,
+            neg_toggles: [0, 0],
             k: 0,
         }
     }
 
+    /// The phasor (cos, sin) theta_e: rotated by the step's small angle, and exactly
+    /// re-synchronised periodically and whenever the angle jumps (the first step).
     #[inline(always)]
-    fn step(&mut self, iq_ref: f64, theta_m: f64, omega_m: f64) -> (f64, f64) {
-        let theta_e = self.pole_pairs * theta_m;
+    fn advance_phasor(&mut self, theta_e: Pair) {
         self.k = self.k.wrapping_add(1);
         let delta = theta_e - self.theta_e_last;
-        // Exact re-synchronisation periodically, and whenever the angle jumps (first step).
-        if self.k & 4095 == 0 || delta.is_nan() || delta.abs() >= 0.05 {
-            let (s, c) = theta_e.sin_cos();
-            self.s = s;
-            self.c = c;
+        // !(|delta| < 0.05): a jump, or NaN on the first step.
+        let jump = delta.abs().lt(Pair::splat(0.05)).xor(Mask([!0, !0]));
+        if self.k & 4095 == 0 || jump.any() {
+            for x in 0..2 {
+                if self.k & 4095 == 0 || jump.lane(x) {
+                    let (s, c) = theta_e.0[x].sin_cos();
+                    self.s.0[x] = s;
+                    self.c.0[x] = c;
+                } else {
+                    let (c, s) = rotate_small(self.c.0[x], self.s.0[x], delta.0[x]);
+                    self.c.0[x] = c;
+                    self.s.0[x] = s;
+                }
+            }
         } else {
-            let (c, s) = rotate_small(self.c, self.s, delta);
-            self.c = c;
-            self.s = s;
+            (self.c, self.s) = rotate_small(self.c, self.s, delta);
         }
         self.theta_e_last = theta_e;
+    }
+}
+
+impl CurrentLoop for HysteresisLoop {
+    const ZERO_ID: bool = false;
+    #[inline(always)]
+    fn step(&mut self, iq_ref: Pair, theta_m: Pair, omega_m: Pair) -> (Pair, Pair) {
+        self.advance_phasor(self.pole_pairs * theta_m);
         let (cs, ss) = phase_trig(self.c, self.s);
-        let mut v_q = 0.0;
-        let mut v_d = 0.0;
+        // Per phase x: the error i_x* - i_x against the band picks the leg (above band/2:
+        // +V_dc/2, below -band/2: -V_dc/2, else hold); Park of the legs,
+        // v = sum_x leg_x (cos, sin)_x, accumulates in phase order.
+        let mut v_q = Pair::ZERO;
+        let mut v_d = Pair::ZERO;
         for x in 0..3 {
             let i_x = self.i_q * cs[x] + self.i_d * ss[x];
-            let err = iq_ref * cs[x] - i_x; // i_d* = 0
-            let leg = if err > self.half_band {
-                1.0
-            } else if err < -self.half_band {
-                -1.0
-            } else {
-                self.legs[x]
-            };
-            if leg != self.legs[x] {
-                self.toggles += 1;
-                self.legs[x] = leg;
+            let err = iq_ref * cs[x] - i_x;
+            let old = self.legs[x];
+            let leg = old
+                .and_not(err.gt(self.half_band))
+                .or(err.lt(self.neg_half_band));
+            let changed = leg.xor(old);
+            for (n, c) in self.neg_toggles.iter_mut().zip(changed.0) {
+                *n = n.wrapping_add(c);
             }
-            v_q += leg * cs[x];
-            v_d += leg * ss[x];
+            self.legs[x] = leg;
+            // The sums start from the first term (0 + y == y).
+            if x == 0 {
+                v_q = cs[x].flip(leg);
+                v_d = ss[x].flip(leg);
+            } else {
+                v_q = v_q + cs[x].flip(leg);
+                v_d = v_d + ss[x].flip(leg);
+            }
         }
         let (iq, id) = self.stepper.step(
             self.i_q,
@@ -258,22 +300,8 @@ impl HysteresisAxis {
         self.i_d = id;
         (iq, id)
     }
-}
-
-struct SwitchingLoop {
-    axes: [HysteresisAxis; 2],
-}
-
-impl CurrentLoop for SwitchingLoop {
-    #[inline(always)]
-    fn step(&mut self, iq_ref: [f64; 2], th: [f64; 2], om: [f64; 2]) -> [(f64, f64); 2] {
-        [
-            self.axes[0].step(iq_ref[0], th[0], om[0]),
-            self.axes[1].step(iq_ref[1], th[1], om[1]),
-        ]
-    }
     fn toggles(&self) -> [u64; 2] {
-        [self.axes[0].toggles, self.axes[1].toggles]
+        self.neg_toggles.map(|n| n.wrapping_neg())
     }
 }
 
@@ -319,20 +347,21 @@ pub fn simulate(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<SimOutput> {
         Fidelity::Averaged => {
             let a = 1.0 - (-p.dt / p.current_tau).exp();
             let lp = LagLoop {
-                a,
-                iq: [0.0, g_hold],
+                a: Pair::splat(a),
+                iq: Pair::new(0.0, g_hold),
             };
-            run(inp, &cam, &charac, lp)
+            dispatch(inp, &cam, &charac, lp)
         }
         Fidelity::Switching => {
             p.check_switching_step()?;
-            let sw = SwitchingLoop {
-                axes: [
-                    HysteresisAxis::new(m_rot, p.dt, p.band, p.v_dc, 0.0),
-                    HysteresisAxis::new(m_vert, p.dt, p.band, p.v_dc, g_hold),
-                ],
-            };
-            run(inp, &cam, &charac, sw)
+            let sw = HysteresisLoop::new(
+                [m_rot, m_vert],
+                p.dt,
+                p.band,
+                p.v_dc,
+                Pair::new(0.0, g_hold),
+            );
+            dispatch(inp, &cam, &charac, sw)
         }
     }
 }
@@ -346,21 +375,102 @@ fn lag_coeff(dt: f64, tau: f64) -> f64 {
     }
 }
 
-fn run<L: CurrentLoop>(
+/// Whether a run needs the general resistant-torque path: any effect of the library on,
+/// an engagement angle, or a torque-constant scale. Off (the common case, every fit's
+/// base model), the time loop is compiled without that code: the axial force and the
+/// effect torques are exact zeros there, theta - 0 is theta and 1 * T is T, so both paths
+/// give the same values.
+fn needs_effects(p: &Params, effects: &Effects) -> bool {
+    !effects.all_off() || p.theta_eng != 0.0 || p.kt_scale != 1.0
+}
+
+/// Sums of the mean channels over an output interval, as five pairs: [drive torque
+/// estimate, vertical torque estimate], [shaft torque, load torque], the i_q references,
+/// the i_q, and [axial force, rotational i_d].
+///
+/// The step only stores its values in a block buffer; they are added into the sums in
+/// step order (so each sum is the same as adding step by step) when the block fills or a
+/// row is due. That keeps the sums out of the registers the step's dependency chains
+/// need.
+struct ChannelSums {
+    sum: [Pair; 5],
+    buf: [[Pair; 5]; REF_BLOCK],
+    len: usize,
+}
+
+impl ChannelSums {
+    fn new(sum: [Pair; 5]) -> Self {
+        Self {
+            sum,
+            buf: [[Pair::ZERO; 5]; REF_BLOCK],
+            len: 0,
+        }
+    }
+
+    #[inline(always)]
+    fn push(&mut self, v: [Pair; 5]) {
+        self.buf[self.len] = v;
+        self.len += 1;
+        if self.len == REF_BLOCK {
+            self.fold();
+        }
+    }
+
+    #[inline(always)]
+    fn fold(&mut self) {
+        for v in &self.buf[..self.len] {
+            for (s, x) in self.sum.iter_mut().zip(v) {
+                *s = *s + *x;
+            }
+        }
+        self.len = 0;
+    }
+
+    /// The sums so far; restarts them at zero.
+    #[inline(always)]
+    fn take(&mut self) -> [Pair; 5] {
+        self.fold();
+        std::mem::replace(&mut self.sum, [Pair::ZERO; 5])
+    }
+}
+
+/// Picks the time loop compiled for the run's constant switches (effects, speed-sensor
+/// disturbance).
+fn dispatch<L: CurrentLoop>(
     inp: &RunInputs,
     cam: &CamProfile,
     charac: &Characteristic,
+    cl: L,
+) -> CoreResult<SimOutput> {
+    let p = &inp.params;
+    let effects = Effects::new(p, &inp.dd_coeffs);
+    let fx = needs_effects(p, &effects);
+    let dist = p.speed_dist_amp != 0.0;
+    match (fx, dist) {
+        (false, false) => run::<L, false, false>(inp, cam, charac, &effects, cl),
+        (false, true) => run::<L, false, true>(inp, cam, charac, &effects, cl),
+        (true, false) => run::<L, true, false>(inp, cam, charac, &effects, cl),
+        (true, true) => run::<L, true, true>(inp, cam, charac, &effects, cl),
+    }
+}
+
+/// The time loop. `FX`: the general resistant torque with the effect library (see
+/// [`needs_effects`]); `DIST`: the speed-sensor disturbance is on.
+fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
+    inp: &RunInputs,
+    cam: &CamProfile,
+    charac: &Characteristic,
+    effects: &Effects,
     mut cl: L,
 ) -> CoreResult<SimOutput> {
     let wall = Instant::now();
     let p = &inp.params;
     let (m_rot, m_vert) = motor_params(p);
-    let effects = Effects::new(p, &inp.dd_coeffs);
+    let torque = TorquePair::new(&m_rot, &m_vert);
     let dt = p.dt;
     let n_steps = (p.t_end / dt).round() as usize;
     let out_every = ((p.out_dt / dt).round() as usize).max(1);
     let n_rows = n_steps / out_every + 1;
-    let mut data = Vec::with_capacity(n_rows * N_OUT);
 
     // Geometry and inertias.
     let s_screw = p.vert_lead / TAU; // [m/rad]
@@ -370,11 +480,26 @@ fn run<L: CurrentLoop>(
     let dt_j_vert = dt / j_vert;
     let dt_j_rot = dt / j_rot;
     let weight = p.vert_mass * p.gravity;
+    // Screw torque of gravity alone, s (0 - m g) [Nm], sign turned: the vertical load
+    // without effects.
+    let neg_gravity_torque = -(s_screw * (0.0 - weight));
+    let dt_j = Pair::new(dt_j_rot, dt_j_vert);
+    let kt_scale = Pair::new(p.kt_scale, 1.0);
     let pitch_per_rad = p.thread_pitch / TAU;
     let inv_s_screw = 1.0 / s_screw;
     let pp_v = m_vert.pole_pairs;
     let pp_r = m_rot.pole_pairs;
     let kpp_v = p.vert_kpp * pp_v;
+    let cam_speed = p.cam_speed;
+    let (t_rot_start, t_slow, slowing_delay) = (p.t_rot_start, p.t_slow, p.slowing_delay);
+    let (omega_head, omega_closure) = (p.omega_head, p.omega_closure);
+    let (alpha, t_noload) = (p.alpha, p.rot_t_noload);
+    // [K_t,nom, K_t,vert]: the drive torque estimate and the vertical one, from i_q.
+    let kt_est = Pair::new(p.rot_kt_nominal, kt_v);
+    let dist = |t: f64, th_r: f64| {
+        p.speed_dist_amp
+            * (TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th_r + p.speed_dist_phase).sin()
+    };
     let phi_contact = cam.first_down_crossing(p.y_contact).ok_or_else(|| {
         CoreError::invalid(
             "y_contact",
@@ -382,26 +507,23 @@ fn run<L: CurrentLoop>(
             "the cam never descends to the contact height",
         )
     })?;
-    let t_contact = phi_contact / p.cam_speed;
+    let t_contact = phi_contact / cam_speed;
 
     // Controllers. The vertical integrator starts holding the weight.
     let g_hold = p.vert_mass * p.gravity * s_screw / kt_v;
-    let mut pi_rot = PiController::new(p.rot_kp, p.rot_ki, p.rot_i_lim);
+    let pi_rot = PiController::new(p.rot_kp, p.rot_ki, p.rot_i_lim);
     let mut pi_vert = PiController::new(p.vert_kp, p.vert_ki, p.vert_i_lim);
-    pi_vert.integ = g_hold.clamp(-p.vert_i_lim, p.vert_i_lim);
+    pi_vert.integ = clamp(g_hold, -p.vert_i_lim, p.vert_i_lim);
+    let mut pi = PiPair::new(&pi_rot, &pi_vert);
+    let dt2 = Pair::splat(dt);
 
-    // States.
-    let mut th_v = cam.height(0.0) / s_screw; // vertical motor angle [rad]
-    let mut om_v = 0.0;
-    let mut th_r = 0.0; // head angle [rad]
-    let mut om_r = 0.0;
+    // States. Angles [rad] and speeds [rad/s]: [head angle, vertical motor angle].
+    let mut th = Pair::new(0.0, cam.height(0.0) / s_screw);
+    let mut om = Pair::ZERO;
     let mut th_at_contact = 0.0;
-    let mut contact = false;
     let mut om_ref = 0.0;
     let mut tq_f1 = 0.0; // drive torque estimate, filtered
     let mut tq_f2 = 0.0; // after the slowing_latency filter
-    let mut triggered = false;
-    let mut slowed = false;
     let mut t_trigger = f64::NAN;
     let mut t_slowing = f64::NAN;
     let mut tq_at_trigger = f64::NAN;
@@ -412,69 +534,178 @@ fn run<L: CurrentLoop>(
     } else {
         f64::INFINITY
     };
-    let dist_on = p.speed_dist_amp != 0.0;
-    let mut iq_v = g_hold;
-    let mut acc = [0.0f64; 10];
     let i_runaway = 50.0 * p.rot_i_lim.max(p.vert_i_lim);
     let om_runaway = 100.0 * p.omega_head + 1000.0;
 
-    let mut t = 0.0;
-    let mut until_out = out_every;
-    for k in 0..=n_steps {
-        if k > 0 {
-            t = k as f64 * dt;
-            // --- vertical reference and controllers (cascade P -> PI -> current) ---
-            let y_ref = cam.height(p.cam_speed * t);
-            let om_e_ref_v = kpp_v * (y_ref * inv_s_screw - th_v);
-            let iq_ref_v = pi_vert.update(om_e_ref_v - pp_v * om_v, dt);
+    // The reference generator's events happen at steps known in advance (rotation start,
+    // contact: `t >= t_x` with t = k dt is monotone in k) or fixed when the trigger fires
+    // (the end of the slowing delay), so the step tests one index instead of comparing
+    // times. Between events the flags and the speed target are constants.
+    let n = n_steps as i64;
+    let k_rot = first_step_at(dt, t_rot_start, 1, n);
+    let k_contact = first_step_at(dt, t_contact, 1, n);
+    let mut k_slow = NEVER;
+    let mut next_event = k_rot.min(k_contact);
+    let mut rotating = false;
+    let mut contact = false;
+    let mut slowed = false;
+    // Contact made, trigger not yet fired: the filtered torque estimate is watched.
+    let mut armed = false;
+    let mut triggered = false;
+    let mut target = 0.0;
 
-            // --- rotational reference generator ---
-            let rotating = t >= p.t_rot_start;
-            if !contact && t >= t_contact {
+    let mut data = vec![0.0; n_rows * N_OUT];
+    let mut rows = data.chunks_exact_mut(N_OUT);
+    // The first row (k = 0) shows the initial state.
+    let mut acc = ChannelSums::new([
+        Pair::new(0.0, kt_v * g_hold),
+        Pair::ZERO,
+        Pair::new(0.0, g_hold),
+        Pair::new(0.0, g_hold),
+        Pair::ZERO,
+    ]);
+    let mut emit = |k: i64,
+                    n_avg: f64,
+                    sums: [Pair; 5],
+                    th: Pair,
+                    om: Pair,
+                    y_ref: f64,
+                    wrap: f64,
+                    om_ref: f64| {
+        let t = k as f64 * dt;
+        let [s_est, s_tl, s_ref, s_iq, s_fd] = sums;
+        let om_meas = om.rot() + if DIST { dist(t, th.rot()) } else { 0.0 };
+        let row = [
+            t,
+            s_screw * th.vert(),
+            y_ref,
+            s_screw * om.vert(),
+            th.rot(),
+            om.rot(),
+            om_meas,
+            wrap,
+            s_est.rot() / n_avg,
+            s_tl.rot() / n_avg,
+            s_est.vert() / n_avg,
+            s_tl.vert() / n_avg,
+            s_ref.rot() / n_avg,
+            s_ref.vert() / n_avg,
+            s_iq.rot() / n_avg,
+            s_iq.vert() / n_avg,
+            om_ref,
+            s_fd.rot() / n_avg,
+            s_fd.vert() / n_avg,
+        ];
+        if !row_ok(&row, om_runaway, i_runaway) {
+            check_row(&row, t, om_runaway, i_runaway)?;
+        }
+        if let Some(dst) = rows.next() {
+            dst.copy_from_slice(&row);
+        }
+        Ok::<(), CoreError>(())
+    };
+    emit(0, 1.0, acc.take(), th, om, cam.height(0.0), 0.0, om_ref)?;
+
+    let mut until_out = out_every;
+    // Vertical reference y_ref(Omega t) [m] of the steps ahead.
+    let mut y_ref_blk = [0.0f64; REF_BLOCK];
+    let mut ref_i = REF_BLOCK;
+    for k in 1..=n {
+        // --- rotational reference generator: events ---
+        if k == next_event {
+            if k == k_rot {
+                rotating = true;
+            }
+            if k == k_contact {
                 contact = true;
-                th_at_contact = th_r;
+                th_at_contact = th.rot();
+                armed = !triggered;
             }
-            if contact && !triggered && tq_f2 >= p.t_slow {
-                triggered = true;
-                t_trigger = t;
-                tq_at_trigger = tq_f2;
-            }
-            if triggered && !slowed && t >= t_trigger + p.slowing_delay {
+            if k == k_slow {
                 slowed = true;
-                t_slowing = t;
+                t_slowing = k as f64 * dt;
             }
-            let target = if !rotating {
+            next_event = [k_rot, k_contact, k_slow]
+                .into_iter()
+                .filter(|&e| e > k)
+                .min()
+                .unwrap_or(NEVER);
+            target = if !rotating {
                 0.0
             } else if slowed {
-                p.omega_closure
+                omega_closure
             } else {
-                p.omega_head
+                omega_head
             };
-            om_ref += (target - om_ref).clamp(-ramp_step, ramp_step);
-            let om_meas = if dist_on {
-                om_r + p.speed_dist_amp
-                    * (TAU * p.speed_dist_freq * t
-                        + p.speed_dist_per_rev * th_r
-                        + p.speed_dist_phase)
-                        .sin()
+        }
+        if armed && tq_f2 >= t_slow {
+            armed = false;
+            triggered = true;
+            t_trigger = k as f64 * dt;
+            tq_at_trigger = tq_f2;
+            k_slow = first_step_at(dt, t_trigger + slowing_delay, k, n);
+            if k_slow == k {
+                slowed = true;
+                t_slowing = t_trigger;
+                if rotating {
+                    target = omega_closure;
+                }
             } else {
-                om_r
-            };
-            let iq_ref_r = pi_rot.update(pp_r * (om_ref - om_meas), dt);
+                next_event = next_event.min(k_slow);
+            }
+        }
+        om_ref += clamp(target - om_ref, -ramp_step, ramp_step);
 
-            // --- current loops and motor torques ---
-            let [(iq_r, id_r), (iq_v_new, id_v_new)] =
-                cl.step([iq_ref_r, iq_ref_v], [th_r, th_v], [om_r, om_v]);
-            iq_v = iq_v_new;
-            let t_shaft = p.kt_scale * m_rot.torque(iq_r, id_r);
-            let t_vert = m_vert.torque(iq_v, id_v_new);
-            let tq_est = p.rot_kt_nominal * iq_r;
-            tq_f1 += (tq_est - tq_f1) * b1;
+        // --- vertical reference and position loop (cascade P -> PI -> current) ---
+        // The reference depends on t alone: it is looked up for a block of steps ahead, a
+        // loop of independent lookups, so the spline is off the step's chain.
+        if ref_i == REF_BLOCK {
+            for (j, r) in y_ref_blk.iter_mut().enumerate() {
+                *r = cam.height(cam_speed * ((k + j as i64) as f64 * dt));
+            }
+            ref_i = 0;
+        }
+        let y_ref = y_ref_blk[ref_i];
+        ref_i += 1;
+        let om_e_ref_v = kpp_v * (y_ref * inv_s_screw - th.vert());
+        let om_meas = if DIST {
+            om.rot() + dist(k as f64 * dt, th.rot())
+        } else {
+            om.rot()
+        };
+
+        // --- speed PIs (electrical speed errors) -> i_q references ---
+        let iq_ref = pi.update(
+            Pair::new(pp_r * (om_ref - om_meas), om_e_ref_v - pp_v * om.vert()),
+            dt2,
+        );
+
+        // --- current loops and motor torques ---
+        let (iq, id) = cl.step(iq_ref, th, om);
+        let tq = if L::ZERO_ID {
+            torque.at_zero_id(iq)
+        } else {
+            torque.torque(iq, id)
+        };
+        // [shaft torque, vertical motor torque] [Nm].
+        let tq = if FX { kt_scale * tq } else { tq };
+        let t_shaft = tq.rot();
+        // [drive torque estimate K_t,nom i_q, vertical estimate] [Nm].
+        let est = kt_est * iq;
+        if !triggered {
+            // Only the trigger reads the filtered estimate.
+            tq_f1 += (est.rot() - tq_f1) * b1;
             tq_f2 += (tq_f1 - tq_f2) * b2;
+        }
 
-            // --- resistant torque and the head-cap compliance ---
-            let y = s_screw * th_v;
-            let theta_wrap = if contact { th_r - th_at_contact } else { 0.0 };
+        // --- resistant torque and the head-cap compliance ---
+        let (tau_res, f_ax) = if FX {
+            let y = s_screw * th.vert();
+            let theta_wrap = if contact {
+                th.rot() - th_at_contact
+            } else {
+                0.0
+            };
             let f_theta = if contact {
                 charac.eval(theta_wrap - p.theta_eng)
             } else {
@@ -485,7 +716,7 @@ fn run<L: CurrentLoop>(
             let f_ax = effects.axial_force(compression, contact);
             let engaged = contact && theta_wrap >= p.theta_eng;
             let es = EffectState {
-                omega: om_r,
+                omega: om.rot(),
                 theta_wrap,
                 f_theta,
                 compression,
@@ -493,86 +724,61 @@ fn run<L: CurrentLoop>(
                 engaged,
                 rotating,
             };
-            let mut tau_res = p.alpha * f_theta + effects.spindle_torque(&es, f_ax);
+            let mut tau_res = alpha * f_theta + effects.spindle_torque(&es, f_ax);
             if rotating && !slowed {
-                tau_res += p.rot_t_noload;
+                tau_res += t_noload;
             }
-            let tau_res = tau_res.max(0.0);
-
-            // --- mechanics (semi-implicit Euler); resistive loads hold instead of reversing ---
-            om_v += dt_j_vert * (t_vert + s_screw * (f_ax - weight));
-            th_v += dt * om_v;
-            let mut om_new = om_r + dt_j_rot * (t_shaft - tau_res);
-            let load = if om_new < 0.0 {
-                om_new = 0.0;
-                t_shaft.clamp(0.0, tau_res)
-            } else {
-                tau_res
-            };
-            om_r = om_new;
-            th_r += dt * om_r;
-
-            let vals = [
-                tq_est,
-                t_shaft,
-                kt_v * iq_v,
-                load,
-                iq_ref_r,
-                iq_ref_v,
-                iq_r,
-                iq_v,
-                f_ax,
-                id_r,
-            ];
-            for (a, v) in acc.iter_mut().zip(vals) {
-                *a += v;
-            }
-            until_out -= 1;
-            if until_out != 0 {
-                continue;
-            }
-            until_out = out_every;
-        }
-        // --- output row ---
-        let n = if k == 0 { 1.0 } else { out_every as f64 };
-        if k == 0 {
-            acc = [0.0, 0.0, kt_v * iq_v, 0.0, 0.0, g_hold, 0.0, iq_v, 0.0, 0.0];
-        }
-        let y = s_screw * th_v;
-        let om_meas = om_r
-            + if dist_on {
-                p.speed_dist_amp
-                    * (TAU * p.speed_dist_freq * t
-                        + p.speed_dist_per_rev * th_r
-                        + p.speed_dist_phase)
-                        .sin()
+            (tau_res.max(0.0), f_ax)
+        } else {
+            // No effects: the axial force and the effect torques are zero, and
+            // theta_eng = 0.
+            let f_theta = if contact {
+                charac.eval(th.rot() - th_at_contact)
             } else {
                 0.0
             };
-        let row = [
-            t,
-            y,
-            cam.height(p.cam_speed * t),
-            s_screw * om_v,
-            th_r,
-            om_r,
-            om_meas,
-            if contact { th_r - th_at_contact } else { 0.0 },
-            acc[0] / n,
-            acc[1] / n,
-            acc[2] / n,
-            acc[3] / n,
-            acc[4] / n,
-            acc[5] / n,
-            acc[6] / n,
-            acc[7] / n,
-            om_ref,
-            acc[8] / n,
-            acc[9] / n,
-        ];
-        check_row(&row, t, om_runaway, i_runaway)?;
-        data.extend_from_slice(&row);
-        acc = [0.0; 10];
+            let mut tau_res = alpha * f_theta;
+            if rotating && !slowed {
+                tau_res += t_noload;
+            }
+            (tau_res.max(0.0), 0.0)
+        };
+
+        // --- mechanics (semi-implicit Euler); resistive loads hold instead of reversing ---
+        // Load torques [rot, vert]: the resistant torque, and the screw torque of gravity
+        // and the axial force with its sign turned (t + x == t - (-x)).
+        let load_v = if FX {
+            -(s_screw * (f_ax - weight))
+        } else {
+            neg_gravity_torque
+        };
+        let mut om_new = om + dt_j * (tq - Pair::new(tau_res, load_v));
+        let load = if om_new.rot() < 0.0 {
+            om_new.0[0] = 0.0;
+            clamp(t_shaft, 0.0, tau_res)
+        } else {
+            tau_res
+        };
+        om = om_new;
+        th = th + dt2 * om;
+
+        acc.push([
+            est,
+            Pair::new(t_shaft, load),
+            iq_ref,
+            iq,
+            Pair::new(f_ax, id.rot()),
+        ]);
+        until_out -= 1;
+        if until_out == 0 {
+            until_out = out_every;
+            let wrap = if contact {
+                th.rot() - th_at_contact
+            } else {
+                0.0
+            };
+            emit(k, out_every as f64, acc.take(), th, om, y_ref, wrap, om_ref)?;
+        }
     }
 
     let toggles = cl.toggles();
@@ -605,6 +811,40 @@ fn run<L: CurrentLoop>(
     Ok(out)
 }
 
+/// A step index no run reaches.
+const NEVER: i64 = i64::MAX;
+
+/// The first step k in [k_min, k_max] whose time k dt [s] reaches `t_x` [s] (exactly the
+/// test `k as f64 * dt >= t_x` of a step), or [`NEVER`].
+fn first_step_at(dt: f64, t_x: f64, k_min: i64, k_max: i64) -> i64 {
+    let reached = |k: i64| k as f64 * dt >= t_x;
+    if k_min > k_max || !reached(k_max) {
+        return NEVER;
+    }
+    // A guess from the quotient, then exact steps down and up (k dt is monotone in k).
+    let mut k = ((t_x / dt).ceil().max(k_min as f64).min(k_max as f64)) as i64;
+    while k > k_min && reached(k - 1) {
+        k -= 1;
+    }
+    while !reached(k) {
+        k += 1;
+    }
+    k
+}
+
+/// The row is finite and inside the runaway limits of [`check_row`] (the fast test).
+#[inline(always)]
+fn row_ok(row: &[f64; N_OUT], om_max: f64, i_max: f64) -> bool {
+    // x * 0 is 0 for finite x and NaN otherwise; the sum is NaN if any value is.
+    let probe: f64 = row.iter().map(|v| v * 0.0).sum();
+    probe == 0.0
+        && row[5].abs() <= om_max
+        && row[14].abs() <= i_max
+        && row[15].abs() <= i_max
+        && row[1].abs() <= 10.0
+}
+
+#[cold]
 fn check_row(row: &[f64; N_OUT], t: f64, om_max: f64, i_max: f64) -> CoreResult<()> {
     for (j, v) in row.iter().enumerate() {
         if !v.is_finite() {

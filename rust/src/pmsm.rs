@@ -5,6 +5,7 @@
 //! T   = 1.5 P [lambda + (L_d - L_q) i_d] i_q
 
 use crate::error::{CoreError, CoreResult};
+use crate::transforms::{Lane, Pair};
 
 /// Electrical data of one PMSM. SI units.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,6 +56,56 @@ impl PmsmParams {
     }
 }
 
+/// Eq. 3.17 for both axes with its per-run constants, lanes [rotational, vertical]:
+/// T = c_1 [lambda + dL i_d] i_q with c_1 = 1.5 P [-] and dL = L_d - L_q [H], the
+/// operations of [`PmsmParams::torque`] in the same order, so the values are identical.
+#[derive(Debug, Clone, Copy)]
+pub struct TorquePair {
+    /// 1.5 P [-].
+    c_1: Pair,
+    /// lambda [Wb].
+    lambda: Pair,
+    /// L_d - L_q [H].
+    d_l: Pair,
+    /// K_t = 1.5 P lambda [Nm/A].
+    k_t: Pair,
+    /// L_d == L_q on both axes: the reluctance term (L_d - L_q) i_d is an exact zero for
+    /// finite i_d, so T = K_t i_q bit for bit.
+    non_salient: bool,
+}
+
+impl TorquePair {
+    pub fn new(rot: &PmsmParams, vert: &PmsmParams) -> Self {
+        let d_l = Pair::new(rot.l_d - rot.l_q, vert.l_d - vert.l_q);
+        Self {
+            c_1: Pair::new(1.5 * rot.pole_pairs, 1.5 * vert.pole_pairs),
+            lambda: Pair::new(rot.lambda, vert.lambda),
+            d_l,
+            k_t: Pair::new(rot.k_t(), vert.k_t()),
+            non_salient: d_l == Pair::ZERO,
+        }
+    }
+
+    /// T at i_d = 0 [Nm]: K_t i_q, equal to [`PmsmParams::torque`]`(i_q, 0.0)`.
+    #[inline(always)]
+    pub fn at_zero_id(&self, i_q: Pair) -> Pair {
+        self.k_t * i_q
+    }
+
+    /// T(i_q, i_d) [Nm], equal to [`PmsmParams::torque`] per lane. The salience test is
+    /// constant over a run and the finiteness test nearly so (predicted branches): they
+    /// take the reluctance term off the current -> torque chain of non-salient machines.
+    /// A non-finite i_d takes the full formula, so a diverging run still shows NaN.
+    #[inline(always)]
+    pub fn torque(&self, i_q: Pair, i_d: Pair) -> Pair {
+        if self.non_salient && i_d.abs().lt(Pair::splat(f64::INFINITY)).all() {
+            self.k_t * i_q
+        } else {
+            self.c_1 * (self.lambda + self.d_l * i_d) * i_q
+        }
+    }
+}
+
 /// Precomputed exact-exponential integrator of the dq equations for a fixed step `dt`.
 ///
 /// Over one step the applied voltages and the speed-coupling terms are held; the R-L part
@@ -92,6 +143,44 @@ impl DqStepper {
     }
 }
 
+/// [`DqStepper`] for both axes, lanes [rotational, vertical]: lane for lane the
+/// operations of [`DqStepper::step`].
+#[derive(Debug, Clone, Copy)]
+pub struct DqPair {
+    l_d: Pair,
+    l_q: Pair,
+    lambda: Pair,
+    inv_r: Pair,
+    e_d: Pair,
+    e_q: Pair,
+}
+
+impl DqPair {
+    pub fn new(rot: &DqStepper, vert: &DqStepper) -> Self {
+        let p = |f: fn(&DqStepper) -> f64| Pair::new(f(rot), f(vert));
+        Self {
+            l_d: p(|x| x.m.l_d),
+            l_q: p(|x| x.m.l_q),
+            lambda: p(|x| x.m.lambda),
+            inv_r: p(|x| x.inv_r),
+            e_d: p(|x| x.e_d),
+            e_q: p(|x| x.e_q),
+        }
+    }
+
+    /// Advances (i_q, i_d) [A] of both axes by one step under (v_q, v_d) [V] at
+    /// electrical speeds omega_e [rad/s].
+    #[inline(always)]
+    pub fn step(&self, i_q: Pair, i_d: Pair, v_q: Pair, v_d: Pair, omega_e: Pair) -> (Pair, Pair) {
+        let iq_ss = (v_q - omega_e * (self.l_d * i_d + self.lambda)) * self.inv_r;
+        let id_ss = (v_d + omega_e * self.l_q * i_q) * self.inv_r;
+        (
+            iq_ss + (i_q - iq_ss) * self.e_q,
+            id_ss + (i_d - id_ss) * self.e_d,
+        )
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -111,6 +200,44 @@ mod tests {
         let m = motor();
         assert!((m.torque(2.0, 0.0) - 1.5 * 5.0 * 0.12 * 2.0).abs() < 1e-12);
         assert!((m.k_t() - 0.9).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pairs_match_the_scalar_machine() {
+        let a = motor();
+        let b = PmsmParams {
+            pole_pairs: 4.0,
+            r: 4.5,
+            l_d: 0.02,
+            l_q: 0.03,
+            lambda: 0.1,
+        };
+        let (sa, sb) = (DqStepper::new(a, 1e-6), DqStepper::new(b, 1e-6));
+        let dq = DqPair::new(&sa, &sb);
+        let tq = TorquePair::new(&a, &b);
+        let (mut ia, mut ib) = ((0.1, -0.2), (1.5, 0.3));
+        for k in 0..1000 {
+            let v = (k % 7) as f64 * 40.0 - 120.0;
+            let om = 150.0 - 0.3 * k as f64;
+            let (q, d) = dq.step(
+                Pair::new(ia.0, ib.0),
+                Pair::new(ia.1, ib.1),
+                Pair::new(v, -v),
+                Pair::new(0.5 * v, 30.0),
+                Pair::new(om, 2.0 * om),
+            );
+            ia = sa.step(ia.0, ia.1, v, 0.5 * v, om);
+            ib = sb.step(ib.0, ib.1, -v, 30.0, 2.0 * om);
+            assert_eq!((q, d), (Pair::new(ia.0, ib.0), Pair::new(ia.1, ib.1)));
+            let t = tq.torque(q, d);
+            assert_eq!(t, Pair::new(a.torque(ia.0, ia.1), b.torque(ib.0, ib.1)));
+        }
+        // Non-salient on both axes: the K_t i_q shortcut is the same value.
+        let tq = TorquePair::new(&a, &a);
+        let (q, d) = (Pair::new(1.7, -0.4), Pair::new(0.3, -2.5));
+        let t = tq.torque(q, d);
+        assert_eq!(t, Pair::new(a.torque(1.7, 0.3), a.torque(-0.4, -2.5)));
+        assert!(tq.torque(q, Pair::new(f64::NAN, 0.0)).rot().is_nan());
     }
 
     #[test]

@@ -80,9 +80,11 @@ impl CamProfile {
         if x >= (self.h.len() - 1) as f64 {
             return self.h[self.h.len() - 1];
         }
-        let i = x as usize;
-        let w = x - i as f64;
-        let c = &self.coef[i];
+        // 0 < x < n - 1 <= 200_000 here: the index fits an i32, whose conversions are
+        // single instructions (a usize <-> f64 round trip is not on x86-64).
+        let i = x as i32;
+        let w = x - f64::from(i);
+        let c = &self.coef[i as usize];
         c[0] + w * (c[1] + w * (c[2] + w * c[3]))
     }
 
@@ -163,22 +165,43 @@ fn natural_spline(y: &[f64]) -> Vec<[f64; 4]> {
 /// beyond theta_max so nothing turns down or blows up outside the measured range.
 #[derive(Debug, Clone)]
 pub struct Characteristic {
-    coeffs: Vec<f64>,
+    /// Coefficients c_0 .. c_{n-1} [Nm / rad^k], zero-padded.
+    coeffs: [f64; MAX_COEFFS],
+    /// Number of coefficients n, 1 ..= [`MAX_COEFFS`].
+    n: usize,
     theta_max: f64,
     f_max: f64,
     slope_max: f64,
 }
 
+/// Most coefficients a characteristic may have (degree 15).
+const MAX_COEFFS: usize = 16;
+
+/// Horner's scheme for the first `N` coefficients, from the highest: c_{N-1} x + ... + c_0.
+/// Starting from c_{N-1} rather than 0 x + c_{N-1} is the same value for finite x and one
+/// multiply-add shorter. `N` is a constant, so the loop unrolls.
+#[inline(always)]
+fn horner<const N: usize>(c: &[f64; MAX_COEFFS], x: f64) -> f64 {
+    let mut acc = c[N - 1];
+    for &ck in c[..N - 1].iter().rev() {
+        acc = acc * x + ck;
+    }
+    acc
+}
+
 impl Characteristic {
     pub fn new(coeffs: &[f64], theta_max: f64) -> CoreResult<Self> {
-        if coeffs.is_empty() || coeffs.len() > 16 || coeffs.iter().any(|c| !c.is_finite()) {
+        if coeffs.is_empty() || coeffs.len() > MAX_COEFFS || coeffs.iter().any(|c| !c.is_finite()) {
             return Err(CoreError::InvalidTable {
                 name: "poly".into(),
                 reason: "needs 1 to 16 finite coefficients".into(),
             });
         }
+        let mut padded = [0.0; MAX_COEFFS];
+        padded[..coeffs.len()].copy_from_slice(coeffs);
         let mut c = Self {
-            coeffs: coeffs.to_vec(),
+            coeffs: padded,
+            n: coeffs.len(),
             theta_max,
             f_max: 0.0,
             slope_max: 0.0,
@@ -188,13 +211,33 @@ impl Characteristic {
         Ok(c)
     }
 
+    /// The polynomial at x, by [`horner`] unrolled for the run's degree (the match is on a
+    /// per-run constant: one predicted jump).
     #[inline(always)]
     fn poly(&self, x: f64) -> f64 {
-        self.coeffs.iter().rev().fold(0.0, |acc, &c| acc * x + c)
+        let c = &self.coeffs;
+        match self.n {
+            1 => horner::<1>(c, x),
+            2 => horner::<2>(c, x),
+            3 => horner::<3>(c, x),
+            4 => horner::<4>(c, x),
+            5 => horner::<5>(c, x),
+            6 => horner::<6>(c, x),
+            7 => horner::<7>(c, x),
+            8 => horner::<8>(c, x),
+            9 => horner::<9>(c, x),
+            10 => horner::<10>(c, x),
+            11 => horner::<11>(c, x),
+            12 => horner::<12>(c, x),
+            13 => horner::<13>(c, x),
+            14 => horner::<14>(c, x),
+            15 => horner::<15>(c, x),
+            _ => horner::<16>(c, x),
+        }
     }
 
     fn dpoly(&self, x: f64) -> f64 {
-        self.coeffs
+        self.coeffs[..self.n]
             .iter()
             .enumerate()
             .skip(1)
@@ -258,6 +301,22 @@ mod tests {
                 (s_l - s_r).abs() < 1e-4,
                 "slope jump at knot {i}: {s_l} vs {s_r}"
             );
+        }
+    }
+
+    #[test]
+    fn unrolled_horner_is_the_plain_loop() {
+        // Against Horner written out from 0 (0 x + c_n, ...), for every degree.
+        for n in 1..=MAX_COEFFS {
+            let c: Vec<f64> = (0..n)
+                .map(|k| (0.7 - 0.13 * k as f64) / (1 + k) as f64)
+                .collect();
+            let f = Characteristic::new(&c, 100.0).unwrap();
+            for i in 1..200 {
+                let x = 0.05 * i as f64;
+                let plain = c.iter().rev().fold(0.0, |acc, &ck| acc * x + ck);
+                assert_eq!(f.poly(x).to_bits(), plain.to_bits(), "n {n} x {x}");
+            }
         }
     }
 
