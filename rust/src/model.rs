@@ -386,12 +386,13 @@ fn needs_effects(p: &Params, effects: &Effects) -> bool {
 
 /// Sums of the mean channels over an output interval, as five pairs: [drive torque
 /// estimate, vertical torque estimate], [shaft torque, load torque], the i_q references,
-/// the i_q, and [axial force, rotational i_d].
+/// the i_q, and [axial force, rotational i_d], each added in step order.
 ///
-/// The step only stores its values in a block buffer; they are added into the sums in
-/// step order (so each sum is the same as adding step by step) when the block fills or a
-/// row is due. That keeps the sums out of the registers the step's dependency chains
-/// need.
+/// Buffered (`push(.., true)`, a constant per time loop): the step only stores its values
+/// in a block buffer, folded into the sums when the block fills or a row is due (the same
+/// additions in the same order). That keeps the sums out of the registers of the
+/// switching step, which needs them all for its dependency chains; the smaller averaged
+/// step adds directly.
 struct ChannelSums {
     sum: [Pair; 5],
     buf: [[Pair; 5]; REF_BLOCK],
@@ -408,20 +409,29 @@ impl ChannelSums {
     }
 
     #[inline(always)]
-    fn push(&mut self, v: [Pair; 5]) {
-        self.buf[self.len] = v;
-        self.len += 1;
-        if self.len == REF_BLOCK {
-            self.fold();
+    fn push(&mut self, v: [Pair; 5], buffered: bool) {
+        if buffered {
+            self.buf[self.len] = v;
+            self.len += 1;
+            if self.len == REF_BLOCK {
+                self.fold();
+            }
+        } else {
+            Self::add(&mut self.sum, &v);
+        }
+    }
+
+    #[inline(always)]
+    fn add(sum: &mut [Pair; 5], v: &[Pair; 5]) {
+        for (s, x) in sum.iter_mut().zip(v) {
+            *s = *s + *x;
         }
     }
 
     #[inline(always)]
     fn fold(&mut self) {
         for v in &self.buf[..self.len] {
-            for (s, x) in self.sum.iter_mut().zip(v) {
-                *s = *s + *x;
-            }
+            Self::add(&mut self.sum, v);
         }
         self.len = 0;
     }
@@ -762,13 +772,21 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
         om = om_new;
         th = th + dt2 * om;
 
-        acc.push([
-            est,
-            Pair::new(t_shaft, load),
-            iq_ref,
-            iq,
-            Pair::new(f_ax, id.rot()),
-        ]);
+        acc.push(
+            [
+                est,
+                Pair::new(t_shaft, load),
+                iq_ref,
+                iq,
+                // Zero without effects in the averaged fidelity: 0 + 0 = 0, nothing to add.
+                if FX || !L::ZERO_ID {
+                    Pair::new(f_ax, id.rot())
+                } else {
+                    Pair::ZERO
+                },
+            ],
+            !L::ZERO_ID,
+        );
         until_out -= 1;
         if until_out == 0 {
             until_out = out_every;
