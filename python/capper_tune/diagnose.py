@@ -22,10 +22,12 @@
    measured signals, after which the base parameters are refitted around it.
 4. **Evidence.** A candidate is scored on the tests it was *not* fitted on: evidence =
    1 - L_heldout(candidate) / L_heldout(current model), the relative drop of the mean
-   held-out loss (each test's loss capped at 100, since the closure phase is bimodal). It must also win on an information criterion on the reference test:
-   delta-BIC = BIC(candidate) - BIC(current) from the normalised residual vector (torque
-   against angle per 5 deg, vertical torque every 10 ms, the three event errors), with k
-   the number of fitted parameters.
+   held-out loss (each test's loss capped at 100, since the closure phase is bimodal). It
+   must also win on an information criterion: delta-BIC = BIC(candidate) - BIC(current)
+   from the normalised residual vectors of all tests (torque against angle per 5 deg,
+   vertical torque every 10 ms, the three event errors), with k the number of fitted
+   parameters. (On the reference test alone some effects cannot be told apart from the
+   base parameters: a slowing latency and a higher threshold trigger at the same moment.)
 5. **Acceptance.** The best candidate is accepted only if evidence >= 0.25 *and*
    delta-BIC <= -10 ("very strong" on the Kass-Raftery scale). ``data_driven_term`` is the
    fallback for what the library does not name: it is tried in a round only when no named
@@ -114,10 +116,13 @@ def vert_torque_rms(case: Case, res: SimResult) -> float:
     return float(np.sqrt(np.mean(r * r))) if len(r) else float("nan")
 
 
-def _torque_before(cf: pd.DataFrame, t: float, window: float = 0.003) -> float:
-    """Mean rotational torque over the ``window`` before ``t`` [Nm]."""
-    m = (cf["t_s"] > t - window) & (cf["t_s"] <= t)
-    return float(cf["torque_Nm"][m].mean()) if m.any() else float("nan")
+def _torque_before(cf: pd.DataFrame, t: float, lead: float = 0.002) -> float:
+    """Rotational torque ``lead`` before ``t``, interpolated on the 1 kHz log [Nm]. Taken
+    just before the event: right after it the torque falls by a newton-metre within a
+    millisecond, so any window reaching past it is biased."""
+    if not math.isfinite(t):
+        return float("nan")
+    return float(np.interp(t - lead, cf["t_s"].to_numpy(), cf["torque_Nm"].to_numpy()))
 
 
 def slowing_torque_error(case: Case, res: SimResult) -> float:
@@ -224,10 +229,17 @@ def residual_vector(case: Case, res: SimResult) -> np.ndarray:
     return np.where(np.isfinite(v), v, 100.0)
 
 
-def bic(case: Case, res: SimResult, k: int) -> float:
-    r = residual_vector(case, res)
-    n = len(r)
-    return float(n * math.log(max(float(np.sum(r * r)) / n, 1e-12)) + k * math.log(n))
+def bic(cases: Sequence[Case], results: Sequence[SimResult | Exception], k: int) -> float:
+    """BIC of a model from the normalised residual vectors of all tests (the reference and
+    the held-out ones): n ln(RSS/n) + k ln n. A failed run counts as residuals of 100."""
+    parts = [np.full(50, 100.0) if isinstance(r, Exception) else residual_vector(c, r) for c, r in zip(cases, results, strict=True)]
+    v = np.concatenate(parts)
+    n = len(v)
+    return float(n * math.log(max(float(np.sum(v * v)) / n, 1e-12)) + k * math.log(n))
+
+
+def _bic_of(cases: Sequence[Case], model: Model) -> float:
+    return bic(cases, _run(cases, model), model.k)
 
 
 # --------------------------------------------------------------------------------------
@@ -286,28 +298,45 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
     key = json.dumps([sp, model.base, model.effects, fixed, ref.test, ref.config.cap.engagement_angle_deg, trials, seed], sort_keys=True, default=str)
     study_name = f"{study_name}-{hashlib.sha1(key.encode()).hexdigest()[:8]}"
     x0 = {k: x for k, _, _, _, x in sp}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        # optuna's CMA-ES works in the search space scaled to [0, 1] per parameter, so
-        # sigma0 = 0.1 is a tenth of every range.
-        sampler = optuna.samplers.CmaEsSampler(x0=x0, sigma0=0.1, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
-    study = open_study(storage, study_name, sampler)
+    study = open_study(storage, study_name, optuna.samplers.RandomSampler(seed=seed))
+    own = [(k, lo, hi, log) for k, lo, hi, log, _ in sp if name and k.startswith(f"{name}.")]
+    n_scan = 1 + (16 if own else 0)
     if not study.trials:
-        # Evaluate the starting point exactly (the candidate at its "off" value where that is
-        # inside its range), so a candidate can never end worse on the reference test than
-        # the model it extends.
-        start = {k: x for k, _, _, _, x in sp}
+        # Stage 1, a scan of the candidate's own parameters with the rest at the current
+        # model: its "off" point first (so a candidate never ends worse on the reference
+        # test than the model it extends), then a scrambled Sobol design. Effects such as a
+        # latency have narrow valleys that a local search from one start point misses.
+        start = dict(x0)
         if name and name != "data_driven_term":
             for p in EFFECTS[name].params:
                 k = f"{name}.{p.name}"
                 if k in start and p.low <= p.off <= p.high:
                     start[k] = p.off
         study.enqueue_trial(start)
+        if own:
+            from scipy.stats import qmc
+
+            u = qmc.Sobol(d=len(own), scramble=True, seed=seed).random(n_scan - 1)
+            for row in u:
+                pt = dict(x0)
+                for (k, lo, hi, log), v in zip(own, row, strict=True):
+                    pt[k] = float(math.exp(math.log(lo) + v * (math.log(hi) - math.log(lo)))) if log else float(lo + v * (hi - lo))
+                study.enqueue_trial(pt)
     done = len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
     bar = tqdm(total=trials, initial=done, desc=f"  {name or 'refit current model'}", unit="trial", disable=not progress, leave=False)
     warnings.filterwarnings("ignore", message="Heartbeat of storage")  # ask/tell: heartbeats need optimize()
+    cma_on = False
     while done < trials:
-        batch = [study.ask() for _ in range(min(BATCH, trials - done))]
+        if not cma_on and done >= min(n_scan, trials):
+            # Stage 2: CMA-ES over all free parameters from the best point so far. optuna's
+            # CMA-ES works in the space scaled to [0, 1]: sigma0 = 0.1 is a tenth of a range.
+            best = study.best_trial.params
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                study.sampler = optuna.samplers.CmaEsSampler(x0={k: float(best[k]) for k in x0}, sigma0=0.1, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+            cma_on = True
+        n_next = min(BATCH, trials - done) if cma_on else min(BATCH, n_scan - done)
+        batch = [study.ask() for _ in range(max(n_next, 1))]
         models = []
         for t in batch:
             ps = {k: t.suggest_float(k, lo, hi, log=log) for k, lo, hi, log, _ in sp}
@@ -458,8 +487,7 @@ def run_diagnose(
     log(f"base fit (study fit-test-{test}): slowing_torque_Nm = {fr.fitted['slowing_torque_Nm']:.4f}, alpha = {fr.fitted['alpha']:.4f}")
     held_m, _ = _losses(held, current)
     cur_held = heldout_loss(held_m)
-    cur_res = simulate(ref.config.replace(**current.changes()))
-    cur_bic = bic(ref, cur_res, current.k)
+    cur_bic = _bic_of(cases, current)
     _, base_results = _losses(cases, current)
     analysis_before = residual_analysis(cases, base_results, lab)
     names = list(candidates or EFFECTS)
@@ -477,7 +505,7 @@ def run_diagnose(
         null_held = heldout_loss(hm)
         if null_held < cur_held:
             current, cur_held = null, null_held
-            cur_bic = bic(ref, simulate(ref.config.replace(**current.changes())), current.k)
+            cur_bic = _bic_of(cases, current)
         log(f"round {rnd}: current model refitted, held-out loss {cur_held:.4g}; testing {len(pool)} candidates")
         results: list[CandidateResult] = []
         analysis = residual_analysis(cases, _losses(cases, current)[1], lab) if rnd > 1 else analysis_before
@@ -500,7 +528,7 @@ def run_diagnose(
                 cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, progress=progress)
             hm, _ = _losses(held, cand)
             h = heldout_loss(hm)
-            b = bic(ref, simulate(ref.config.replace(**cand.changes())), cand.k) - cur_bic
+            b = _bic_of(cases, cand) - cur_bic
             ev = 1.0 - h / cur_held if cur_held > 0 else 0.0
             results.append(CandidateResult(name, cand, ref_loss, h, ev, b, equation=eq))
             log(f"  {name:24s} evidence {ev:+.3f}  dBIC {b:+9.1f}  held-out loss {h:.4g}")
@@ -518,7 +546,7 @@ def run_diagnose(
         accepted.append(best.name)
         current = best.model
         cur_held = best.heldout_loss
-        cur_bic = bic(ref, simulate(ref.config.replace(**current.changes())), current.k)
+        cur_bic = _bic_of(cases, current)
         log(f"  accepted {best.name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in current.effects[best.name].items() if not isinstance(v, dict)))
     if not accepted:
         log("no missing effect found")
