@@ -9,6 +9,16 @@
 //!   PMSM equations integrated exactly over each step (dt <= 1 us);
 //! - `Averaged`: an ideal current loop, a first-order lag of time constant `current_tau`
 //!   with the same current limits, and no switching (dt about 50 us).
+//!
+//! Speed. A step is a long chain of dependent floating-point operations through the
+//! states, and the processor overlaps consecutive steps only as far as its instruction
+//! window reaches, so the loop is built to be short: the two axes run side by side in
+//! two-wide lanes ([`Pair`]); the loop is compiled per constant switch of a run (effects,
+//! speed disturbance), so the common path carries no code for what is off; the reference
+//! generator's events are step indices known in advance; and what depends on time alone
+//! (the cam reference) is computed a block of steps ahead. Every operation on the
+//! physics is the one of the plain formulation, in the same order, so the results are
+//! bit for bit those of `capper_tune.reference`.
 
 use crate::control::{PiController, PiPair};
 use crate::effects::{cap_height, EffectState, Effects};
@@ -66,7 +76,8 @@ pub const OUTPUT_NAMES: &[&str] = &[
 
 const N_OUT: usize = 19;
 
-/// Steps of the vertical reference looked up ahead at a time.
+/// Steps per block: of the vertical reference looked up ahead, and of the buffered
+/// channel sums of the switching fidelity.
 const REF_BLOCK: usize = 64;
 
 /// Scalar results of one run. NaN marks an event that did not happen.
@@ -574,6 +585,7 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
         Pair::new(0.0, g_hold),
         Pair::ZERO,
     ]);
+    // One output row at step k: the states now, the channel means over the interval.
     let mut emit = |k: i64,
                     n_avg: f64,
                     sums: [Pair; 5],
