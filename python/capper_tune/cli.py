@@ -1,24 +1,26 @@
 """The ``capper-tune`` command line. It parses arguments and calls the job modules.
 
 Exit codes: 0 ok, 2 bad input (one line naming the file, line, column or key), 3 a
-simulation failure (naming the time and the signal), 130 interrupted. ``--debug`` shows
-tracebacks.
+simulation failure (naming the time and the signal), 130 interrupted, 141 the output pipe
+was closed (``| head``). ``--debug`` shows tracebacks.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import sys
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
-from capper_tune.errors import InputError
+from capper_tune.errors import InputError, SimulationError
 
 __all__ = ["entry", "main"]
 
-EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_INTERRUPT = 0, 2, 3, 130
+EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_INTERRUPT, EXIT_PIPE = 0, 2, 3, 130, 141
 
 
 class _Parser(argparse.ArgumentParser):
@@ -167,24 +169,81 @@ def _dispatch(a: argparse.Namespace) -> int:
     raise InputError(f"unknown command {a.command!r}")
 
 
+_INTERRUPTED = "capper-tune: interrupted; stored results are intact"
+
+
+def _during_interrupt(e: BaseException) -> bool:
+    """Whether ``e`` was raised while a KeyboardInterrupt was being handled."""
+    seen: set[int] = set()
+    x: BaseException | None = e
+    while x is not None and id(x) not in seen:
+        if isinstance(x, KeyboardInterrupt):
+            return True
+        seen.add(id(x))
+        x = x.__cause__ or x.__context__
+    return False
+
+
+def _drop_traceback(record: logging.LogRecord) -> bool:
+    record.exc_info = None
+    record.exc_text = None
+    return True
+
+
+def _library_tracebacks(show: bool) -> None:
+    """Libraries log some failures with a traceback: optuna each failed trial, SQLAlchemy
+    (through Python's last-resort handler) a cursor it cannot close while Ctrl-C unwinds.
+    Keep their one-line message; show the traceback only with ``--debug``."""
+    for target in (logging.getLogger("optuna.study._optimize"), logging.lastResort):
+        if target is not None:
+            (target.removeFilter if show else target.addFilter)(_drop_traceback)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (never raises for expected failures)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
+    _library_tracebacks(show=debug)
     try:
         a = build_parser().parse_args(argv)
-        return _dispatch(a)
+        if getattr(a, "jobs", None) is not None and a.jobs < 1:
+            raise InputError(f"must be >= 1, got {a.jobs}", key="--jobs")
+        code = _dispatch(a)
+        sys.stdout.flush()  # a closed pipe surfaces here, not at interpreter exit
+        return code
     except InputError as e:
         if debug:
             traceback.print_exc()
         print(f"capper-tune: error: {e}", file=sys.stderr)
         return EXIT_INPUT
+    except SimulationError as e:
+        if debug:
+            traceback.print_exc()
+        print(f"capper-tune: simulation failed: {e}", file=sys.stderr)
+        return EXIT_SIM
     except KeyboardInterrupt:
-        print("capper-tune: interrupted; stored results are intact", file=sys.stderr)
+        print(_INTERRUPTED, file=sys.stderr)
         return EXIT_INTERRUPT
+    except BrokenPipeError:  # e.g. `capper-tune simulate ... | head`: stop quietly
+        try:  # the interpreter flushes stdout again at exit; send that to /dev/null
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return EXIT_PIPE
+    except OSError as e:  # an output or storage path that cannot be created or written
+        if debug:
+            traceback.print_exc()
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"capper-tune: error: {where}{e.strerror or e}", file=sys.stderr)
+        return EXIT_INPUT
     except Exception as e:  # the core's typed errors
         from capper_tune import _core
 
+        if _during_interrupt(e):  # e.g. optuna's own cleanup failing as Ctrl-C unwinds it
+            if debug:
+                traceback.print_exc()
+            print(_INTERRUPTED, file=sys.stderr)
+            return EXIT_INTERRUPT
         if isinstance(e, _core.DivergedError):
             code, what = EXIT_SIM, "simulation failed"
         elif isinstance(e, _core.InvalidParameterError | _core.InvalidTableError):
