@@ -284,3 +284,25 @@ def test_design_speed_pi_rejects_bad_inputs():
     assert ei.value.name == "inertia"
     with pytest.raises(InvalidParameterError):
         design_speed_pi(0.9, 3e-4, 5, 0.0, 0.0)
+
+
+def test_drive_release_after_stall_holds_the_head(lab):
+    """With stall_release, the drive switches the spindle off once the head has been held:
+    no current reference, no torque, and the resistive load keeps the head where it
+    stopped (it neither turns on nor back)."""
+    import capper_tune as ct
+
+    cfg = ct.config_for_test(lab, 6)
+    held = ct.simulate(cfg)
+    rel = ct.simulate(cfg.replace(stall_release_s=0.1))
+    t = rel.si("time_s")
+    t_stop = rel.summary["t_stop_s"]
+    assert held.summary["stalled"] and rel.summary["stalled"]
+    late = t > t_stop + 0.2
+    assert np.all(rel.si("iq_ref_rot_A")[late] == 0.0)
+    assert np.all(np.abs(rel.si("rot_shaft_torque_Nm")[late]) < 1e-6)
+    assert np.all(rel.si("head_speed_rad_s")[late] == 0.0)
+    assert rel.summary["final_wrap_angle_deg"] == pytest.approx(held.summary["final_wrap_angle_deg"], abs=1e-9)
+    # before the release the two runs are the same run
+    early = t < t_stop
+    assert np.array_equal(rel.data[early], held.data[early])

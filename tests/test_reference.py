@@ -106,6 +106,7 @@ def test_switching_reference_with_effects(lab):
         speed_dist_per_rev=2.0,
         speed_dist_phase_rad=0.3,
         engagement_angle_deg=2.0,
+        stall_release_s=5e-4,
     )
     cfg = cfg.replace(
         effects={
@@ -125,6 +126,8 @@ def test_switching_reference_with_effects(lab):
     col = {n: core[:, j] for j, n in enumerate(OUTPUT_NAMES)}
     assert col["axial_force_N"].max() > 0.0, "the top-load compliance was compressed"
     assert np.any(col["head_speed_meas_rad_s"] != col["head_speed_rad_s"])
+    # the drive switched the spindle off after the stall inside the window
+    assert col["iq_ref_rot_A"][-1] == 0.0 and col["rot_speed_ref_rad_s"][-1] == 0.0
 
 
 def test_averaged_reference_matches_core(lab):

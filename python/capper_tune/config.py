@@ -85,6 +85,8 @@ class ModelSettings:
     vert_kpp: float = _f(1100.0, "pos")
     torque_filter_s: float = _f(1.0e-3, "nonneg")
     rot_ref_ramp_rpm_per_s: float = _f(0.0, "nonneg")
+    #: the drive disables the spindle this long after the head stalls; 0: never (seed)
+    stall_release_s: float = _f(0.0, "nonneg")
     gravity_m_s2: float = _f(9.81, "nonneg")
     speed_dist_amp_rpm: float = _f(0.0, "nonneg")
     speed_dist_freq_hz: float = _f(0.0, "nonneg")
@@ -256,6 +258,7 @@ class Config:
             "vert_kpp": ms.vert_kpp,
             "torque_filter": ms.torque_filter_s,
             "rot_ref_ramp": ms.rot_ref_ramp_rpm_per_s * _RPM,
+            "stall_release": ms.stall_release_s,
             "dt": ms.dt_switching_s if fid == "switching" else ms.dt_averaged_s,
             "t_end": ms.t_end_s if ms.t_end_s is not None else r.cycle_s,
             "out_dt": ms.out_dt_s,

@@ -5,7 +5,8 @@
 2. Settings the traces record directly, the same for every test of the machine, are read
    off the reference trace: the rate limit of the speed reference, the speed sensor's
    error (sensor speed minus counter derivative: amplitude, harmonic, phase) and the
-   drive's own speed PI gains (identified from its logged current reference). The seed
+   drive's own speed PI gains (identified from its logged current reference) and when the
+   drive switches the spindle off after the stall. The seed
    designed its controller and said the real one differs; the log tells what it is.
 3. An optuna study (a Sobol stage, then CMA-ES from its best point) tunes the slowing torque,
    alpha and the engagement-detector offset (a nuisance common to all tests)
@@ -133,6 +134,21 @@ def speed_pi_gains(trace: Trace, al: Alignment, pole_pairs: float, i_lim: float)
     return {"rot_kp": float(c[0]), "rot_ki": float(c[1])}
 
 
+def drive_release(trace: Trace, al: Alignment) -> float | None:
+    """How long after the head stops the drive ends the closure [s]: the reference leaves
+    the closure speed towards zero (the drive switches the spindle off)."""
+    f = trace.frame
+    t, ref = f["time_s"].to_numpy(), f["ref_rot_speed_rad_s"].to_numpy()
+    lvl = al.closure_speed_rad_s if math.isfinite(al.closure_speed_rad_s) else None
+    if not lvl:
+        return None
+    after = (t > al.t_stop_s) & (ref < 0.98 * lvl)
+    if not after.any():
+        return None
+    i = int(np.argmax(after))
+    return float(t[max(i - 1, 0)] - al.t_stop_s) if t[i] - al.t_stop_s > 0 else None
+
+
 def measured_settings(trace: Trace, al: Alignment, machine: Any = None, i_lim: float | None = None) -> dict[str, float]:
     """Model settings the trace records directly: the reference rate limit [rpm/s] (fitted
     on the rotation-start ramp), the speed-sensor disturbance (:func:`sensor_disturbance`)
@@ -152,6 +168,9 @@ def measured_settings(trace: Trace, al: Alignment, machine: Any = None, i_lim: f
     d = sensor_disturbance(trace, al)
     if d:
         out.update(d)
+    rel = drive_release(trace, al)
+    if rel is not None:
+        out["stall_release_s"] = rel
     if machine is not None and i_lim is not None:
         g = speed_pi_gains(trace, al, machine.rotational.motor.pole_pairs, i_lim)
         if g:

@@ -490,7 +490,9 @@ def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "sw
     th_r = 0.0  # head angle [rad]
     om_r = 0.0
     th_at_contact = 0.0
-    contact = triggered = slowed = False
+    contact = triggered = slowed = released = False
+    release_steps = max(math.ceil(p["stall_release"] / dt), 1) if p.get("stall_release", 0.0) > 0.0 else None
+    held_from: int | None = None
     t_trigger = math.nan
     om_ref = 0.0
     tq_f1 = tq_f2 = 0.0  # drive torque estimate, filtered; after the slowing filter
@@ -529,10 +531,13 @@ def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "sw
                 t_trigger = t
             if triggered and not slowed and t >= t_trigger + p["slowing_delay"]:
                 slowed = True
-            target = 0.0 if not rotating else (p["omega_closure"] if slowed else p["omega_head"])
+            target = 0.0 if not rotating or released else (p["omega_closure"] if slowed else p["omega_head"])
             om_ref += _clamp(target - om_ref, -ramp_step, ramp_step)
             om_meas = om_r + disturbance(t) if dist_on else om_r
             iq_ref_r = pi_rot.update(P_r * (om_ref - om_meas), dt)
+            if released:  # the spindle drive is off after the stall
+                pi_rot.integ = 0.0
+                iq_ref_r = 0.0
 
             # 3. current loops
             iq_r, id_r = axes[0].step(iq_ref_r, th_r, om_r)
@@ -570,6 +575,16 @@ def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "sw
                 load = tau_res
             om_r = om_new
             th_r += dt * om_r
+            # drive switch-off once the head has been held stalled for stall_release
+            if slowed and not released and release_steps is not None:
+                if om_r == 0.0:
+                    if held_from is None:
+                        held_from = k
+                    elif k - held_from >= release_steps:
+                        released = True
+                        om_ref = 0.0
+                else:
+                    held_from = None
 
             vals = (tq_est, t_shaft, kt_v * iq_v, load, iq_ref_r, iq_ref_v, iq_r, iq_v, f_ax, id_r)
             for i, v in enumerate(vals):

@@ -574,6 +574,15 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
     let mut armed = false;
     let mut triggered = false;
     let mut target = 0.0;
+    // Drive switch-off after the stall: steps the head must stay held, the step the hold
+    // began, and whether the drive is off.
+    let release_steps = if p.stall_release > 0.0 {
+        ((p.stall_release / dt).ceil() as i64).max(1)
+    } else {
+        NEVER
+    };
+    let mut held_from = NEVER;
+    let mut released = false;
 
     let mut data = vec![0.0; n_rows * N_OUT];
     let mut rows = data.chunks_exact_mut(N_OUT);
@@ -701,6 +710,13 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
             Pair::new(pp_r * (om_ref - om_meas), om_e_ref_v - pp_v * om.vert()),
             dt2,
         );
+        let iq_ref = if released {
+            // The spindle drive is off: no current reference, no integrator state.
+            pi.integ.0[0] = 0.0;
+            Pair::new(0.0, iq_ref.vert())
+        } else {
+            iq_ref
+        };
 
         // --- current loops and motor torques ---
         let (iq, id) = cl.step(iq_ref, th, om);
@@ -783,6 +799,19 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
         };
         om = om_new;
         th = th + dt2 * om;
+        if slowed && !released && release_steps != NEVER {
+            if om.rot() == 0.0 {
+                if held_from == NEVER {
+                    held_from = k;
+                } else if k - held_from >= release_steps {
+                    released = true;
+                    target = 0.0;
+                    om_ref = 0.0;
+                }
+            } else {
+                held_from = NEVER;
+            }
+        }
 
         acc.push(
             [

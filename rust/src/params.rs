@@ -142,6 +142,10 @@ params! {
     speed_dist_per_rev: "speed_dist_per_rev" = 0.0, NonNeg;
     /// Disturbance phase [rad].
     speed_dist_phase: "speed_dist_phase" = 0.0, Fin;
+    /// Drive switch-off: once the head has been held stalled this long after slowing, the
+    /// spindle drive is disabled (speed and i_q references 0) [s]; 0 keeps the seed's
+    /// reference, which never returns to zero.
+    stall_release: "stall_release" = 0.0, NonNeg;
     /// Effect top_load_friction: axial stiffness of the head-cap compliance [N/m].
     top_load_k: "top_load_k" = 0.0, NonNeg;
     /// Effect top_load_friction: friction coefficient times effective radius [m].
