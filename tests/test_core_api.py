@@ -303,6 +303,9 @@ def test_drive_release_after_stall_holds_the_head(lab):
     assert np.all(np.abs(rel.si("rot_shaft_torque_Nm")[late]) < 1e-6)
     assert np.all(rel.si("head_speed_rad_s")[late] == 0.0)
     assert rel.summary["final_wrap_angle_deg"] == pytest.approx(held.summary["final_wrap_angle_deg"], abs=1e-9)
+    # the tightening torque the cap received is still reported after the switch-off
+    assert rel.summary["closure_torque_Nm"] == pytest.approx(held.summary["closure_torque_Nm"], rel=1e-9)
+    assert rel.summary["closure_torque_Nm"] > 1.8
     # before the release the two runs are the same run
     early = t < t_stop
     assert np.array_equal(rel.data[early], held.data[early])

@@ -80,7 +80,7 @@ __all__ = ["ACCEPT_EVIDENCE", "ACCEPT_DBIC", "CandidateResult", "diagnose_comman
 
 ACCEPT_EVIDENCE = 0.25
 ACCEPT_DBIC = -10.0
-DEFAULT_TRIALS = 160
+DEFAULT_TRIALS = 240
 BATCH = 8
 DIAG_SCALES = {
     "final_angle_error_deg": 2.0,
@@ -300,12 +300,25 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
     x0 = {k: x for k, _, _, _, x in sp}
     study = open_study(storage, study_name, optuna.samplers.RandomSampler(seed=seed))
     own = [(k, lo, hi, log) for k, lo, hi, log, _ in sp if name and k.startswith(f"{name}.")]
-    n_scan = 1 + (16 if own else 0)
+    every = [(k, lo, hi, log) for k, lo, hi, log, _ in sp]
+    n_own, n_all = (16 if own else 0), 32
+    n_scan = 1 + 2 * n_own + n_all
+    # the base at its nominal values (the set slowing torque, alpha 1, no engagement
+    # offset): with the missing effect present, the base need not distort to mimic it
+    nominal = dict(x0)
+    for k, lo, hi, _, _ in sp:
+        if k == "base.slowing_torque_Nm":
+            nominal[k] = float(np.clip(ref.config.recipe.slowing_torque_Nm, lo, hi))
+        elif k == "base.alpha":
+            nominal[k] = float(np.clip(1.0, lo, hi))
+        elif k == "base.engagement_offset_deg":
+            nominal[k] = float(np.clip(0.0, lo, hi))
     if not study.trials:
-        # Stage 1, a scan of the candidate's own parameters with the rest at the current
-        # model: its "off" point first (so a candidate never ends worse on the reference
-        # test than the model it extends), then a scrambled Sobol design. Effects such as a
-        # latency have narrow valleys that a local search from one start point misses.
+        # Stage 1, a scan: the candidate at its "off" point first (so it never ends worse on
+        # the reference test than the model it extends), a scrambled Sobol design of its own
+        # parameters with the rest at the current model (effects such as a latency have
+        # narrow valleys that a local search from one start point misses), the same with
+        # the base at its nominal values, then a Sobol design over everything.
         start = dict(x0)
         if name and name != "data_driven_term":
             for p in EFFECTS[name].params:
@@ -313,13 +326,17 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
                 if k in start and p.low <= p.off <= p.high:
                     start[k] = p.off
         study.enqueue_trial(start)
-        if own:
-            from scipy.stats import qmc
+        from scipy.stats import qmc
 
-            u = qmc.Sobol(d=len(own), scramble=True, seed=seed).random(n_scan - 1)
+        # then a Sobol design over every free parameter: with an effect present, the base
+        # parameters' best values can be far from those of the model without it
+        for group, count, centre in ((own, n_own, x0), (own, n_own, nominal), (every, n_all, x0)):
+            if not group or not count:
+                continue
+            u = qmc.Sobol(d=len(group), scramble=True, seed=seed).random(count)
             for row in u:
-                pt = dict(x0)
-                for (k, lo, hi, log), v in zip(own, row, strict=True):
+                pt = dict(centre)
+                for (k, lo, hi, log), v in zip(group, row, strict=True):
                     pt[k] = float(math.exp(math.log(lo) + v * (math.log(hi) - math.log(lo)))) if log else float(lo + v * (hi - lo))
                 study.enqueue_trial(pt)
     done = len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])

@@ -960,8 +960,12 @@ fn summarise(out: &mut SimOutput, p: &Params, t_contact: f64) {
         }
         s.closure_time_s = s.t_stop_s - s.t_slowing_s;
         s.cycle_time_s = s.t_stop_s - p.t_rot_start;
-        let k = ((0.01 / p.out_dt).round() as usize).clamp(1, n);
-        s.closure_torque_nm = (n - k..n).map(|i| at(i, 11)).sum::<f64>() / k as f64;
+        // Closure torque: the peak resistant torque on the held head after it stopped (the
+        // tightening torque the cap receives; the drive may switch off afterwards).
+        s.closure_torque_nm = (0..n)
+            .filter(|&i| at(i, 0) >= s.t_stop_s)
+            .map(|i| at(i, 11))
+            .fold(f64::NEG_INFINITY, f64::max);
     }
     let mut t_bottom = f64::INFINITY;
     let mut y_min = f64::INFINITY;
