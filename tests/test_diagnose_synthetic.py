@@ -1,0 +1,60 @@
+"""diagnose on synthetic campaigns with a planted effect the fitting model does not declare.
+
+Each campaign is written in the lab formats by the project's own model (capper_tune.synthetic)
+with noise, the alpha spread between samples, random engagement angles, trigger and angle
+offsets, the speed-sensor disturbance, a reference ramp, the drive's switch-off, and the
+controller of the real lab (PI gains identified from it). ``diagnose`` must name the planted
+effect, or report no missing effect on the null campaign, and the error must drop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capper_tune.diagnose import run_diagnose
+from capper_tune.lab import load_lab
+from capper_tune.synthetic import generate_campaign
+
+#: the real lab's controller and sensor, so the campaigns behave like the lab
+LIKE_LAB = {"rot_kp": 0.0177, "rot_ki": 1.12, "speed_dist_amp_rpm": 11.6}
+
+CASES = {
+    "null": (None, {}),
+    "top_load_friction": ("top_load_friction", {"stiffness_N_per_m": 3e4, "mu_r_m": 2e-3, "preload_N": 60.0}),
+    "slowing_latency": ("slowing_latency", {"delay_s": 0.012}),
+    "viscous_friction": ("viscous_friction", {"b_Nms_per_rad": 0.006}),
+    "coulomb_friction": ("coulomb_friction", {"torque_Nm": 0.12}),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(CASES))
+def test_diagnose_names_the_planted_effect(tmp_path, case):
+    effect, params = CASES[case]
+    d = tmp_path / "lab"
+    generate_campaign(d, effect=effect, effect_params=params, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
+    lab = load_lab(d)
+    rep = run_diagnose(
+        lab, 3, max_effects=1, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
+    )
+    if effect is None:
+        assert rep["accepted"] == []
+        assert rep["message"] == "no missing effect found"
+        best = max(rep["candidates"], key=lambda c: c["evidence"])
+        assert best["accepted"] is False
+        return
+    assert rep["accepted"] == [effect]
+    acc = next(c for c in rep["candidates"] if c["accepted"])
+    assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
+    # the error drops: the held-out loss, and the mean absolute errors over all tests
+    before = rep["summary"]["all"]["before"]
+    after = rep["summary"]["all"]["after"]
+    assert acc["heldout_loss"] < rep["rounds"][0]["heldout_loss_before"]
+    assert after["torque_angle_rms_Nm"] < before["torque_angle_rms_Nm"]
+    worse = [k for k in before if after[k] > 1.5 * before[k] + 1e-9]
+    assert not worse, f"metrics got much worse: {worse}"
+    # the fitted effect parameters are of the planted size (same order of magnitude)
+    for k, v in params.items():
+        assert np.isfinite(acc["params"][k])
+        assert 0.2 * v <= acc["params"][k] <= 5.0 * v, (k, acc["params"][k], v)
