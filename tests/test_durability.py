@@ -97,11 +97,20 @@ def _start(argv: list[str], cwd: Path, log: str) -> subprocess.Popen[bytes]:
                                 preexec_fn=_default_sigint)
 
 
+def _journal_lock(spec: str) -> Path | None:
+    """The lock optuna's journal file backend holds while it appends (a symlink)."""
+    return Path(spec + ".lock") if spec.endswith(".journal") and "://" not in spec else None
+
+
 def _freeze_mid_trial(p: subprocess.Popen[bytes], read: Callable[[], list[FrozenTrial]],
-                      min_complete: int = 3, timeout: float = 180.0) -> list[FrozenTrial]:
+                      lock: Path | None = None, min_complete: int = 3,
+                      timeout: float = 180.0) -> list[FrozenTrial]:
     """Poll until ``min_complete`` trials are COMPLETE, then SIGSTOP the worker at a moment
-    when its RUNNING trial is tagged with its pid and has all its parameters. Returns the
-    trials as stored while the worker is stopped."""
+    when its RUNNING trial is tagged with its pid and has all its parameters, and it does not
+    hold the journal's lock (``lock``). Returns the trials as stored while it is stopped.
+
+    A worker killed inside the journal lock leaves the lock behind, and the next worker waits
+    out optuna's 30 s grace period before breaking it: correct, but slow for a test."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         assert p.poll() is None, f"the worker ended early (exit {p.returncode})"
@@ -110,7 +119,8 @@ def _freeze_mid_trial(p: subprocess.Popen[bytes], read: Callable[[], list[Frozen
             trials = read()
             running = [t for t in trials if t.state == RUNNING]
             if (len(running) == 1 and running[0].user_attrs.get("worker_pid") == p.pid
-                    and set(running[0].params) == set(FIT_PARAMS)):
+                    and set(running[0].params) == set(FIT_PARAMS)
+                    and not (lock and os.path.lexists(lock))):
                 return trials
             os.kill(p.pid, signal.SIGCONT)
         time.sleep(0.02)
@@ -152,7 +162,7 @@ def test_kill_9_then_same_command_finishes_the_study(kind: str, tmp_path: Path) 
     spec = f"sqlite:///{tmp_path}/studies/s.db" if kind == "sqlite" else str(tmp_path / "s.journal")
     argv = _fit(spec)
     p = _start(argv, tmp_path, "first.err")
-    before = _freeze_mid_trial(p, _reader(spec))
+    before = _freeze_mid_trial(p, _reader(spec), _journal_lock(spec))
     os.kill(p.pid, signal.SIGKILL)
     assert p.wait(timeout=30) == -signal.SIGKILL
     n_before = sum(t.state == COMPLETE for t in before)
@@ -198,7 +208,7 @@ def test_ctrl_c_exits_130_and_leaves_the_study_intact(tmp_path: Path) -> None:
 
 def test_four_processes_share_one_journal_study(tmp_path: Path) -> None:
     spec = str(tmp_path / "shared.journal")
-    total = 20
+    total = 60  # long enough for the four to overlap despite their different start-up times
     argv = _fit(spec, trials=total)
     procs = [_start(argv, tmp_path, f"w{i}.err") for i in range(4)]
     codes = [p.wait(timeout=600) for p in procs]
@@ -249,9 +259,15 @@ def test_kill_9_sweep_then_same_command_finishes(
     p = _start(argv, tmp_path, "sweep.err")
     parts_glob = "out/sweep-*/runs.parquet.parts/*/part-*.parquet"
     deadline = time.monotonic() + 300
-    while len(list(tmp_path.glob(parts_glob))) < 3:
+    lock = _journal_lock(journal)
+    while True:  # at least 3 parts on disk, and the sweep not inside the journal's lock
         assert p.poll() is None, (tmp_path / "sweep.err").read_text()
         assert time.monotonic() < deadline, "no checkpoint parts before the timeout"
+        if len(list(tmp_path.glob(parts_glob))) >= 3:
+            os.kill(p.pid, signal.SIGSTOP)
+            if lock is not None and not os.path.lexists(lock):
+                break
+            os.kill(p.pid, signal.SIGCONT)
         time.sleep(0.02)
     os.kill(p.pid, signal.SIGKILL)
     assert p.wait(timeout=30) == -signal.SIGKILL
