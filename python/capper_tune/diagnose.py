@@ -28,8 +28,9 @@
    vertical torque every 10 ms, the three event errors), with k the number of fitted
    parameters. (On the reference test alone some effects cannot be told apart from the
    base parameters: a slowing latency and a higher threshold trigger at the same moment.)
-5. **Acceptance.** The best candidate is accepted only if evidence >= 0.25 *and*
-   delta-BIC <= -10 ("very strong" on the Kass-Raftery scale). ``data_driven_term`` is the
+5. **Acceptance.** A candidate clears the bar if evidence >= 0.25 *and* delta-BIC <= -10
+   ("very strong" on the Kass-Raftery scale); of those, the one with the most evidence is
+   accepted. ``data_driven_term`` is the
    fallback for what the library does not name: it is tried in a round only when no named
    effect clears the bar. The search repeats with the accepted effects kept (and
    refitted), up to ``--max-effects``. If nothing clears the bar, the report says "no
@@ -549,8 +550,10 @@ def run_diagnose(
             ev = 1.0 - h / cur_held if cur_held > 0 else 0.0
             results.append(CandidateResult(name, cand, ref_loss, h, ev, b, equation=eq))
             log(f"  {name:24s} evidence {ev:+.3f}  dBIC {b:+9.1f}  held-out loss {h:.4g}")
-        best = max(results, key=lambda r: r.evidence)
-        ok = best.evidence >= ACCEPT_EVIDENCE and best.delta_bic <= ACCEPT_DBIC
+        # the strongest candidate that clears both bars (or, if none does, the strongest)
+        passing = [r for r in results if r.evidence >= ACCEPT_EVIDENCE and r.delta_bic <= ACCEPT_DBIC]
+        best = max(passing or results, key=lambda r: r.evidence)
+        ok = bool(passing)
         best.accepted = ok
         for r in results:
             d = r.as_report()
