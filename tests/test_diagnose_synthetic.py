@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from capper_tune.diagnose import run_diagnose
 from capper_tune.lab import load_lab
 from capper_tune.synthetic import generate_campaign

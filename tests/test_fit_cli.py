@@ -9,7 +9,6 @@ import sys
 
 import optuna
 import pytest
-
 from capper_tune.cli import main
 from capper_tune.metrics import METRICS
 

@@ -65,12 +65,10 @@ from capper_tune.fit import (
     _clean,
     _print_table,
     case_metrics,
-    measured_settings,
     prepare_cases,
     run_fit,
     series_summary,
 )
-from capper_tune.align import align_trace
 from capper_tune.lab import Lab, load_lab
 from capper_tune.metrics import METRICS, sim_comparison
 from capper_tune.paths import check_output, check_study_name

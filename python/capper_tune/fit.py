@@ -389,10 +389,10 @@ def fit_plots(cases: Sequence[Case], nominal: Mapping[str, float], fitted: Mappi
         for label, ch in (("before (nominal)", nominal), ("after (fitted)", fitted)):
             sims.append((label, sim_comparison(simulate(c.config.replace(**ch)))[0]))
         meas = c.measured[0]
-        win = lambda f: f[(f["t_s"] >= c.measured[1].t_contact_s - 0.05) & (f["t_s"] <= c.measured[1].t_stop_s + 0.1)]  # noqa: E731
-        shifted = [(n, _from_contact(win(f), c.measured[1].t_contact_s)) for n, f in sims]
+        ev = c.measured[1]
+        shifted = [(n, _from_contact(_window(f, ev), ev.t_contact_s)) for n, f in sims]
         p = outdir / f"overlay_test_{c.test:02d}.png"
-        plot_overlay(_from_contact(win(meas), c.measured[1].t_contact_s), shifted, pitch_mm, p, f"test {c.test} ({c.series}): measured vs simulated")
+        plot_overlay(_from_contact(_window(meas, ev), ev.t_contact_s), shifted, pitch_mm, p, f"test {c.test} ({c.series}): measured vs simulated")
         paths.append(p)
     p = outdir / "error_table.png"
     plot_error_table(rows, METRICS, p, "simulation - measurement, before and after the fit")
@@ -401,6 +401,11 @@ def fit_plots(cases: Sequence[Case], nominal: Mapping[str, float], fitted: Mappi
     _plot_trials(study, p)
     paths.append(p)
     return paths
+
+
+def _window(f: pd.DataFrame, ev: Events) -> pd.DataFrame:
+    """The capping window of a comparison frame: 50 ms before contact to 100 ms after stop."""
+    return f[(f["t_s"] >= ev.t_contact_s - 0.05) & (f["t_s"] <= ev.t_stop_s + 0.1)]
 
 
 def _from_contact(f: pd.DataFrame, t_contact: float) -> pd.DataFrame:
