@@ -223,7 +223,12 @@ def test_dashboard_defaults_to_loopback(tmp_path: Path) -> None:
         assert reply.startswith(b"HTTP/1.")
     finally:
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=60)
+        try:
+            out, err = p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+            raise AssertionError("the dashboard did not stop on Ctrl-C") from None
     assert p.returncode == 0, err
     assert f"http://127.0.0.1:{port}/" in out
 
