@@ -99,6 +99,24 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _config_inputs(path: Path) -> list[Path]:
+    """A config file and the files it reads (its cam sheet, its tester folder): outputs may
+    not overwrite any of them."""
+    import tomllib
+
+    out = [path]
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return out
+    sheet = (doc.get("recipe") or {}).get("cam_sheet")
+    tdir = (doc.get("cap") or {}).get("tester_dir")
+    for rel in (sheet, tdir):
+        if isinstance(rel, str) and rel:
+            out.append(path.parent / rel)
+    return out
+
+
 def cmd_simulate(a: argparse.Namespace) -> int:
     import capper_tune as ct
     from capper_tune.paths import check_output
@@ -109,11 +127,15 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     inputs: list[Path] = []
     if a.config is not None:
         cfg = ct.load_config(a.config)
-        inputs.append(Path(a.config))
+        inputs.extend(_config_inputs(Path(a.config)))
     else:
         lab = ct.load_lab(a.data)
         inputs.append(lab.root)
         cfg = ct.config_for_test(lab, a.test)
+    if a.plot and Path(a.plot).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise InputError("expected a .png, .pdf or .svg file", path=a.plot, key="--plot")
+    if a.out and Path(a.out).suffix not in (".parquet", ".csv"):
+        raise InputError("expected a .parquet or .csv file", path=a.out, key="--out")
     outs = {k: check_output(v, inputs, f"--{k}") for k, v in (("out", a.out), ("summary", a.summary), ("plot", a.plot)) if v}
     res = ct.simulate(cfg, a.fidelity)
     s = res.summary

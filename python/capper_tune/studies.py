@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 import sqlite3
 import warnings
 from collections.abc import Callable
@@ -24,6 +25,7 @@ from typing import Any
 import optuna
 from optuna.storages import RetryFailedTrialCallback
 from optuna.trial import TrialState
+import sqlalchemy.exc
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
@@ -59,18 +61,31 @@ def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
     engine: dict[str, Any] = {}
     if url.startswith("sqlite"):
         engine = {"connect_args": {"timeout": 60}}
-    try:
-        with warnings.catch_warnings():  # heartbeat API names move between optuna versions
-            warnings.simplefilter("ignore")
-            return optuna.storages.RDBStorage(
-                url,
-                engine_kwargs=engine,
-                heartbeat_interval=HEARTBEAT_S,
-                grace_period=GRACE_S,
-                failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
-            )
-    except Exception as e:  # sqlalchemy / driver errors: a bad URL or an unreachable server
-        raise InputError(f"cannot open storage: {str(e).splitlines()[0]}", key="--storage") from None
+    if url.startswith("postgresql://"):
+        # SQLAlchemy 2.1 defaults to psycopg 3; the project ships psycopg2
+        try:
+            import psycopg  # noqa: F401
+        except ImportError:
+            url = "postgresql+psycopg2://" + url[len("postgresql://"):]
+    last: Exception | None = None
+    for attempt in range(5):
+        try:
+            with warnings.catch_warnings():  # heartbeat API names move between optuna versions
+                warnings.simplefilter("ignore")
+                return optuna.storages.RDBStorage(
+                    url,
+                    engine_kwargs=engine,
+                    heartbeat_interval=HEARTBEAT_S,
+                    grace_period=GRACE_S,
+                    failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
+                )
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError) as e:
+            # two workers creating optuna's tables at the same instant: the loser retries
+            last = e
+            time.sleep(0.2 * (attempt + 1))
+        except Exception as e:  # sqlalchemy / driver errors: a bad URL or an unreachable server
+            raise InputError(f"cannot open storage: {str(e).splitlines()[0]}", key="--storage") from None
+    raise InputError(f"cannot open storage: {str(last).splitlines()[0]}", key="--storage")
 
 
 def _pid_alive(pid: int) -> bool:
