@@ -15,17 +15,17 @@ from __future__ import annotations
 
 import os
 import socket
-import time
 import sqlite3
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import optuna
+import sqlalchemy.exc
 from optuna.storages import RetryFailedTrialCallback
 from optuna.trial import TrialState
-import sqlalchemy.exc
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
