@@ -14,13 +14,9 @@ angle moves one for one with the engagement angle (the load is alpha f(wrap - en
 and by about -0.37 deg per +1 % of alpha, so an engagement error of e deg biases the
 fitted alpha by about +2.7 e %: the 2 % tolerance needs the engagement to within ~0.7 deg.
 
-Measured (seed 0, 60 trials, align.py as of this commit): the alignment puts the reference
-test's engagement at 33.19 deg against a true 28.70 deg, and the end-to-end fit gives
-alpha +11.8 % and slowing torque -0.012 Nm: the first test fails on alpha, because of the
-engagement detection, not of the fit. With the true engagement: alpha +0.1 %, slowing
-torque -0.004 Nm. At the true parameters the torque-angle RMS is sharply minimal at the
-true engagement (0.011 Nm at 29 deg, 0.095 Nm at 33 deg), so fitting the reference test's
-engagement angle along with alpha and the slowing torque would remove the bias.
+The fit also fits one engagement-detector offset (a nuisance common to all tests), which
+removes that bias, and it runs the product's default number of trials (a Sobol stage, then
+CMA-ES): with 60 trials it could stop in another basin of the loss.
 """
 
 from __future__ import annotations
@@ -39,7 +35,7 @@ from capper_tune.synthetic import TRUE_MODEL_SETTINGS, generate_campaign
 ALPHA_NOMINAL = 1.15
 T_SLOW_TRUE = 0.68
 T_SLOW_SET = 0.6
-TRIALS = 60
+TRIALS = fit_mod.DEFAULT_TRIALS
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +108,11 @@ def test_fit_with_the_true_engagement_recovers_the_truth(
         return dataclasses.replace(al, engagement_angle_rad=eng)
 
     monkeypatch.setattr(fit_mod, "align_trace", oracle)
+    # with the true engagement there is no detector bias to fit: fit alpha and the slowing
+    # torque alone, as the seed does
+    monkeypatch.setattr(
+        fit_mod, "FIT_PARAMS", {k: v for k, v in fit_mod.FIT_PARAMS.items() if k != "engagement_offset_deg"}
+    )
     fr = run_fit(
         lab, 6, trials=TRIALS, storage=f"sqlite:///{tmp_path}/s.db", study_name="t", seed=0,
         progress=False,

@@ -284,7 +284,7 @@ def run_fit(
     model = (model or ModelSettings()).__class__(**{**(model or ModelSettings()).__dict__, **settings})
     ref = prepare_cases(lab, [test], model=model)[0]
     nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha, "engagement_offset_deg": 0.0}
-    x0 = {k: float(np.clip(v, *FIT_PARAMS[k])) for k, v in nominal.items()}
+    x0 = {k: float(np.clip(nominal[k], *FIT_PARAMS[k])) for k in FIT_PARAMS}
     study = open_study(storage, name, _explorer(seed))
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))[:1]:
         if set(t.params) != set(FIT_PARAMS):
