@@ -960,12 +960,25 @@ fn summarise(out: &mut SimOutput, p: &Params, t_contact: f64) {
         }
         s.closure_time_s = s.t_stop_s - s.t_slowing_s;
         s.cycle_time_s = s.t_stop_s - p.t_rot_start;
-        // Closure torque: the peak resistant torque on the held head after it stopped (the
-        // tightening torque the cap receives; the drive may switch off afterwards).
-        s.closure_torque_nm = (0..n)
-            .filter(|&i| at(i, 0) >= s.t_stop_s)
+        // Closure torque: the plateau of the resistant torque on the held head, the mean
+        // over 10 ms from 20 ms after the stop while the drive still drives it (after a
+        // switch-off the load relaxes); as measured on the machine's stall plateau.
+        let t0 = s.t_stop_s + 0.02;
+        let plateau: Vec<f64> = (0..n)
+            .filter(|&i| {
+                at(i, 0) >= t0 && at(i, 0) < t0 + 0.01 && at(i, 12) != 0.0 && at(i, 5) == 0.0
+            })
             .map(|i| at(i, 11))
-            .fold(f64::NEG_INFINITY, f64::max);
+            .collect();
+        s.closure_torque_nm = if plateau.is_empty() {
+            // too short a hold: the peak held load
+            (0..n)
+                .filter(|&i| at(i, 0) >= s.t_stop_s)
+                .map(|i| at(i, 11))
+                .fold(f64::NEG_INFINITY, f64::max)
+        } else {
+            plateau.iter().sum::<f64>() / plateau.len() as f64
+        };
     }
     let mut t_bottom = f64::INFINITY;
     let mut y_min = f64::INFINITY;
