@@ -46,7 +46,9 @@ def test_fit_report_shape(tmp_path, monkeypatch):
     assert main(["fit", "--test", "6", "--trials", "8", "--storage", f"sqlite:///{tmp_path}/s.db", "--report", str(rep), "--plots", str(tmp_path / "p")]) == 0
     r = json.loads(rep.read_text())
     assert r["reference_test"] == 6
-    assert set(r["fitted"]) == {"slowing_torque_Nm", "alpha"}
+    from capper_tune.fit import FIT_PARAMS
+
+    assert set(r["fitted"]) == set(FIT_PARAMS) >= {"slowing_torque_Nm", "alpha"}
     assert r["study"]["name"] == "fit-test-6" and r["study"]["trials"] == 8
     assert len(r["tests"]) == 20
     for t in r["tests"]:
