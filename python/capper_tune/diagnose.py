@@ -568,7 +568,6 @@ def run_diagnose(
         log(f"  accepted {best.name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in current.effects[best.name].items() if not isinstance(v, dict)))
     if not accepted:
         log("no missing effect found")
-    if not accepted:
         current = base_model  # nothing added: "after" is the base fit
     before_m, _ = _losses(cases, base_model)
     after_m, after_res = _losses(cases, current)

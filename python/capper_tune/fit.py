@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -281,7 +282,7 @@ def run_fit(
     tr = lab.trace(test)
     al = align_trace(tr, row, lab.machine, lab.cams[row.cam_sheet])
     settings = measured_settings(tr, al, lab.machine, row.current_limit_rot_A)
-    model = (model or ModelSettings()).__class__(**{**(model or ModelSettings()).__dict__, **settings})
+    model = dataclasses.replace(model or ModelSettings(), **settings)
     ref = prepare_cases(lab, [test], model=model)[0]
     nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha, "engagement_offset_deg": 0.0}
     x0 = {k: float(np.clip(nominal[k], *FIT_PARAMS[k])) for k in FIT_PARAMS}
