@@ -962,11 +962,18 @@ fn summarise(out: &mut SimOutput, p: &Params, t_contact: f64) {
         s.cycle_time_s = s.t_stop_s - p.t_rot_start;
         // Closure torque: the plateau of the resistant torque on the held head, the mean
         // over 10 ms from 20 ms after the stop while the drive still drives it (after a
-        // switch-off the load relaxes); as measured on the machine's stall plateau.
+        // switch-off the load relaxes); as measured on the machine's stall plateau. A row
+        // counts only if the head was held over its whole interval (speed exactly 0 at
+        // both ends): a row's means straddling the moment of the hold mix the moving load
+        // alpha f(theta) with the held one.
         let t0 = s.t_stop_s + 0.02;
-        let plateau: Vec<f64> = (0..n)
+        let plateau: Vec<f64> = (1..n)
             .filter(|&i| {
-                at(i, 0) >= t0 && at(i, 0) < t0 + 0.01 && at(i, 12) != 0.0 && at(i, 5) == 0.0
+                at(i, 0) >= t0
+                    && at(i, 0) < t0 + 0.01
+                    && at(i, 12) != 0.0
+                    && at(i, 5) == 0.0
+                    && at(i - 1, 5) == 0.0
             })
             .map(|i| at(i, 11))
             .collect();
