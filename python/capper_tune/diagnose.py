@@ -10,24 +10,34 @@
    the slowing, the acceleration).
 3. **Candidates.** Each effect of the library (:mod:`capper_tune.effects`, model code in
    the Rust core) is fitted *together with the base parameters* on the reference test, in
-   its own optuna study (CMA-ES, batched through ``simulate_batch``). The loss adds the
-   vertical torque to the fit loss, so an effect that couples the axes must also explain
-   the vertical channel: (angle/2 deg)^2 + (closure/5 ms)^2 + (torque-angle RMS/0.03 Nm)^2
-   + (vertical-torque RMS/0.03 Nm)^2 + (torque at the slowing/0.02 Nm)^2 (the torque at
-   which the reference starts to drop: what the slowing logic's threshold and latency
-   show). With ``slowing_latency`` the slowing torque is pinned
-   to the value set on the controller (a latency and a lower threshold are the same thing
-   on one test; only the set threshold plus the latency carries over to another speed). ``data_driven_term`` is a sparse regression
-   (scikit-learn LassoCV) of the reference test's torque residual on features of the
-   measured signals, after which the base parameters are refitted around it.
+   its own optuna study, batched through ``simulate_batch``. The loss adds the vertical
+   torque to the fit loss, so an effect that couples the axes must also explain the
+   vertical channel:
+   (angle/2 deg)^2 + (closure-angle RMS/1 deg)^2 + (torque-angle RMS/0.03 Nm)^2
+   + (vertical-torque RMS/0.03 Nm)^2 + (torque at the slowing/0.02 Nm)^2.
+   The closure enters as the wrap-angle trajectory from the slowing to 50 ms past the
+   stop rather than as the stop time, which is ill-conditioned when the head creeps into
+   its seat; the torque at the slowing is what the slowing logic's threshold and latency
+   show. The study starts with the effect off, then the point *traced from the residuals*
+   (:func:`initial_guess`: linear least squares of the measured torque on alpha f and the
+   effect's own signature, and for the top load the axial force read off the vertical
+   torque), then Sobol scans (the effect's own parameters around the current and the
+   nominal base, then everything), then CMA-ES from the best point. With
+   ``slowing_latency`` the slowing torque is pinned to the value set on the controller (a
+   latency and a lower threshold are the same thing on one test; only the set threshold
+   plus the latency carries over to another speed). ``data_driven_term`` is a sparse
+   regression (scikit-learn LassoCV) of the reference test's torque residual on features
+   of the measured signals, after which the base parameters are refitted around it.
 4. **Evidence.** A candidate is scored on the tests it was *not* fitted on: evidence =
-   1 - L_heldout(candidate) / L_heldout(current model), the relative drop of the mean
-   held-out loss (each test's loss capped at 100, since the closure phase is bimodal). It
-   must also win on an information criterion: delta-BIC = BIC(candidate) - BIC(current)
-   from the normalised residual vectors of all tests (torque against angle per 5 deg,
-   vertical torque every 10 ms, the three event errors), with k the number of fitted
-   parameters. (On the reference test alone some effects cannot be told apart from the
-   base parameters: a slowing latency and a higher threshold trigger at the same moment.)
+   1 - (1 + L_cand) / (1 + L_cur), the relative drop of the typical held-out loss, where
+   L is the geometric mean of (1 + loss) over the held-out tests, minus 1 (per-test loss
+   ratios: no single test far off the scale, or flipping regime, decides). It must also
+   win on an information criterion: delta-BIC = BIC(candidate) - BIC(current) from the
+   normalised residual vectors of all tests (torque against angle per 5 deg, vertical
+   torque and closure angle every 10 ms, the final angle and the torque at the slowing),
+   with k the number of fitted parameters. (On the reference test alone some effects
+   cannot be told apart from the base parameters: a slowing latency and a higher
+   threshold trigger at the same moment.)
 5. **Acceptance.** A candidate clears the bar if evidence >= 0.25 *and* delta-BIC <= -10
    ("very strong" on the Kass-Raftery scale); of those, the one with the most evidence is
    accepted. ``data_driven_term`` is the
@@ -75,7 +85,7 @@ from capper_tune.paths import check_output, check_study_name
 from capper_tune.sim import SimResult, simulate, simulate_batch
 from capper_tune.studies import open_study
 
-__all__ = ["ACCEPT_EVIDENCE", "ACCEPT_DBIC", "CandidateResult", "diagnose_command", "run_diagnose"]
+__all__ = ["ACCEPT_EVIDENCE", "ACCEPT_DBIC", "CandidateResult", "evidence_of", "diagnose_command", "run_diagnose"]
 
 ACCEPT_EVIDENCE = 0.25
 ACCEPT_DBIC = -10.0
@@ -83,7 +93,7 @@ DEFAULT_TRIALS = 240
 BATCH = 8
 DIAG_SCALES = {
     "final_angle_error_deg": 2.0,
-    "closure_time_error_ms": 5.0,
+    "closure_angle_rms_deg": 1.0,
     "torque_angle_rms_Nm": 0.03,
     "vert_torque_rms_Nm": 0.03,
     "slowing_torque_error_Nm": 0.02,
@@ -107,6 +117,34 @@ def vert_residual(case: Case, res: SimResult, step_s: float | None = None) -> np
         k = max(int(round(step_s / max(np.median(np.diff(t)), 1e-6))), 1)
         r = r[::k]
     return r
+
+
+#: the closure window reaches this far past the measured stop [s]
+CLOSURE_TAIL_S = 0.05
+
+
+def closure_angle_residual(case: Case, res: SimResult, step_s: float | None = None) -> np.ndarray:
+    """Wrap-angle residual (sim - meas) [deg] from the measured slowing to 50 ms after the
+    measured stop: the closure as a trajectory. It carries the closure timing (5 ms late at
+    a closure speed of 30 rpm is 0.9 deg) without the ill-conditioning of the stop time:
+    when the head creeps into its seat (a load that relaxes as the cap advances, such as a
+    top load through a compliance), the time at which it comes within 0.5 deg of its final
+    angle can move by hundreds of milliseconds for a fraction of a degree."""
+    cm, em = case.measured
+    cs, _ = sim_comparison(res)
+    t = cm["t_s"].to_numpy()
+    m = (t >= em.t_slowing_s) & (t <= em.t_stop_s + CLOSURE_TAIL_S)
+    r = np.interp(t[m], cs["t_s"], cs["wrap_deg"]) - cm["wrap_deg"].to_numpy()[m]
+    if step_s:
+        k = max(int(round(step_s / max(np.median(np.diff(t)), 1e-6))), 1)
+        r = r[::k]
+    return r
+
+
+def closure_angle_rms(case: Case, res: SimResult) -> float:
+    """RMS of :func:`closure_angle_residual` [deg]."""
+    r = closure_angle_residual(case, res)
+    return float(np.sqrt(np.mean(r * r))) if len(r) else float("nan")
 
 
 def vert_torque_rms(case: Case, res: SimResult) -> float:
@@ -135,6 +173,7 @@ def slowing_torque_error(case: Case, res: SimResult) -> float:
 def diag_metrics(case: Case, res: SimResult) -> dict[str, float]:
     m = case_metrics(case, res)
     m["vert_torque_rms_Nm"] = vert_torque_rms(case, res)
+    m["closure_angle_rms_deg"] = closure_angle_rms(case, res)
     m["slowing_torque_error_Nm"] = slowing_torque_error(case, res)
     return m
 
@@ -143,15 +182,19 @@ def diag_loss(m: Mapping[str, float]) -> float:
     return sum(1e4 if not math.isfinite(m[k]) else (m[k] / s) ** 2 for k, s in DIAG_SCALES.items())
 
 
-#: a held-out test's loss counts at most this much: the closure phase is bimodal (the head
-#: seats during the slowing ramp or after it), and one test flipping regime must not
-#: outweigh all the others
-HELDOUT_CAP = 100.0
-
-
 def heldout_loss(ms: Sequence[Mapping[str, float]]) -> float:
-    """Mean over held-out tests of the capped diagnose loss."""
-    return float(np.mean([min(diag_loss(m), HELDOUT_CAP) for m in ms]))
+    """The typical held-out loss: the geometric mean of (1 + L) over the held-out tests,
+    minus 1. A geometric mean compares models by their per-test loss ratios, so neither a
+    test whose loss is far off the scale (a base that mimics a missing effect can be
+    hundreds of degrees off in the closure of another speed) nor one test flipping regime
+    (the head seating during the slowing ramp or after it) outweighs the others; the 1 is
+    the loss of errors at their resolution scales, below which ratios mean nothing."""
+    return float(np.expm1(np.mean([np.log1p(min(diag_loss(m), 1e8)) for m in ms])))
+
+
+def evidence_of(h_cand: float, h_cur: float) -> float:
+    """1 - (1 + L_cand) / (1 + L_cur): the relative drop of the typical held-out loss."""
+    return 1.0 - (1.0 + h_cand) / (1.0 + h_cur)
 
 
 @dataclass
@@ -222,9 +265,9 @@ def residual_vector(case: Case, res: SimResult) -> np.ndarray:
     common = a.index.intersection(b.index)
     r_tq = (a[common] - b[common]).to_numpy() / 0.03
     r_v = vert_residual(case, res, step_s=0.01) / 0.03
-    ev = np.array([(es.final_wrap_deg - em.final_wrap_deg) / 2.0, (es.closure_time_ms - em.closure_time_ms) / 5.0,
-                   slowing_torque_error(case, res) / 0.02])
-    v = np.concatenate([r_tq, r_v, ev])
+    r_c = closure_angle_residual(case, res, step_s=0.01) / 1.0
+    ev = np.array([(es.final_wrap_deg - em.final_wrap_deg) / 2.0, slowing_torque_error(case, res) / 0.02])
+    v = np.concatenate([r_tq, r_v, r_c, ev])
     return np.where(np.isfinite(v), v, 100.0)
 
 
@@ -285,7 +328,7 @@ def _to_model(params: Mapping[str, float], template: Model, name: str, fixed: Ma
     return Model(base, eff)
 
 
-def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, seed: int, storage: str | None, study_name: str, fixed: Mapping[str, float] | None = None, progress: bool = True) -> tuple[Model, float]:
+def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, seed: int, storage: str | None, study_name: str, fixed: Mapping[str, float] | None = None, guess: Mapping[str, float] | None = None, progress: bool = True) -> tuple[Model, float]:
     """Fit ``name`` together with the base (and already accepted) parameters on the reference
     test; returns the best model and its reference loss."""
     fixed = dict(fixed or {})
@@ -294,14 +337,15 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
     sp = _space(model, name, fixed)
     # the study is keyed by everything that defines it, so a stored one is reused only
     # when it is the same search (resume), never a stale one
-    key = json.dumps([sp, model.base, model.effects, fixed, ref.test, ref.config.cap.engagement_angle_deg, trials, seed], sort_keys=True, default=str)
+    key = json.dumps([sp, model.base, model.effects, fixed, guess, ref.test, ref.config.cap.engagement_angle_deg, trials, seed], sort_keys=True, default=str)
     study_name = f"{study_name}-{hashlib.sha1(key.encode()).hexdigest()[:8]}"
     x0 = {k: x for k, _, _, _, x in sp}
     study = open_study(storage, study_name, optuna.samplers.RandomSampler(seed=seed))
     own = [(k, lo, hi, log) for k, lo, hi, log, _ in sp if name and k.startswith(f"{name}.")]
     every = [(k, lo, hi, log) for k, lo, hi, log, _ in sp]
     n_own, n_all = (16 if own else 0), 32
-    n_scan = 1 + 2 * n_own + n_all
+    n_guess = 2 if guess else 0
+    n_scan = 1 + n_guess + 2 * n_own + n_all
     # the base at its nominal values (the set slowing torque, alpha 1, no engagement
     # offset): with the missing effect present, the base need not distort to mimic it
     nominal = dict(x0)
@@ -325,6 +369,14 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
                 if k in start and p.low <= p.off <= p.high:
                     start[k] = p.off
         study.enqueue_trial(start)
+        if guess:
+            # the start point traced from the residuals (initial_guess), with the rest of
+            # the base at the current model and at its nominal values
+            bounds = {k: (lo, hi) for k, lo, hi, _, _ in sp}
+            for centre in (x0, nominal):
+                pt = dict(centre)
+                pt.update({k: float(np.clip(v, *bounds[k])) for k, v in guess.items() if k in bounds and math.isfinite(v)})
+                study.enqueue_trial(pt)
         from scipy.stats import qmc
 
         # then a Sobol design over every free parameter: with an effect present, the base
@@ -435,6 +487,81 @@ def data_driven_coeffs(ref: Case, res: SimResult, lab: Lab) -> tuple[dict[str, f
     return out, eq
 
 
+def axial_force_estimate(case: Case, res: SimResult, lab: Lab) -> tuple[np.ndarray, np.ndarray]:
+    """The axial force the measured vertical torque shows, where the model has none [N]:
+    F = (T_v,sim - T_v,meas) / s over the capping window (each relative to its level before
+    contact; s = lead / 2 pi [m/rad]), since the axial force loads the screw with s F.
+    Returns the force on the measured time axis (0 outside contact..stop) and the mask of
+    the window."""
+    cm, em = case.measured
+    cs, _ = sim_comparison(res)
+    s = lab.machine.vertical.mechanics.screw_lead_mm * 1e-3 / (2 * math.pi)
+    t = cm["t_s"].to_numpy()
+    d = np.interp(t, cs["t_s"], cs["vert_torque_Nm"]) - cm["vert_torque_Nm"].to_numpy()
+    pre = (t >= em.t_contact_s - 0.05) & (t < em.t_contact_s)
+    win = (t >= em.t_contact_s) & (t <= em.t_stop_s)
+    f = np.where(win, (d - (d[pre].mean() if pre.any() else 0.0)) / s, 0.0)
+    return f, win
+
+
+def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping[str, float]) -> dict[str, float] | None:
+    """A start point for ``name`` traced from the residuals of the current model on the
+    reference test, by linear least squares on measured signals (``None`` where the effect
+    has no linear signature). The measured torque while the head turns steadily (contact to
+    stop, without the slowing transient) is regressed as
+
+        T_meas - T_nl [before slowing] = alpha f(theta - theta_eng) + sum_j c_j phi_j
+
+    with phi the effect's own signature: omega (viscous), 1 (Coulomb), sin and cos of
+    k theta (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
+    come first from a regression of the force in the vertical torque (see
+    :func:`axial_force_estimate`) on the compression x of the head-cap compliance. Returns
+    the effect's parameters and ``base.alpha``, keyed as the candidate study's space."""
+    feats, _ = _features(ref, lab)
+    cm, em = ref.measured
+    t = cm["t_s"].to_numpy()
+    om = feats["omega"].to_numpy()
+    th = np.radians(cm["wrap_deg"].to_numpy())
+    steady = ((t >= em.t_contact_s + 0.005) & (t <= em.t_slowing_s - 0.005)) | ((t >= em.t_slowing_s + 0.04) & (t <= em.t_stop_s - 0.005))
+    steady &= om > 0.5
+    if steady.sum() < 20:
+        return None
+    t_nl = lab.machine.rotational.mechanics.no_load_torque_Nm
+    y = cm["torque_Nm"].to_numpy() - np.where(t < em.t_slowing_s, t_nl, 0.0)
+    f = feats["f_theta"].to_numpy()
+    out: dict[str, float] = {}
+    if name == "viscous_friction":
+        cols, keys = [om], ["b_Nms_per_rad"]
+    elif name == "coulomb_friction":
+        cols, keys = [np.ones_like(om)], ["torque_Nm"]
+    elif name == "angle_periodic_torque":
+        k = float(fixed.get("harmonic_per_rev", 1.0))
+        cols, keys = [np.sin(k * th), np.cos(k * th)], ["_sin", "_cos"]
+    elif name == "top_load_friction":
+        fv, win = axial_force_estimate(ref, res, lab)
+        x = feats["compression"].to_numpy()
+        w = win & (t >= em.t_contact_s + 0.005)
+        if w.sum() < 20:
+            return None
+        (f0, kk), *_ = np.linalg.lstsq(np.column_stack([np.ones(w.sum()), x[w]]), fv[w], rcond=None)
+        out["preload_N"], out["stiffness_N_per_m"] = float(f0), float(kk)
+        engaged = th >= math.radians(ref.config.cap.engagement_angle_deg)
+        cols, keys = [np.where(engaged, f0 + kk * x, 0.0)], ["mu_r_m"]
+    else:
+        return None
+    A = np.column_stack([f, *cols])[steady]
+    coef, *_ = np.linalg.lstsq(A, y[steady], rcond=None)
+    out["alpha"] = float(coef[0])
+    for key, c in zip(keys, coef[1:], strict=True):
+        out[key] = float(c)
+    if name == "angle_periodic_torque":
+        a, b = out.pop("_sin"), out.pop("_cos")
+        out["amplitude_Nm"], out["phase_rad"] = math.hypot(a, b), math.atan2(b, a)
+    guess = {f"{name}.{k}": v for k, v in out.items() if k != "alpha"}
+    guess["base.alpha"] = out["alpha"]
+    return guess
+
+
 def residual_analysis(cases: Sequence[Case], results: Sequence[SimResult | Exception], lab: Lab) -> dict[str, Any]:
     """Correlations of the torque residual with candidate regressors, pooled over tests."""
     rows: dict[str, list[np.ndarray]] = {}
@@ -526,6 +653,7 @@ def run_diagnose(
         results: list[CandidateResult] = []
         analysis = residual_analysis(cases, _losses(cases, current)[1], lab) if rnd > 1 else analysis_before
         named = [n for n in pool if n != "data_driven_term"]
+        ref_res = simulate(ref.config.replace(**current.changes()))
         for name in named + (["data_driven_term"] if "data_driven_term" in pool else []):
             if name == "data_driven_term" and any(r.evidence >= ACCEPT_EVIDENCE and r.delta_bic <= ACCEPT_DBIC for r in results):
                 log("  data_driven_term          skipped: a named effect clears the threshold")
@@ -533,7 +661,7 @@ def run_diagnose(
             eq = None
             sname = check_study_name(f"diagnose-test-{test}-r{rnd}-{name}")
             if name == "data_driven_term":
-                coeffs, eq = data_driven_coeffs(ref, simulate(ref.config.replace(**current.changes())), lab)
+                coeffs, eq = data_driven_coeffs(ref, ref_res, lab)
                 seeded = Model(dict(current.base), {**current.effects, "data_driven_term": {"coeffs": coeffs}})
                 cand, ref_loss = fit_candidate(ref, seeded, name, trials=max(trials // 2, 16), seed=seed, storage=storage, study_name=sname, progress=progress)
             else:
@@ -541,11 +669,12 @@ def run_diagnose(
                 if name == "angle_periodic_torque":
                     harm = analysis["periodic_strength_by_harmonic"]
                     fixed = {"harmonic_per_rev": float(max(harm, key=harm.get))}
-                cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, progress=progress)
+                guess = initial_guess(ref, ref_res, lab, name, fixed)
+                cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, guess=guess, progress=progress)
             hm, _ = _losses(held, cand)
             h = heldout_loss(hm)
             b = _bic_of(cases, cand) - cur_bic
-            ev = 1.0 - h / cur_held if cur_held > 0 else 0.0
+            ev = evidence_of(h, cur_held)
             results.append(CandidateResult(name, cand, ref_loss, h, ev, b, equation=eq))
             log(f"  {name:24s} evidence {ev:+.3f}  dBIC {b:+9.1f}  held-out loss {h:.4g}")
         # the strongest candidate that clears both bars (or, if none does, the strongest)

@@ -39,12 +39,12 @@ drawn in a fixed order, so a seed gives byte-identical files):
       first sample (a multiple of :data:`FINE_DT_S`, so no interpolation is needed); the
       samples before cam angle 0 hold the idle machine state (the model's state at t = 0);
       the trace lasts one cam cycle + 0.2 s, like the real exports;
-    - the drive switch-off of the real machine: :data:`SWITCH_OFF_DELAY_S` after the head
-      stopped, the speed reference ramps to 0 at the reference rate limit, and when it
-      reaches 0 the drive is disabled (rotational i_q reference and torque 0; the stalled
-      head stays where it is, the model's loads being resistive). The model itself never
-      returns the reference to zero; this post-processing only touches samples after the
-      head has stopped, which no metric uses;
+    - the drive switch-off of the real machine, as a stall timer: once the head has been
+      held for :data:`SWITCH_OFF_DELAY_S` the drive switches the spindle off. The model
+      does it itself (``stall_release_s``), so whatever the head does until then (a top
+      load that relaxes as the cam lifts can let it slip on) is simulated. The logged
+      speed reference then ramps to 0 at the reference rate limit, and when it reaches 0
+      the drive is disabled (rotational i_q reference and torque 0);
     - the angle counter is not reset between tests: a random offset
       (:data:`COUNTER_RANGE_DEG`) is added, and the counter is quantised to encoder counts;
     - measurement noise of the real lab's size (:data:`NOISE`, estimated on the real
@@ -119,7 +119,7 @@ FINE_DT_S = 5.0e-5
 SAMPLE_PERIOD_S = 1.0e-3
 #: the trace lasts one cam cycle plus this [s]
 TRACE_EXTRA_S = 0.2
-#: the drive switches off this long after the head stopped [s] (real lab: ~0.115 s)
+#: the drive switches off once the head has been held this long [s] (real lab: ~0.115 s)
 SWITCH_OFF_DELAY_S = 0.115
 #: model settings of the synthetic machine (the model's own knobs, measured on the real lab)
 TRUE_MODEL_SETTINGS: dict[str, float] = {
@@ -252,10 +252,12 @@ def _trace_columns(
         raise InputError("the simulation did not run on the fine output grid", key="out_dt_s")
     summ = res.summary
     ramp = cfg.model.rot_ref_ramp_rpm_per_s / _RPM
-    # drive switch-off after the head stopped (model channels after the stop only)
+    # the drive's switch-off (the model's stall release): its speed reference steps to 0
     t_stop = float(summ["t_stop_s"])
-    t_off = t_stop + SWITCH_OFF_DELAY_S if math.isfinite(t_stop) else math.inf
     ref = d[:, col["rot_speed_ref_rad_s"]]
+    t_slow = float(summ["t_slowing_s"])
+    off = (t_fine > t_slow) & (ref == 0.0) if math.isfinite(t_slow) else np.zeros(len(t_fine), bool)
+    t_off = float(t_fine[np.argmax(off)]) if off.any() else math.inf
     if math.isfinite(t_off):
         after = t_fine >= t_off
         level = float(np.interp(t_off, t_fine, ref))
@@ -533,6 +535,7 @@ def generate_campaign(
             alpha=float(alpha_nominal * lot[i]),
             engagement_angle_deg=float(eng[i]),
             slowing_torque_Nm=float(t_slow_true),
+            stall_release_s=SWITCH_OFF_DELAY_S,
             t_end_s=n * SAMPLE_PERIOD_S + 2 * FINE_DT_S,
         )
         if eff_name is not None:
@@ -605,9 +608,10 @@ def generate_campaign(
         },
         "noise": dict(NOISE),
         "drive_switch_off": {
-            "delay_after_stop_s": SWITCH_OFF_DELAY_S,
-            "note": "the speed reference ramps to 0 and the drive is disabled after the head "
-            "stopped; the model's own reference never returns to zero",
+            "held_for_s": SWITCH_OFF_DELAY_S,
+            "note": "a stall timer: once the head has been held this long the drive switches "
+            "the spindle off (the model's stall_release_s); the logged speed reference then "
+            "ramps to 0 and the drive is disabled",
         },
         "tests": tests,
     }
