@@ -14,13 +14,16 @@ __all__ = [
     "InvalidTableError",
     "OUTPUT_NAMES",
     "PARAM_NAMES",
+    "SUMMARY_NAMES",
     "design_speed_pi",
     "simulate",
     "simulate_batch",
+    "simulate_overrides",
 ]
 
 OUTPUT_NAMES: list[str]
 PARAM_NAMES: list[str]
+SUMMARY_NAMES: list[str]
 DATA_DRIVEN_FEATURES: list[str]
 
 class CoreException(Exception): ...
@@ -46,6 +49,18 @@ def simulate_batch(
     outputs: bool = True,
 ) -> list[dict[str, Any] | CoreException]:
     """Runs in parallel (rayon, GIL released); a failed run gives its exception in place."""
+
+def simulate_overrides(
+    base: _Run | dict[str, Any],
+    names: list[str],
+    values: npt.NDArray[np.float64],
+    fidelity: str = "averaged",
+    threads: int | None = None,
+) -> tuple[npt.NDArray[np.float64], list[CoreException | None]]:
+    """Runs of one base run dict, run i with parameters ``names[j] = values[i, j]``, in
+    parallel (rayon, GIL released); summaries only, as an (n, len(SUMMARY_NAMES)) array
+    (a row of NaN where a run failed) and each run's exception or None. An unknown name
+    or a column count other than ``len(names)`` raises."""
 
 def design_speed_pi(
     k_t: float, inertia: float, pole_pairs: float, t_i: float, t_omega: float, k_i: float = 1.0

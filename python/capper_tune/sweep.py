@@ -130,6 +130,17 @@ _OUT = (
     ("stalled", "stalled", 1.0),
 )
 OUTCOMES = tuple(c for c, _, _ in _OUT)
+
+
+def _summary_cols() -> tuple[np.ndarray, np.ndarray, int]:
+    from capper_tune import _core
+
+    names = list(_core.SUMMARY_NAMES)
+    return (np.array([names.index(k) for _, k, _ in _OUT]), np.array([f for _, _, f in _OUT]),
+            names.index("steps"))
+
+
+_SUMMARY_COLS, _SUMMARY_FACTORS, _SUMMARY_STEPS = _summary_cols()
 #: outcomes whose statistics over the draws go into the study and the report
 STAT_OUTCOMES = ("closure_torque_Nm", "cycle_time_s", "closure_time_ms", "final_wrap_angle_deg",
                  "angle_past_engagement_deg", "peak_rot_torque_Nm", "peak_vert_torque_Nm")
@@ -622,28 +633,139 @@ def draw_overrides(alpha: float, engagement_deg: float, cap: Any) -> dict[str, f
     return {"alpha": float(alpha), "theta_eng": max(float(engagement_deg) + off, 0.0) * _DEG}
 
 
-def run_chunk(base: Mapping[str, Any], overrides: Sequence[Mapping[str, float]], fidelity: str,
-              threads: int | None) -> tuple[np.ndarray, list[str | None]]:
+def early_end_s(base: Mapping[str, Any]) -> float:
+    """The ``end_after_stop_s`` of the sweep's early-ended runs: the core's least value,
+    0.03 s + 2 out_dt (the closure-torque plateau, 20-30 ms after the stop, and the stall
+    test's last 20 ms are then the rows of a full run)."""
+    return 0.03 + 2.0 * float(base["params"].get("out_dt", 1.0e-3))
+
+
+def run_matrix(recipes: pd.DataFrame, slowing_model_Nm: np.ndarray, dr: pd.DataFrame, cap: Any,
+               t_end_s: float | None = None, end_after_stop_s: float = 0.0) -> RunMatrix:
+    """The runs of ``recipes`` x the draws ``dr``, recipe-major: per run the values of
+    :func:`core_overrides` and :func:`draw_overrides`, computed with the same operations
+    on whole columns (so bit for bit the same numbers).
+
+    ``end_after_stop_s`` > 0 (and more than one draw): every draw but the first of each
+    recipe gets it, the first runs the whole cycle (see :func:`complete_early`).
+    """
+    m = len(dr)
+    cam = recipes["cam_speed_deg_s"].to_numpy(dtype=np.float64)
+    head = cam * recipes["gearing_factor"].to_numpy(dtype=np.float64) / 6.0
+    per_recipe = {
+        "cam_speed": cam * _DEG,
+        "omega_head": head * _RPM,
+        "omega_closure": recipes["closure_speed_rpm"].to_numpy(dtype=np.float64) * _RPM,
+        "T_slow": np.asarray(slowing_model_Nm, dtype=np.float64),
+        "t_rot_start": recipes["rotation_start_cam_deg"].to_numpy(dtype=np.float64) / cam,
+        "rot_I_lim": recipes["current_limit_rot_A"].to_numpy(dtype=np.float64),
+        "t_end": np.full(len(cam), float(t_end_s)) if t_end_s is not None else 360.0 / cam,
+    }
+    off = float(getattr(cap, "engagement_offset_deg", 0.0))
+    per_draw = {
+        "alpha": dr["alpha"].to_numpy(dtype=np.float64),
+        "theta_eng": np.maximum(dr["engagement_angle_deg"].to_numpy(dtype=np.float64) + off, 0.0) * _DEG,
+    }
+    cols = {k: np.repeat(v, m) for k, v in per_recipe.items()}
+    cols.update({k: np.tile(v, len(cam)) for k, v in per_draw.items()})
+    if end_after_stop_s > 0.0 and m > 1:
+        cols["end_after_stop_s"] = np.tile(np.r_[0.0, np.full(m - 1, end_after_stop_s)], len(cam))
+    return RunMatrix(tuple(cols), np.stack(list(cols.values()), axis=1))
+
+
+def complete_early(ov: RunMatrix, chunk: _Chunk, samples: int,
+                   rerun: Callable[[RunMatrix], _Chunk]) -> tuple[np.ndarray, list[str | None]]:
+    """The outcomes of full runs from a batch of :func:`run_matrix` whose draws 1.. may
+    have ended early.
+
+    What an early end changes in a run's outcomes is only the peak vertical torque (the
+    lift after capping is not simulated; the spindle's outcomes are those of the full
+    run, see the core's ``end_after_stop_s``). The core ends a run early only when the
+    axes are independent, and then the vertical axis does not depend on the draw (alpha,
+    engagement angle): an early-ended draw's full run has the vertical trajectory of the
+    recipe's draw 0, which ran the whole cycle, so it takes draw 0's peak. Where draw 0
+    failed, the recipe's early-ended draws run again to the end of the cycle (rare).
+    """
+    vals, errs, steps = chunk
+    if "end_after_stop_s" not in ov.names:
+        return vals, errs
+    vals = vals.copy()
+    errs = list(errs)
+    j = OUTCOMES.index("peak_vert_torque_Nm")
+    n = len(steps)
+    if n % samples:
+        raise ValueError(f"{n} runs are not whole recipes of {samples} draws")
+    full = np.repeat(np.arange(0, n, samples), samples)
+    ok = np.array([e is None for e in errs])
+    with np.errstate(invalid="ignore"):
+        early = ok & ~np.isnan(steps) & (np.arange(n) != full) & ~(steps >= steps[full])
+    take = early & ok[full]
+    vals[take, j] = vals[full[take], j]
+    redo = np.flatnonzero(early & ~ok[full])
+    if len(redo):
+        sub = ov[redo]
+        k = sub.names.index("end_after_stop_s")
+        sub.values[:, k] = 0.0
+        rv, re, _ = rerun(sub)
+        vals[redo] = rv
+        for i, e in zip(redo, re, strict=True):
+            errs[i] = e
+    return vals, errs
+
+
+@dataclass(frozen=True, eq=False)
+class RunMatrix:
+    """Per-run overrides of core parameters: ``values[i, j]`` is parameter ``names[j]``
+    (SI, core names) of run i; the other parameters are those of the base run dict."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+
+    def __post_init__(self) -> None:
+        v = np.ascontiguousarray(self.values, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != len(self.names):
+            raise ValueError(f"values of shape {v.shape} for {len(self.names)} names")
+        object.__setattr__(self, "names", tuple(self.names))
+        object.__setattr__(self, "values", v)
+
+    def __len__(self) -> int:
+        return self.values.shape[0]
+
+    def __getitem__(self, rows: slice | np.ndarray) -> RunMatrix:
+        return RunMatrix(self.names, self.values[rows])
+
+    @classmethod
+    def from_dicts(cls, overrides: Sequence[Mapping[str, float]]) -> RunMatrix:
+        """From one dict per run, all with the same keys."""
+        names = tuple(overrides[0]) if len(overrides) else ()
+        if any(set(o) != set(names) for o in overrides):
+            raise ValueError("every override dict needs the same keys")
+        return cls(names, np.array([[float(o[k]) for k in names] for o in overrides], dtype=np.float64).reshape(len(overrides), len(names)))
+
+    def dicts(self) -> list[dict[str, float]]:
+        """One dict per run."""
+        return [dict(zip(self.names, map(float, row), strict=True)) for row in self.values]
+
+
+def run_chunk(base: Mapping[str, Any], overrides: RunMatrix | Sequence[Mapping[str, float]], fidelity: str,
+              threads: int | None) -> tuple[np.ndarray, list[str | None], np.ndarray]:
     """Run ``base`` with each override of core parameters, without traces.
 
-    The one function local batches and Dask tasks both execute. Returns an (n, len(OUTCOMES))
-    float64 array in the units of ``OUTCOMES`` (NaN for a run that raised) and the error
-    message of each run (None if it ran).
+    The one function local batches and Dask tasks both execute: one call of the core's
+    ``simulate_overrides`` (no run dict per run; the GIL is released while it runs).
+    ``overrides`` is a :class:`RunMatrix` (or one dict per run, with the same keys).
+    Returns an (n, len(OUTCOMES)) float64 array in the units of ``OUTCOMES`` (NaN for a
+    run that raised), the error message of each run (None if it ran), and the steps each
+    run simulated (NaN where it raised; fewer than a full run's when it ended early, see
+    ``end_after_stop_s``).
     """
     from capper_tune import _core
 
-    bp = base["params"]
-    runs = [{**base, "params": {**bp, **o}} for o in overrides]
-    raw = _core.simulate_batch(runs, fidelity, threads, False)
-    vals = np.full((len(raw), len(_OUT)), np.nan)
-    errs: list[str | None] = [None] * len(raw)
-    for i, r in enumerate(raw):
-        if isinstance(r, BaseException):
-            errs[i] = f"{type(r).__name__}: {r}"
-            continue
-        s = r["summary"]
-        vals[i] = [s[k] * f for _, k, f in _OUT]
-    return vals, errs
+    ov = overrides if isinstance(overrides, RunMatrix) else RunMatrix.from_dicts(overrides)
+    summ, exc = _core.simulate_overrides(dict(base), list(ov.names), ov.values, fidelity, threads)
+    vals = summ[:, _SUMMARY_COLS] * _SUMMARY_FACTORS
+    errs = [None if e is None else f"{type(e).__name__}: {e}" for e in exc]
+    return vals, errs, summ[:, _SUMMARY_STEPS]
 
 
 def _check_recipes(spec: SweepSpec, recipes: pd.DataFrame) -> None:
@@ -660,12 +782,16 @@ def _check_recipes(spec: SweepSpec, recipes: pd.DataFrame) -> None:
 # --------------------------------------------------------------------------------------
 
 
+#: what a batch gives back: outcomes, error messages, steps simulated (see run_chunk)
+_Chunk = tuple[np.ndarray, list[str | None], np.ndarray]
+
+
 class _LocalRunner:
     def __init__(self, base: dict[str, Any], fidelity: str, threads: int | None):
         self.base, self.fidelity, self.threads = base, fidelity, threads
         self.where = f"local, {threads or os.cpu_count()} core thread(s)"
 
-    def map(self, items: Iterable[tuple[int, list[dict[str, float]]]], window: int = 1) -> Iterator[tuple[int, tuple[np.ndarray, list[str | None]]]]:
+    def map(self, items: Iterable[tuple[int, RunMatrix]], window: int = 1) -> Iterator[tuple[int, _Chunk]]:
         for key, ov in items:
             yield key, run_chunk(self.base, ov, self.fidelity, self.threads)
 
@@ -674,8 +800,8 @@ class _LocalRunner:
 
 
 class _DaskRunner:
-    """Batches split into one task per worker thread; tasks carry only the override dicts,
-    the twin's base run dict is scattered to every worker once."""
+    """Batches split into one task per worker thread; tasks carry only the override
+    matrices, the twin's base run dict is scattered to every worker once."""
 
     def __init__(self, address: str, base: dict[str, Any], fidelity: str, threads: int | None):
         from dask.distributed import Client
@@ -697,17 +823,17 @@ class _DaskRunner:
         self.where = f"Dask {address}, {len(self.client.nthreads())} worker(s), {self.nthreads} thread(s)"
         self._inflight: deque[tuple[int, list[Any]]] = deque()
 
-    def _submit(self, ov: list[dict[str, float]]) -> list[Any]:
+    def _submit(self, ov: RunMatrix) -> list[Any]:
         k = min(self.nthreads, len(ov))
         bounds = np.linspace(0, len(ov), k + 1).round().astype(int)
         return [self.client.submit(run_chunk, self.base, ov[a:b], self.fidelity, self.threads, pure=False)
                 for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
 
-    def _gather(self, futs: list[Any]) -> tuple[np.ndarray, list[str | None]]:
+    def _gather(self, futs: list[Any]) -> _Chunk:
         parts = self.client.gather(futs)
-        return np.concatenate([p[0] for p in parts]), [e for p in parts for e in p[1]]
+        return np.concatenate([p[0] for p in parts]), [e for p in parts for e in p[1]], np.concatenate([p[2] for p in parts])
 
-    def map(self, items: Iterable[tuple[int, list[dict[str, float]]]], window: int = 1) -> Iterator[tuple[int, tuple[np.ndarray, list[str | None]]]]:
+    def map(self, items: Iterable[tuple[int, RunMatrix]], window: int = 1) -> Iterator[tuple[int, _Chunk]]:
         inflight = self._inflight
         for key, ov in items:
             inflight.append((key, self._submit(ov)))
@@ -947,6 +1073,7 @@ def run_sweep(
     inputs: Sequence[Path] = (),
     on_batch: Callable[[int], None] | None = None,
     log: Callable[[str], None] = print,
+    early_end: bool = True,
 ) -> SweepResult:
     """Run (or resume) a sweep; see the module docstring.
 
@@ -961,6 +1088,10 @@ def run_sweep(
     on_batch : called with the batch number after each batch is checkpointed (grid and
         sobol: its trials may still be being written; they are complete when run_sweep
         returns or raises)
+    early_end : end the runs of draws 1.. of each recipe :func:`early_end_s` after the
+        head has settled, and give them the vertical peak of the recipe's full draw 0
+        (see :func:`complete_early`); the outcomes are bit for bit those of full runs.
+        False runs every draw to the end of the cycle.
     """
     t0 = time.perf_counter()
     timings = {"twin_s": 0.0, "simulate_s": 0.0, "parquet_s": 0.0, "study_s": 0.0, "study_wait_s": 0.0}
@@ -1008,14 +1139,13 @@ def run_sweep(
     runner: _LocalRunner | _DaskRunner = _DaskRunner(scheduler, base, spec.fidelity, jobs) if scheduler else _LocalRunner(base, spec.fidelity, jobs)
     simulated = reused = 0
 
-    per_draw = [draw_overrides(a, e, twin.config.cap) for a, e in zip(dr["alpha"], dr["engagement_angle_deg"], strict=True)]
+    end_after = early_end_s(base) if early_end else 0.0
 
-    def overrides(rec: pd.DataFrame, slow: np.ndarray) -> list[dict[str, float]]:
-        ov: list[dict[str, float]] = []
-        for r, s in zip(rec.to_dict("records"), slow, strict=True):
-            co = core_overrides(r, s, t_end)
-            ov.extend({**co, **d} for d in per_draw)
-        return ov
+    def overrides(rec: pd.DataFrame, slow: np.ndarray) -> RunMatrix:
+        return run_matrix(rec, slow, dr, twin.config.cap, t_end, end_after)
+
+    def complete(ov: RunMatrix, chunk: _Chunk) -> tuple[np.ndarray, list[str | None]]:
+        return complete_early(ov, chunk, m, lambda o: run_chunk(base, o, spec.fidelity, jobs))
 
     try:
         if not ask:
@@ -1035,10 +1165,13 @@ def run_sweep(
             todo = [b for b in range(nb) if b not in set(done)]
             bar = tqdm(total=n * m, initial=reused, desc=f"sweep {spec.name}", unit="run", disable=not progress)
 
-            def items() -> Iterator[tuple[int, list[dict[str, float]]]]:
+            mats: dict[int, RunMatrix] = {}
+
+            def items() -> Iterator[tuple[int, RunMatrix]]:
                 for b in todo:
                     sl = slice(b * rpb, min((b + 1) * rpb, n))
-                    yield b, overrides(recipes.iloc[sl], slow[sl])
+                    mats[b] = overrides(recipes.iloc[sl], slow[sl])
+                    yield b, mats[b]
 
             # The study's trials are written by one background thread while the next batch
             # runs: the core releases the GIL, and optuna's RDB writes are CPU-bound ORM
@@ -1055,9 +1188,10 @@ def run_sweep(
 
             try:
                 ts = time.perf_counter()
-                for b, (vals, errs) in runner.map(items(), window=2):
-                    timings["simulate_s"] += time.perf_counter() - ts
+                for b, chunk in runner.map(items(), window=2):
                     rows = np.arange(b * rpb, min((b + 1) * rpb, n))
+                    vals, errs = complete(mats.pop(b), chunk)
+                    timings["simulate_s"] += time.perf_counter() - ts
                     ts = time.perf_counter()
                     part = _batch_frame(recipes, rows, dr, slow, vals, errs, spec.torque_window_Nm)
                     _write_part(parts / f"part-{b:05d}.parquet", part)
@@ -1079,7 +1213,8 @@ def run_sweep(
             for w in writes:
                 timings["study_s"] += w.result()
         else:
-            simulated, reused = _ask_tell(spec, twin, study, key, parts, runner, dr, overrides, have, timings, progress, on_batch)
+            simulated, reused = _ask_tell(spec, twin, study, key, parts, runner, dr, overrides, complete, have, timings,
+                                          progress, on_batch)
     finally:
         runner.close()
 
@@ -1105,7 +1240,8 @@ def run_sweep(
 
 
 def _ask_tell(spec: SweepSpec, twin: Twin, study: optuna.Study, key: str, parts: Path, runner: Any, dr: pd.DataFrame,
-              overrides: Callable[[pd.DataFrame, np.ndarray], list[dict[str, float]]], have: dict[int, int],
+              overrides: Callable[[pd.DataFrame, np.ndarray], RunMatrix],
+              complete: Callable[[RunMatrix, _Chunk], tuple[np.ndarray, list[str | None]]], have: dict[int, int],
               timings: dict[str, float], progress: bool, on_batch: Callable[[int], None] | None) -> tuple[int, int]:
     """optuna samplers: ask a batch of trials, run them, checkpoint, tell. On resume, part
     rows whose trial was never told are dropped (their trials were failed and re-enqueued
@@ -1129,7 +1265,7 @@ def _ask_tell(spec: SweepSpec, twin: Twin, study: optuna.Study, key: str, parts:
     simulated = 0
     bar = tqdm(total=spec.recipes * m, initial=count * m, desc=f"sweep {spec.name}", unit="run", disable=not progress)
 
-    def items() -> Iterator[tuple[int, list[dict[str, float]]]]:
+    def items() -> Iterator[tuple[int, RunMatrix]]:
         b = nb
         # runner.map(window=1) asks for the next batch only once the last one is told,
         # so ``count`` is up to date here
@@ -1149,16 +1285,18 @@ def _ask_tell(spec: SweepSpec, twin: Twin, study: optuna.Study, key: str, parts:
             rec.index = pd.RangeIndex(count, count + k)
             _check_recipes(spec, rec)
             slow = model_slowing(spec, twin, rec["slowing_torque_Nm"].to_numpy())
-            pending[b] = (trials, rec, slow)
-            yield b, overrides(rec, slow)
+            ov = overrides(rec, slow)
+            pending[b] = (trials, rec, slow, ov)
+            yield b, ov
             b += 1
 
-    pending: dict[int, tuple[list[optuna.trial.Trial], pd.DataFrame, np.ndarray]] = {}
+    pending: dict[int, tuple[list[optuna.trial.Trial], pd.DataFrame, np.ndarray, RunMatrix]] = {}
     try:
         ts = time.perf_counter()
-        for b, (vals, errs) in runner.map(items(), window=1):
+        for b, chunk in runner.map(items(), window=1):
+            trials, rec, slow, ov = pending.pop(b)
+            vals, errs = complete(ov, chunk)
             timings["simulate_s"] += time.perf_counter() - ts
-            trials, rec, slow = pending.pop(b)
             ts = time.perf_counter()
             part = _batch_frame(rec, rec.index.to_numpy(), dr, slow, vals, errs, spec.torque_window_Nm, trials=[t.number for t in trials])
             _write_part(parts / f"part-{b:05d}.parquet", part)

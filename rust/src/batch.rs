@@ -1,8 +1,8 @@
 //! Batches of runs on all cores (rayon). Results keep the input order, and every run is
 //! the same computation whatever the thread count, so outputs are bit-identical.
 
-use crate::error::CoreResult;
-use crate::model::{simulate, Fidelity, RunInputs, SimOutput};
+use crate::error::{CoreError, CoreResult};
+use crate::model::{simulate, Fidelity, RunInputs, SimOutput, Summary};
 use rayon::prelude::*;
 
 /// Runs every input with `threads` worker threads (None: all cores).
@@ -24,4 +24,54 @@ pub fn simulate_batch(
         Ok(pool) => pool.install(work),
         Err(_) => inputs.iter().map(|inp| simulate(inp, fidelity)).collect(),
     }
+}
+
+/// Runs one base input with per-run parameter overrides, summaries only.
+///
+/// `names` are core parameter names (see [`crate::params::PARAM_NAMES`]); `values` is
+/// row-major, `n_runs` rows of `names.len()` values. Run i is `base` with its parameters
+/// `names[j]` set to `values[i * names.len() + j]`: the same run as a full parameter set
+/// with those values. A name the core does not know, or a `values` length other than
+/// `n_runs * names.len()`, fails the whole call; a run whose parameters are out of range
+/// or that diverges gives its error in its place. Results keep the row order and are
+/// bit-identical whatever the thread count.
+pub fn simulate_overrides(
+    base: &RunInputs,
+    names: &[&str],
+    values: &[f64],
+    n_runs: usize,
+    fidelity: Fidelity,
+    threads: Option<usize>,
+) -> CoreResult<Vec<CoreResult<Summary>>> {
+    let mut probe = base.params.clone();
+    for name in names {
+        probe.set(name, 0.0)?;
+    }
+    let k = names.len();
+    if n_runs.checked_mul(k) != Some(values.len()) {
+        return Err(CoreError::InvalidTable {
+            name: "values".into(),
+            reason: format!(
+                "{} values for {n_runs} runs of {k} parameters",
+                values.len()
+            ),
+        });
+    }
+    let one = |i: usize| -> CoreResult<Summary> {
+        let mut inp = base.clone();
+        for (name, v) in names.iter().zip(&values[i * k..(i + 1) * k]) {
+            inp.params.set(name, *v)?;
+        }
+        simulate(&inp, fidelity).map(|out| out.summary)
+    };
+    let work = || (0..n_runs).into_par_iter().map(one).collect::<Vec<_>>();
+    Ok(
+        match rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.unwrap_or(0))
+            .build()
+        {
+            Ok(pool) => pool.install(work),
+            Err(_) => (0..n_runs).map(one).collect(),
+        },
+    )
 }

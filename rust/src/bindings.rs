@@ -4,9 +4,9 @@ use crate::batch;
 use crate::control::{design_speed_pi as so_design, SoDesign};
 use crate::effects::DATA_DRIVEN_FEATURES;
 use crate::error::CoreError;
-use crate::model::{self, Fidelity, RunInputs, SimOutput, OUTPUT_NAMES};
+use crate::model::{self, Fidelity, RunInputs, SimOutput, OUTPUT_NAMES, SUMMARY_NAMES};
 use crate::params::{Params, PARAM_NAMES};
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1};
+use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
@@ -169,6 +169,55 @@ fn simulate_batch<'py>(
     Ok(list)
 }
 
+/// simulate_overrides(base: dict, names: list[str], values: (n, k) array, fidelity,
+/// threads=None) -> (summaries: (n, len(SUMMARY_NAMES)) array, errors: list[Exception | None])
+///
+/// Run i is `base` with its parameters `names[j]` set to `values[i, j]`; summaries only
+/// (columns `SUMMARY_NAMES`, a row of NaN where the run failed, its exception in
+/// `errors`). The GIL is released while the runs go on all cores.
+#[pyfunction]
+#[pyo3(signature = (base, names, values, fidelity = "averaged", threads = None))]
+fn simulate_overrides<'py>(
+    py: Python<'py>,
+    base: PyRun<'py>,
+    names: Vec<String>,
+    values: PyReadonlyArray2<'py, f64>,
+    fidelity: &str,
+    threads: Option<usize>,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyList>)> {
+    let fid = Fidelity::parse(fidelity).map_err(to_py)?;
+    let inputs = to_inputs(&base)?;
+    let v = values.as_array();
+    let (n, k) = (v.nrows(), v.ncols());
+    if k != names.len() {
+        return Err(to_py(CoreError::InvalidTable {
+            name: "values".into(),
+            reason: format!("{k} columns for {} names", names.len()),
+        }));
+    }
+    // Row-major whatever the array's layout.
+    let flat: Vec<f64> = v.iter().copied().collect();
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    let results = py
+        .allow_threads(|| batch::simulate_overrides(&inputs, &names, &flat, n, fid, threads))
+        .map_err(to_py)?;
+    let m = SUMMARY_NAMES.len();
+    let mut out = numpy::ndarray::Array2::<f64>::from_elem((n, m), f64::NAN);
+    let errors = PyList::empty(py);
+    for (i, r) in results.into_iter().enumerate() {
+        match r {
+            Ok(s) => {
+                for (j, (_, x)) in s.pairs().into_iter().enumerate() {
+                    out[(i, j)] = x;
+                }
+                errors.append(py.None())?;
+            }
+            Err(e) => errors.append(to_py(e).value(py))?,
+        }
+    }
+    Ok((out.into_pyarray(py), errors))
+}
+
 /// design_speed_pi(k_t, inertia, pole_pairs, t_i, t_omega, k_i=1.0) -> (kp, ki)
 #[pyfunction]
 #[pyo3(signature = (k_t, inertia, pole_pairs, t_i, t_omega, k_i = 1.0))]
@@ -216,9 +265,11 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
     m.add_function(wrap_pyfunction!(simulate, m)?)?;
     m.add_function(wrap_pyfunction!(simulate_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(simulate_overrides, m)?)?;
     m.add_function(wrap_pyfunction!(design_speed_pi, m)?)?;
     m.add("OUTPUT_NAMES", OUTPUT_NAMES.to_vec())?;
     m.add("PARAM_NAMES", PARAM_NAMES.to_vec())?;
+    m.add("SUMMARY_NAMES", SUMMARY_NAMES.to_vec())?;
     m.add("DATA_DRIVEN_FEATURES", DATA_DRIVEN_FEATURES.to_vec())?;
     m.add("CoreException", py.get_type::<CoreException>())?;
     m.add(

@@ -81,6 +81,15 @@ const N_OUT: usize = 19;
 const REF_BLOCK: usize = 64;
 
 /// Scalar results of one run. NaN marks an event that did not happen.
+///
+/// A run ended early (`end_after_stop_s`, see [`crate::params::Params`]) has the same
+/// summary as the full run for everything of the spindle: its states are constant from
+/// the end on, so every later row repeats the last (final angle, stall, stop, closure and
+/// cycle times, closure torque, peak spindle torque, the events). Three fields differ:
+/// `peak_vert_torque_nm` and `max_vert_error_capping_m` cover the simulated part only
+/// (the lift after capping is not simulated; the vertical lane of a run is the same for
+/// every alpha and engagement angle, so one full run gives it), `steps` counts the steps
+/// simulated, and a divergence after the end is not seen.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Summary {
     pub final_wrap_angle_rad: f64,
@@ -130,6 +139,27 @@ impl Summary {
     }
 }
 
+/// The summary's keys, in the order of [`Summary::pairs`].
+pub const SUMMARY_NAMES: &[&str] = &[
+    "final_wrap_angle_rad",
+    "closure_time_s",
+    "closure_torque_Nm",
+    "t_contact_s",
+    "t_trigger_s",
+    "t_slowing_s",
+    "t_stop_s",
+    "cycle_time_s",
+    "peak_rot_torque_Nm",
+    "peak_vert_torque_Nm",
+    "slowing_torque_at_trigger_Nm",
+    "max_vert_error_capping_m",
+    "switching_freq_rot_hz",
+    "switching_freq_vert_hz",
+    "stalled",
+    "steps",
+    "wall_time_s",
+];
+
 /// Result of one run: row-major output table and the summary.
 #[derive(Debug, Clone)]
 pub struct SimOutput {
@@ -174,6 +204,11 @@ trait CurrentLoop {
     fn step(&mut self, iq_ref: Pair, theta_m: Pair, omega_m: Pair) -> (Pair, Pair);
     /// Leg toggles so far per axis.
     fn toggles(&self) -> [u64; 2];
+    /// The loop's state can become constant (a fixed point of the step), which the early
+    /// end (`end_after_stop_s`) needs; the hysteresis loop keeps switching.
+    const SETTLES: bool;
+    /// The rotational lane's state (compared step to step by the early end).
+    fn rot_state(&self) -> f64;
 }
 
 /// Ideal current loop: first-order lag i_q += (i_q,ref - i_q) a, a = 1 - exp(-dt/tau);
@@ -192,6 +227,11 @@ impl CurrentLoop for LagLoop {
     }
     fn toggles(&self) -> [u64; 2] {
         [0, 0]
+    }
+    const SETTLES: bool = true;
+    #[inline(always)]
+    fn rot_state(&self) -> f64 {
+        self.iq.rot()
     }
 }
 
@@ -314,6 +354,10 @@ impl CurrentLoop for HysteresisLoop {
     fn toggles(&self) -> [u64; 2] {
         self.neg_toggles.map(|n| n.wrapping_neg())
     }
+    const SETTLES: bool = false;
+    fn rot_state(&self) -> f64 {
+        f64::NAN
+    }
 }
 
 fn motor_params(p: &Params) -> (PmsmParams, PmsmParams) {
@@ -393,6 +437,17 @@ fn lag_coeff(dt: f64, tau: f64) -> f64 {
 /// give the same values.
 fn needs_effects(p: &Params, effects: &Effects) -> bool {
     !effects.all_off() || p.theta_eng != 0.0 || p.kt_scale != 1.0
+}
+
+/// Whether the two axes are independent of each other: no axial force (top_load_friction
+/// off: the force is 0 + 0 x compression = 0) and no data-driven term on the compression
+/// (which reads the head height). Then the spindle's lane never reads the vertical one,
+/// and the vertical lane never reads the spindle's.
+fn axes_independent(p: &Params, dd_coeffs: &[f64]) -> bool {
+    let i_comp = crate::effects::DATA_DRIVEN_FEATURES.len() - 1;
+    p.top_load_k == 0.0
+        && p.top_load_preload == 0.0
+        && dd_coeffs.get(i_comp).is_none_or(|c| *c == 0.0)
 }
 
 /// Sums of the mean channels over an output interval, as five pairs: [drive torque
@@ -517,10 +572,14 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
     let (alpha, t_noload) = (p.alpha, p.rot_t_noload);
     // [K_t,nom, K_t,vert]: the drive torque estimate and the vertical one, from i_q.
     let kt_est = Pair::new(p.rot_kt_nominal, kt_v);
-    let dist = |t: f64, th_r: f64| {
-        p.speed_dist_amp
-            * (TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th_r + p.speed_dist_phase).sin()
+    let dist_arg = |t: f64, th_r: f64| {
+        TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th_r + p.speed_dist_phase
     };
+    let dist = |t: f64, th_r: f64| p.speed_dist_amp * dist_arg(t, th_r).sin();
+    // The step's disturbance: the sine of the last argument is kept, and taken again
+    // when the argument repeats bit for bit (a held or not yet turning head under an
+    // angle-periodic disturbance), the same value without the sine on the step's chain.
+    let mut dist_last = (f64::NAN.to_bits(), 0.0f64);
     let phi_contact = cam.first_down_crossing(p.y_contact).ok_or_else(|| {
         CoreError::invalid(
             "y_contact",
@@ -584,6 +643,29 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
     let mut held_from = NEVER;
     let mut released = false;
 
+    // Early end (`end_after_stop_s`). The spindle lane is a fixed map of its own states
+    // when nothing else enters it: no event pending, no switch-off pending, no speed
+    // disturbance that reads the time (one with speed_dist_freq = 0 reads the head angle
+    // alone: TAU 0 t = 0; after a switch-off the controller it enters is off), the axes
+    // independent (so the vertical lane's motion does not enter), and a current loop
+    // that settles. Once one step leaves
+    // every state of that lane bit for bit unchanged, it never changes again: the rows
+    // from then on repeat, and the run ends `end_after_stop_s` later, on a row. The test
+    // runs on the steps that end a row only: it compares the states with those of the
+    // step before.
+    let early_steps = (p.end_after_stop_s / dt).ceil();
+    let dist_in_time = DIST && p.speed_dist_freq != 0.0;
+    let early = p.end_after_stop_s > 0.0
+        && L::SETTLES
+        && axes_independent(p, &inp.dd_coeffs)
+        && early_steps < n as f64;
+    let early_steps = if early { early_steps as i64 } else { NEVER };
+    let out_every_k = out_every as i64;
+    // The step the run ends on (a row), once the lane has settled.
+    let mut k_end = NEVER;
+    let mut settled_from = [0u64; 7];
+    let mut steps_done = n;
+
     let mut data = vec![0.0; n_rows * N_OUT];
     let mut rows = data.chunks_exact_mut(N_OUT);
     // The first row (k = 0) shows the initial state.
@@ -642,6 +724,17 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
     let mut y_ref_blk = [0.0f64; REF_BLOCK];
     let mut ref_i = REF_BLOCK;
     for k in 1..=n {
+        if early && k_end == NEVER && until_out == 1 {
+            settled_from = lane_bits([
+                om_ref,
+                pi.integ.rot(),
+                cl.rot_state(),
+                th.rot(),
+                om.rot(),
+                tq_f1,
+                tq_f2,
+            ]);
+        }
         // --- rotational reference generator: events ---
         if k == next_event {
             if k == k_rot {
@@ -700,7 +793,11 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
         ref_i += 1;
         let om_e_ref_v = kpp_v * (y_ref * inv_s_screw - th.vert());
         let om_meas = if DIST {
-            om.rot() + dist(k as f64 * dt, th.rot())
+            let arg = dist_arg(k as f64 * dt, th.rot());
+            if arg.to_bits() != dist_last.0 {
+                dist_last = (arg.to_bits(), p.speed_dist_amp * arg.sin());
+            }
+            om.rot() + dist_last.1
         } else {
             om.rot()
         };
@@ -837,8 +934,44 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
                 0.0
             };
             emit(k, out_every as f64, acc.take(), th, om, y_ref, wrap, om_ref)?;
+            if early {
+                if k == k_end {
+                    steps_done = k;
+                    break;
+                }
+                if k_end == NEVER
+                    && next_event == NEVER
+                    && !(slowed && !released && release_steps != NEVER)
+                    && (!dist_in_time || released)
+                    && lane_bits([
+                        om_ref,
+                        pi.integ.rot(),
+                        cl.rot_state(),
+                        th.rot(),
+                        om.rot(),
+                        tq_f1,
+                        tq_f2,
+                    ]) == settled_from
+                {
+                    // The first row at least `end_after_stop_s` on (at most the last step).
+                    let k_e = k.saturating_add(early_steps);
+                    k_end = k_e
+                        .div_euclid(out_every_k)
+                        .saturating_add(i64::from(k_e.rem_euclid(out_every_k) != 0))
+                        .saturating_mul(out_every_k)
+                        .min(n);
+                }
+            }
         }
     }
+    // An early end keeps the rows up to its last one.
+    let n_rows = if steps_done < n {
+        let rows = (steps_done / out_every_k) as usize + 1;
+        data.truncate(rows * N_OUT);
+        rows
+    } else {
+        n_rows
+    };
 
     let toggles = cl.toggles();
     let mut out = SimOutput {
@@ -861,13 +994,19 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
             switching_freq_rot_hz: toggles[0] as f64 / (6.0 * p.t_end),
             switching_freq_vert_hz: toggles[1] as f64 / (6.0 * p.t_end),
             stalled: 0.0,
-            steps: n_steps as f64,
+            steps: steps_done as f64,
             wall_time_s: 0.0,
         },
     };
     summarise(&mut out, p, t_contact);
     out.summary.wall_time_s = wall.elapsed().as_secs_f64();
     Ok(out)
+}
+
+/// The bits of the spindle lane's states, for an exact comparison.
+#[inline(always)]
+fn lane_bits(x: [f64; 7]) -> [u64; 7] {
+    x.map(f64::to_bits)
 }
 
 /// A step index no run reaches.

@@ -146,6 +146,16 @@ params! {
     /// spindle drive is disabled (speed and i_q references 0) [s]; 0 keeps the seed's
     /// reference, which never returns to zero.
     stall_release: "stall_release" = 0.0, NonNeg;
+    /// Early end of a run [s]: once the spindle axis has settled for good after the head
+    /// stopped (its whole state unchanged from one step to the next, no event pending),
+    /// the run ends this long later instead of at `t_end`. 0 (the default) runs to
+    /// `t_end`. It must be 0 or at least 0.03 s + 2 out_dt, so that the closure-torque
+    /// plateau and the stall test of the summary see the same rows as a full run. Only
+    /// the averaged fidelity settles, and only without the speed disturbance and with
+    /// the spindle independent of the vertical axis (no top_load_friction, no
+    /// data-driven compression term); otherwise the run goes to `t_end`. What an ended
+    /// run's summary covers is documented on [`crate::model::Summary`].
+    end_after_stop_s: "end_after_stop_s" = 0.0, NonNeg;
     /// Effect top_load_friction: axial stiffness of the head-cap compliance [N/m].
     top_load_k: "top_load_k" = 0.0, NonNeg;
     /// Effect top_load_friction: friction coefficient times effective radius [m].
@@ -204,6 +214,19 @@ impl Params {
         Ok(p)
     }
 
+    /// Sets one parameter by its name (no range check: [`Params::validate`] does that).
+    pub fn set(&mut self, name: &str, value: f64) -> CoreResult<()> {
+        match self.slot(name) {
+            Some(slot) => {
+                *slot = value;
+                Ok(())
+            }
+            None => Err(CoreError::UnknownParameter {
+                name: name.to_string(),
+            }),
+        }
+    }
+
     /// Range checks on every parameter, then the cross-parameter checks.
     pub fn validate(&self) -> CoreResult<()> {
         for ((name, v), check) in PARAM_NAMES.iter().zip(self.values()).zip(CHECKS) {
@@ -241,6 +264,13 @@ impl Params {
                 "out_dt",
                 self.out_dt,
                 "too many output rows for t_end (max 5e6)",
+            ));
+        }
+        if self.end_after_stop_s != 0.0 && self.end_after_stop_s < 0.03 + 2.0 * self.out_dt {
+            return Err(CoreError::invalid(
+                "end_after_stop_s",
+                self.end_after_stop_s,
+                "must be 0 (off) or >= 0.03 s + 2 out_dt",
             ));
         }
         if self.omega_closure > self.omega_head {
