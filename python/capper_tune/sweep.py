@@ -977,10 +977,64 @@ def _add_trials(study: optuna.Study, spec: SweepSpec, key: str, part: pd.DataFra
         params = {p.name: float(np.clip(row[p.name], p.low, p.high)) for p in spec.swept}
         trials.append(optuna.trial.create_trial(params=params, distributions=dists, values=_values(row, spec),
                                                 user_attrs=_trial_attrs(row, key), system_attrs=_constraint_attr(row)))
-    study.add_trials(trials)
+    _store_trials(study, trials)
     for r in st["recipe"]:
         have[int(r)] = -1  # recorded; run_sweep reads the trial numbers back at the end
     return len(trials)
+
+
+def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial]) -> None:
+    """``study.add_trials(trials)`` for finished trials, in one transaction on an RDB
+    storage.
+
+    optuna's RDB storage writes a trial's every parameter, value and attribute in a
+    query and an upsert of its own, about 50 ms of ORM work per sweep trial, which on
+    SQLite cost more than the runs themselves. Here the rows are built from optuna's
+    own table models and added in one session: the same rows (the trial numbers counted
+    in the same locked transaction, the parameter distributions checked against the
+    study's), one flush. Other storages (journal, in-memory) take ``add_trials``.
+    """
+    backend = getattr(study._storage, "_backend", study._storage)
+    if not isinstance(backend, optuna.storages.RDBStorage) or not trials:
+        study.add_trials(trials)
+        return
+    import datetime
+    import json
+
+    from optuna.storages._rdb import models
+    from optuna.storages._rdb.storage import _create_scoped_session
+
+    sid = study._study_id
+    with _create_scoped_session(backend.scoped_session) as session:
+        models.StudyModel.find_or_raise_by_id(sid, session, for_update=True)
+        number = session.query(models.TrialModel).filter(models.TrialModel.study_id == sid).count()
+        for name, dist in trials[0].distributions.items():
+            prev = (session.query(models.TrialParamModel).join(models.TrialModel)
+                    .filter(models.TrialModel.study_id == sid, models.TrialParamModel.param_name == name).first())
+            if prev is not None:
+                optuna.distributions.check_distribution_compatibility(
+                    optuna.distributions.json_to_distribution(prev.distribution_json), dist)
+        rows = []
+        for t in trials:
+            if not t.state.is_finished() or t.intermediate_values:
+                raise ValueError("only finished trials without intermediate values")
+            tm = models.TrialModel(study_id=sid, number=number, state=t.state)
+            number += 1
+            tm.datetime_start = t.datetime_start or datetime.datetime.now()
+            tm.datetime_complete = t.datetime_complete or datetime.datetime.now()
+            for j, v in enumerate(t.values or []):
+                stored, kind = models.TrialValueModel.value_to_stored_repr(v)
+                tm.values.append(models.TrialValueModel(objective=j, value=stored, value_type=kind))
+            for name, v in t.params.items():
+                dist = t.distributions[name]
+                tm.params.append(models.TrialParamModel(param_name=name, param_value=dist.to_internal_repr(v),
+                                                        distribution_json=optuna.distributions.distribution_to_json(dist)))
+            for k, v in t.user_attrs.items():
+                tm.user_attributes.append(models.TrialUserAttributeModel(key=k, value_json=json.dumps(v)))
+            for k, v in t.system_attrs.items():
+                tm.system_attributes.append(models.TrialSystemAttributeModel(key=k, value_json=json.dumps(v)))
+            rows.append(tm)
+        session.add_all(rows)
 
 
 # --------------------------------------------------------------------------------------
