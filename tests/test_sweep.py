@@ -182,6 +182,26 @@ def test_core_overrides_equal_config_replace(twin):
             assert got["theta_eng"] > 0.0 and got["alpha"] == alpha
 
 
+def test_run_matrix_equals_the_run_dicts(twin):
+    """The vectorised run matrix holds exactly the numbers of core_overrides + draw_overrides,
+    recipe-major, and the early end on every draw but each recipe's first."""
+    spec = sw.load_spec().with_overrides(recipes=5, samples=4)
+    rec = sw.recipe_table(spec, twin)
+    slow = sw.model_slowing(spec, twin, rec["slowing_torque_Nm"].to_numpy())
+    dr = sw.draws(spec, twin)
+    t_end = twin.config.model.t_end_s
+    per_draw = [sw.draw_overrides(a, e, twin.config.cap) for a, e in zip(dr["alpha"], dr["engagement_angle_deg"], strict=True)]
+    want = [{**sw.core_overrides(r, s, t_end), **d} for r, s in zip(rec.to_dict("records"), slow, strict=True) for d in per_draw]
+    assert sw.run_matrix(rec, slow, dr, twin.config.cap, t_end).dicts() == want
+    early = sw.run_matrix(rec, slow, dr, twin.config.cap, t_end, 0.04)
+    assert [{k: v for k, v in d.items() if k != "end_after_stop_s"} for d in early.dicts()] == want
+    assert early.values[:, early.names.index("end_after_stop_s")].tolist() == [0.0, 0.04, 0.04, 0.04] * 5
+    assert len(early) == 20 and early[4:8].dicts() == early.dicts()[4:8]
+    assert sw.RunMatrix.from_dicts(want).dicts() == want
+    one = sw.run_matrix(rec, slow, dr.iloc[:1], twin.config.cap, t_end, 0.04)
+    assert "end_after_stop_s" not in one.names  # one draw: it runs the whole cycle
+
+
 def test_draws_follow_the_tester_spread(twin):
     s = sw.SweepSpec(params=(sw.ParamRange("head_speed_rpm", 200.0, 400.0),), samples=4000, seed=1)
     d = sw.draws(s, twin)
@@ -253,6 +273,56 @@ def test_small_sweep_parquet_study_report(tmp_path, lab, storage, twin, monkeypa
         assert cyc == sorted(cyc)
     paths = sw.sweep_plots(res, tmp_path / "plots")
     assert [p.name for p in paths] == ["pareto.png", "effects.png"] and all(p.stat().st_size > 10_000 for p in paths)
+
+
+def test_early_end_sweep_equals_full_runs(tmp_path, lab, storage, twin, monkeypatch):
+    """Ending draws 1.. of each recipe soon after the stop (and taking draw 0's vertical
+    peak) gives the parquet of a sweep that runs every draw to the end, bit for bit."""
+    spec = sw.load_spec(small_spec(tmp_path, recipes=8, samples=4, batch_runs=16))
+    steps: list[np.ndarray] = []
+    real = sw.run_chunk
+
+    def recording(base, overrides, fidelity, threads):
+        out = real(base, overrides, fidelity, threads)
+        steps.append(out[2])
+        return out
+
+    monkeypatch.setattr(sw, "run_chunk", recording)
+    early = sw.run_sweep(spec, lab, twin=twin, storage=storage, study_name="t-early", out=tmp_path / "e" / "runs.parquet", progress=False)
+    st = np.concatenate(steps).reshape(-1, 4)
+    assert (st[:, 1:] < st[:, :1]).mean() > 0.8, "most draws 1.. end early"
+    assert (st[:, 0] == st.max()).all(), "draw 0 runs the whole cycle"
+    steps.clear()
+    full = sw.run_sweep(spec, lab, twin=twin, storage=storage, study_name="t-noearly", out=tmp_path / "f" / "runs.parquet",
+                        progress=False, early_end=False)
+    assert (np.concatenate(steps) == np.concatenate(steps)[0]).all(), "every run to the end"
+    pd.testing.assert_frame_equal(early.frame, full.frame, check_exact=True)
+    pd.testing.assert_frame_equal(early.recipes.drop(columns="trial"), full.recipes.drop(columns="trial"), check_exact=True)
+
+
+def test_complete_early_reruns_a_recipe_whose_full_draw_failed():
+    """Draw 0 failed: its recipe's early-ended draws run again to the end; a recipe whose
+    draw 0 ran takes draw 0's vertical peak on its early-ended draws only."""
+    names = ("alpha", "end_after_stop_s")
+    ov = sw.RunMatrix(names, np.array([[1.0, 0.0], [1.1, 0.04], [1.2, 0.04], [1.3, 0.0], [1.4, 0.04], [1.5, 0.04]]))
+    j = sw.OUTCOMES.index("peak_vert_torque_Nm")
+    vals = np.arange(6 * len(sw.OUTCOMES), dtype=np.float64).reshape(6, -1)
+    vals[0] = np.nan
+    errs: list[str | None] = ["DivergedError: boom", None, "InvalidParameterError: x", None, None, None]
+    steps = np.array([np.nan, 900.0, np.nan, 1000.0, 600.0, 1000.0])
+    calls = []
+
+    def rerun(sub):
+        calls.append(sub)
+        return np.full((len(sub), len(sw.OUTCOMES)), -1.0), ["again"] * len(sub), np.full(len(sub), 1000.0)
+
+    v, e = sw.complete_early(ov, (vals, errs, steps), 3, rerun)
+    assert len(calls) == 1 and calls[0].dicts() == [{"alpha": 1.1, "end_after_stop_s": 0.0}]
+    assert (v[1] == -1.0).all() and e[1] == "again"
+    assert e[2] == "InvalidParameterError: x" and np.isnan(v[0]).all()  # failed early: as in the full run
+    assert v[4, j] == vals[3, j] and v[5, j] == vals[5, j]  # only the early-ended draw takes draw 0's peak
+    assert np.array_equal(np.delete(v[3:], j, axis=1), np.delete(vals[3:], j, axis=1))
+    assert ov.values[1, 1] == 0.04  # the caller's matrix is left as it was
 
 
 def test_resume_skips_finished_batches_and_equals_uninterrupted(tmp_path, lab, storage, twin, monkeypatch):

@@ -644,15 +644,22 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
     let mut released = false;
 
     // Early end (`end_after_stop_s`). The spindle lane is a fixed map of its own states
-    // when nothing else enters it: no event pending, no switch-off pending, no speed
-    // disturbance that reads the time (one with speed_dist_freq = 0 reads the head angle
-    // alone: TAU 0 t = 0; after a switch-off the controller it enters is off), the axes
-    // independent (so the vertical lane's motion does not enter), and a current loop
-    // that settles. Once one step leaves
-    // every state of that lane bit for bit unchanged, it never changes again: the rows
-    // from then on repeat, and the run ends `end_after_stop_s` later, on a row. The test
-    // runs on the steps that end a row only: it compares the states with those of the
-    // step before.
+    // when nothing else enters it: no event pending, no speed disturbance that reads the
+    // time (one with speed_dist_freq = 0 reads the head angle alone: TAU 0 t = 0; after a
+    // switch-off the controller it enters is off), the axes independent (so the vertical
+    // lane's motion does not enter), and a current loop that settles. Once one step
+    // leaves every state of that lane bit for bit unchanged, it never changes again: the
+    // rows from then on repeat, and the run ends `end_after_stop_s` later, on a row. The
+    // test runs on the steps that end a row only: it compares the states with those of
+    // the step before.
+    //
+    // A drive switch-off still pending (`stall_release`) changes nothing the summary
+    // reads. It comes to a head held for the whole delay, so with the motor torque at
+    // most the resistant torque; after it the current reference is 0, so i_q, the motor
+    // torques and the held load decay monotonically (in magnitude, keeping their sign)
+    // from their settled values while the head stays held: the angle stays, the plateau
+    // takes no row with a zero current reference, and no later row exceeds the settled
+    // ones that the peaks and the closure torque's fallback (the peak held load) saw.
     let early_steps = (p.end_after_stop_s / dt).ceil();
     let dist_in_time = DIST && p.speed_dist_freq != 0.0;
     let early = p.end_after_stop_s > 0.0
@@ -941,7 +948,6 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
                 }
                 if k_end == NEVER
                     && next_event == NEVER
-                    && !(slowed && !released && release_steps != NEVER)
                     && (!dist_in_time || released)
                     && lane_bits([
                         om_ref,

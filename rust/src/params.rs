@@ -333,6 +333,34 @@ mod tests {
     }
 
     #[test]
+    fn early_end_is_off_or_long_enough() {
+        let mut p = Params::with_defaults();
+        p.out_dt = 1.0e-3;
+        for (v, ok) in [
+            (0.0, true),
+            (0.032, true),
+            (0.5, true),
+            (0.031, false),
+            (0.01, false),
+        ] {
+            p.end_after_stop_s = v;
+            let r = p.validate();
+            match r {
+                Err(CoreError::InvalidParameter { ref name, .. }) if name == "end_after_stop_s" => {
+                    assert!(!ok, "{v} refused")
+                }
+                // the other (required) parameters are NaN here: any other error is theirs
+                _ => assert!(ok, "{v} accepted: {r:?}"),
+            }
+        }
+        assert!(p.set("end_after_stop_s", 0.04).is_ok() && p.end_after_stop_s == 0.04);
+        assert!(matches!(
+            p.set("end_after_stop", 0.04),
+            Err(CoreError::UnknownParameter { .. })
+        ));
+    }
+
+    #[test]
     fn names_are_unique() {
         let mut v: Vec<_> = PARAM_NAMES.to_vec();
         v.sort();
