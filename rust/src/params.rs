@@ -335,7 +335,12 @@ mod tests {
     #[test]
     fn early_end_is_off_or_long_enough() {
         let mut p = Params::with_defaults();
-        p.out_dt = 1.0e-3;
+        for (i, name) in PARAM_NAMES.iter().enumerate() {
+            if DEFAULTS[i].is_nan() {
+                p.set(name, 1.0).unwrap();
+            }
+        }
+        (p.dt, p.t_end, p.out_dt, p.omega_closure) = (1.0e-4, 2.0, 1.0e-3, 0.5);
         for (v, ok) in [
             (0.0, true),
             (0.032, true),
@@ -344,13 +349,12 @@ mod tests {
             (0.01, false),
         ] {
             p.end_after_stop_s = v;
-            let r = p.validate();
-            match r {
-                Err(CoreError::InvalidParameter { ref name, .. }) if name == "end_after_stop_s" => {
-                    assert!(!ok, "{v} refused")
+            match p.validate() {
+                Ok(()) => assert!(ok, "{v} accepted"),
+                Err(CoreError::InvalidParameter { name, .. }) => {
+                    assert!(!ok && name == "end_after_stop_s", "{v} refused as {name}")
                 }
-                // the other (required) parameters are NaN here: any other error is theirs
-                _ => assert!(ok, "{v} accepted: {r:?}"),
+                Err(e) => panic!("{e}"),
             }
         }
         assert!(p.set("end_after_stop_s", 0.04).is_ok() && p.end_after_stop_s == 0.04);
