@@ -8,7 +8,9 @@ Measured side by side in one run, each as the median of ``--reps`` repetitions:
 
 1. switching fidelity, the test-6 cycle (2 s, dt = 1 us): wall per cycle, ns per
    dual-axis step (target <= 40 ns, i.e. <= 80 ms per cycle);
-2. averaged fidelity, the test-6 cycle (dt = 50 us): wall per cycle (target <= 1 ms);
+2. averaged fidelity, the test-6 cycle (dt = 50 us): wall per cycle (target <= 1 ms),
+   and the same run ended 40 ms after the head settles (``end_after_stop_s``, what the
+   sweep runs; not the cycle figure's target);
 3. the plain-Python reference (``capper_tune.reference``) against the core on the same
    short switching window (target: core >= 200x faster);
 4. ``simulate_batch`` of ``--batch`` averaged test-6 variants at threads = 1 and 2
@@ -83,6 +85,18 @@ def bench(reps: int, n_batch: int, window_ms: float) -> dict[str, float]:
     fig["averaged_cycle_python_ms"] = 1e3 * py_wall
     fig["averaged_cycle_core_ms"] = 1e3 * statistics.median(core_walls)
     fig["averaged_steps"] = float(r.summary["steps"])
+    run = cfg.to_core("averaged")
+    run = {**run, "params": {**run["params"], "end_after_stop_s": 0.04}}
+    early_walls = []
+
+    def av_early() -> Any:
+        s = _core.simulate(run, "averaged", False)["summary"]
+        early_walls.append(s["wall_time_s"])
+        return s
+
+    _, s = _median_timed(av_early, max(reps, 20))
+    fig["averaged_early_core_ms"] = 1e3 * statistics.median(early_walls)
+    fig["averaged_early_steps"] = float(s["steps"])
 
     # 3. reference vs core on the same short switching window (out_dt = 10 us)
     t_w = window_ms * 1e-3
@@ -134,6 +148,8 @@ def _table(fig: dict[str, float], n_batch: int) -> str:
         ("averaged, test-6 cycle (core)", f"{fig['averaged_cycle_core_ms']:.3f} ms", "<= 1 ms",
          ok(fig["averaged_cycle_core_ms"] <= 1)),
         ("averaged, test-6 cycle (python)", f"{fig['averaged_cycle_python_ms']:.3f} ms", "", ""),
+        (f"averaged, ended 40 ms after settling ({fig['averaged_early_steps']:.0f} of {fig['averaged_steps']:.0f} steps)",
+         f"{fig['averaged_early_core_ms']:.3f} ms", "", ""),
         (f"reference, {fig['window_ms']:g} ms switching window", f"{fig['reference_window_s']:.3f} s", "", ""),
         ("core, same window (core / python)",
          f"{fig['core_window_core_ms']:.3f} / {fig['core_window_python_ms']:.3f} ms", "", ""),

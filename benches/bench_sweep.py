@@ -7,9 +7,11 @@ Run from the repository root, with the extension built in release mode::
 Measured side by side in one run, each as the median of ``--reps`` repetitions, on the
 bundled lab's test-6 twin and the default spec's ranges (sobol, averaged):
 
-1. the core alone: ``sweep.run_chunk`` over the same ``--runs`` run dicts on all local
-   cores (the ceiling the sweep can reach);
-2. an end-to-end sweep of ``--runs`` runs (``run_sweep``: run dicts, core batches, parquet
+1. the core alone: ``sweep.run_chunk`` over the sweep's ``--runs`` runs (its run
+   matrices: draws 1.. of each recipe ended early, ``end_after_stop_s``) on all local
+   cores, batches of 1024 (the ceiling the sweep can reach); and the same runs all to the
+   end of the cycle (what the sweep ran before the early end);
+2. an end-to-end sweep of ``--runs`` runs (``run_sweep``: run matrices, core batches, parquet
    parts and the final parquet, one optuna trial per recipe in a fresh SQLite storage),
    runs/s (target >= 1,000 runs/s on 2 cores), with the time split into simulate / parquet
    / study (the study is written in a background thread while the next batch runs;
@@ -70,21 +72,22 @@ def bench(reps: int, runs: int, big: int, samples: int) -> dict[str, float]:
         fig["recipes"] = float(spec.n_recipes)
         fig["samples"] = float(spec.samples)
 
-        # 1. the core alone, on the same run dicts
+        # 1. the core alone, on the sweep's run matrices
         base = twin.config.to_core("averaged")
         rec = sw.recipe_table(spec, twin)
         slow = sw.model_slowing(spec, twin, rec["slowing_torque_Nm"].to_numpy())
         dr = sw.draws(spec, twin)
-        per_draw = [sw.draw_overrides(a, e, twin.config.cap) for a, e in zip(dr["alpha"], dr["engagement_angle_deg"], strict=True)]
-        ov = [{**sw.core_overrides(r, s), **d} for r, s in zip(rec.to_dict("records"), slow, strict=True) for d in per_draw]
-        sw.run_chunk(base, ov[:256], "averaged", None)  # warm-up
-        times = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            for i in range(0, len(ov), 1024):
-                sw.run_chunk(base, ov[i:i + 1024], "averaged", None)
-            times.append(time.perf_counter() - t0)
-        fig["core_runs_per_s"] = n_runs / _median(times)
+        t_end = twin.config.model.t_end_s
+        for kind, end in (("core", sw.early_end_s(base)), ("core_full", 0.0)):
+            ov = sw.run_matrix(rec, slow, dr, twin.config.cap, t_end, end)
+            sw.run_chunk(base, ov[:256], "averaged", None)  # warm-up
+            times = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                for i in range(0, len(ov), 1024):
+                    sw.run_chunk(base, ov[i:i + 1024], "averaged", None)
+                times.append(time.perf_counter() - t0)
+            fig[f"{kind}_runs_per_s"] = n_runs / _median(times)
 
         def timed(kind: str, spec: sw.SweepSpec, storage_of: Any, scheduler: str | None = None) -> None:
             tot, sim, pq, st, wt = [], [], [], [], []
@@ -140,7 +143,9 @@ def _table(fig: dict[str, float]) -> str:
                 f" (waited {fig[f'{k}_study_wait_s']:.1f}) s")
 
     rows = [
-        (f"core alone, {n} runs", f"{fig['core_runs_per_s']:.0f} runs/s", ">= 1000", ok(fig["core_runs_per_s"] >= 1000), ""),
+        (f"core alone, {n} runs (the sweep's, early end)", f"{fig['core_runs_per_s']:.0f} runs/s", ">= 1000",
+         ok(fig["core_runs_per_s"] >= 1000), ""),
+        (f"core alone, {n} runs to the end of the cycle", f"{fig['core_full_runs_per_s']:.0f} runs/s", "", "", ""),
         (f"sweep {n} runs, sqlite study", f"{fig['sweep_sqlite_runs_per_s']:.0f} runs/s", ">= 1000",
          ok(fig["sweep_sqlite_runs_per_s"] >= 1000), split("sweep_sqlite")),
         (f"sweep {n} runs, journal study", f"{fig['sweep_journal_runs_per_s']:.0f} runs/s", ">= 1000",

@@ -12,11 +12,17 @@ number of recipes and of Monte Carlo draws per recipe, objectives and a seed.
   random numbers, so recipes differ by their settings, not by their luck): alpha ~ normal
   around the fitted alpha with the tester's relative spread, the thread-engagement angle
   uniform over one thread turn.
-- **Runs.** Batches of about ``batch_runs`` runs go through the core's ``simulate_batch``
-  without traces, on all local cores or, with ``--scheduler``, as tasks of a Dask
-  cluster. Each run's core dict is the twin's one ``to_core()`` dict with the few recipe and
-  draw parameters overridden (:func:`core_overrides`), which is what ``Config.replace(...)
-  .to_core()`` gives, at a fraction of the cost.
+- **Runs.** Batches of about ``batch_runs`` runs go through the core's
+  ``simulate_overrides`` without traces, on all local cores or, with ``--scheduler``, as
+  tasks of a Dask cluster: the twin's one ``to_core()`` dict and a matrix of the few recipe
+  and draw parameters each run overrides (:func:`run_matrix`, the numbers of
+  :func:`core_overrides` and :func:`draw_overrides`, which is what ``Config.replace(...)
+  .to_core()`` gives), no run dict per run.
+- **Early end.** The core ends draws 1.. of each recipe :func:`early_end_s` after the head
+  has settled for good (``end_after_stop_s``) instead of simulating the lift after
+  capping; draw 0 runs the whole cycle and gives its recipe's draws the peak vertical
+  torque, which does not depend on the draw (:func:`complete_early`). Every outcome is bit
+  for bit that of full runs (``run_sweep(..., early_end=False)`` runs them all).
 - **Checkpoints.** Every finished batch is written as a parquet part in
   ``<out>.parts/<key>/``, ``key`` a hash of the effective spec and the twin. A re-run with
   the same key skips the finished parts; the final parquet is assembled from them.
