@@ -23,6 +23,7 @@ CASES = {
     "slowing_latency": ("slowing_latency", {"delay_s": 0.012}),
     "viscous_friction": ("viscous_friction", {"b_Nms_per_rad": 0.006}),
     "coulomb_friction": ("coulomb_friction", {"torque_Nm": 0.12}),
+    "top_load_friction": ("top_load_friction", {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}),
 }
 
 
@@ -52,7 +53,19 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
              "vertical_position_rms_mm": 0.1, "speed_rms_rpm": 5.0}
     total = {w: sum(rep["summary"]["all"][w][k] / s for k, s in scale.items()) for w in ("before", "after")}
     assert total["after"] < total["before"], total
-    # the fitted effect parameters are of the planted size (same order of magnitude)
+    if effect == "top_load_friction":
+        # the axial reaction on the vertical axis confirms it: that channel's residual drops
+        vt = {w: np.mean([r["vert_torque_rms_Nm"][w] for r in rep["tests"]]) for w in ("before", "after")}
+        assert vt["after"] < 0.5 * vt["before"], vt
+        # and the force read off that channel pins the top load's own parameters
+        for k, v in params.items():
+            assert abs(acc["params"][k] / v - 1.0) < 0.25, (k, acc["params"][k], v)
+    # the fitted effect is of the planted size (same order of magnitude). For the latency
+    # that is the total lag: on the rising torque a first-order filter of time constant tau
+    # lags by tau, so a delay and a filter trade against each other on one test.
+    fitted = dict(acc["params"])
+    if effect == "slowing_latency":
+        fitted = {"delay_s": fitted["delay_s"] + fitted["filter_s"]}
     for k, v in params.items():
-        assert np.isfinite(acc["params"][k])
-        assert 0.2 * v <= acc["params"][k] <= 5.0 * v, (k, acc["params"][k], v)
+        assert np.isfinite(fitted[k])
+        assert 0.2 * v <= fitted[k] <= 5.0 * v, (k, fitted[k], v)

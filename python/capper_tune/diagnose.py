@@ -29,10 +29,13 @@
    regression (scikit-learn LassoCV) of the reference test's torque residual on features
    of the measured signals, after which the base parameters are refitted around it.
 4. **Evidence.** A candidate is scored on the tests it was *not* fitted on: evidence =
-   1 - (1 + L_cand) / (1 + L_cur), the relative drop of the typical held-out loss, where
+   1 - (1 + L_cand) / (1 + L_null), the relative drop of the typical held-out loss, where
    L is the geometric mean of (1 + loss) over the held-out tests, minus 1 (per-test loss
-   ratios: no single test far off the scale, or flipping regime, decides). It must also
-   win on an information criterion: delta-BIC = BIC(candidate) - BIC(current) from the
+   ratios: no single test far off the scale, or flipping regime, decides). The null is
+   the round's best model without a new effect: the current model refitted with the same
+   budget, or any candidate's fitted base with its effect switched off, whichever has the
+   lower held-out loss, so an optimiser's luck is not counted as evidence. It must also
+   win on an information criterion: delta-BIC = BIC(candidate) - BIC(null) from the
    normalised residual vectors of all tests (torque against angle per 5 deg, vertical
    torque and closure angle every 10 ms, the final angle and the torque at the slowing),
    with k the number of fitted parameters. (On the reference test alone some effects
@@ -63,6 +66,7 @@ from typing import Any
 import numpy as np
 import optuna
 import pandas as pd
+from cmaes import CMA
 from tqdm import tqdm
 
 from capper_tune import _core
@@ -328,6 +332,27 @@ def _to_model(params: Mapping[str, float], template: Model, name: str, fixed: Ma
     return Model(base, eff)
 
 
+#: the loss a failed run is told to CMA-ES (optuna records the trial as FAIL)
+FAILED_LOSS = 1e8
+
+
+def _to_unit(v: float, lo: float, hi: float, log: bool) -> float:
+    v = float(np.clip(v, lo, hi))
+    return (math.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo)) if log else (v - lo) / (hi - lo)
+
+
+def _from_unit(u: float, lo: float, hi: float, log: bool) -> float:
+    u = float(np.clip(u, 0.0, 1.0))
+    return float(np.clip(math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo))), lo, hi)) if log else float(lo + u * (hi - lo))
+
+
+def _popsize(d: int) -> int:
+    """CMA-ES's default population 4 + 3 ln d, rounded up to a multiple of the batch's
+    two cores."""
+    n = 4 + int(3 * math.log(max(d, 1)))
+    return n + (n % 2)
+
+
 def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, seed: int, storage: str | None, study_name: str, fixed: Mapping[str, float] | None = None, guess: Mapping[str, float] | None = None, progress: bool = True) -> tuple[Model, float]:
     """Fit ``name`` together with the base (and already accepted) parameters on the reference
     test; returns the best model and its reference loss."""
@@ -356,6 +381,15 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
             nominal[k] = float(np.clip(1.0, lo, hi))
         elif k == "base.engagement_offset_deg":
             nominal[k] = float(np.clip(0.0, lo, hi))
+    # the start point traced from the residuals (initial_guess), with the rest of the base
+    # at the current model and at its nominal values
+    guess_points = []
+    if guess:
+        bounds = {k: (lo, hi) for k, lo, hi, _, _ in sp}
+        for centre in (x0, nominal):
+            pt = dict(centre)
+            pt.update({k: float(np.clip(v, *bounds[k])) for k, v in guess.items() if k in bounds and math.isfinite(v)})
+            guess_points.append(pt)
     if not study.trials:
         # Stage 1, a scan: the candidate at its "off" point first (so it never ends worse on
         # the reference test than the model it extends), a scrambled Sobol design of its own
@@ -372,10 +406,7 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
         if guess:
             # the start point traced from the residuals (initial_guess), with the rest of
             # the base at the current model and at its nominal values
-            bounds = {k: (lo, hi) for k, lo, hi, _, _ in sp}
-            for centre in (x0, nominal):
-                pt = dict(centre)
-                pt.update({k: float(np.clip(v, *bounds[k])) for k, v in guess.items() if k in bounds and math.isfinite(v)})
+            for pt in guess_points:
                 study.enqueue_trial(pt)
         from scipy.stats import qmc
 
@@ -388,36 +419,62 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
             for row in u:
                 pt = dict(centre)
                 for (k, lo, hi, log), v in zip(group, row, strict=True):
-                    pt[k] = float(math.exp(math.log(lo) + v * (math.log(hi) - math.log(lo)))) if log else float(lo + v * (hi - lo))
+                    pt[k] = _from_unit(v, lo, hi, log)
                 study.enqueue_trial(pt)
-    done = len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
+    def n_done() -> int:
+        return len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
+
+    done = n_done()
     bar = tqdm(total=trials, initial=done, desc=f"  {name or 'refit current model'}", unit="trial", disable=not progress, leave=False)
     warnings.filterwarnings("ignore", message="Heartbeat of storage")  # ask/tell: heartbeats need optimize()
-    cma_on = False
-    while done < trials:
-        if not cma_on and done >= min(n_scan, trials):
-            # Stage 2: CMA-ES over all free parameters from the best point so far. optuna's
-            # CMA-ES works in the space scaled to [0, 1]: sigma0 = 0.1 is a tenth of a range.
-            best = study.best_trial.params
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                study.sampler = optuna.samplers.CmaEsSampler(x0={k: float(best[k]) for k in x0}, sigma0=0.1, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
-            cma_on = True
-        n_next = min(BATCH, trials - done) if cma_on else min(BATCH, n_scan - done)
-        batch = [study.ask() for _ in range(max(n_next, 1))]
+
+    def evaluate(n: int) -> list[tuple[np.ndarray, float]]:
+        """Ask n trials (enqueued points first), simulate them in one batch, tell; returns
+        each trial's point in the unit cube and its loss."""
+        batch = [study.ask() for _ in range(n)]
         models = []
         for t in batch:
             ps = {k: t.suggest_float(k, lo, hi, log=log) for k, lo, hi, log, _ in sp}
             models.append(_to_model(ps, model, name, fixed))
         res = simulate_batch([ref.config.replace(**m.changes()) for m in models], "averaged", return_exceptions=True)
+        vals = []
         for t, r in zip(batch, res, strict=True):
+            x = np.array([_to_unit(t.params[k], lo, hi, log) for k, lo, hi, log, _ in sp])
             if isinstance(r, Exception):
                 study.tell(t, state=optuna.trial.TrialState.FAIL)
+                vals.append((x, FAILED_LOSS))
                 continue
-            study.tell(t, diag_loss(diag_metrics(ref, r)))
-        done = len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
-        bar.n = min(done, trials)
+            v = diag_loss(diag_metrics(ref, r))
+            study.tell(t, v)
+            vals.append((x, v))
+        bar.n = min(n_done(), trials)
         bar.refresh()
+        return vals
+
+    # Stage 1: the scan (enqueued above; a resumed study finishes what is left of it)
+    while done < min(n_scan, trials):
+        evaluate(min(BATCH, n_scan - done))
+        done = n_done()
+    # Stage 2: CMA-ES over all free parameters, in the space scaled to [0, 1] (sigma0 = 0.1
+    # is a tenth of a range), from the best point so far and, as a second run with half of
+    # the budget, from the point traced from the residuals (or without one, from the base
+    # at its nominal values): a run from the best scan point alone can settle in a valley
+    # where the base mimics a missing effect.
+    starts = [dict(study.best_trial.params), guess_points[-1] if guess else nominal]
+    for i, st in enumerate(starts):
+        budget = (trials - done) // (len(starts) - i)
+        if budget <= 0:
+            continue
+        es = CMA(mean=np.array([_to_unit(st[k], lo, hi, log) for k, lo, hi, log, _ in sp]), sigma=0.1,
+                 bounds=np.tile([0.0, 1.0], (len(sp), 1)), seed=seed + i, population_size=_popsize(len(sp)))
+        used = 0
+        while used < budget:
+            xs = [es.ask() for _ in range(es.population_size)]
+            for x in xs:
+                study.enqueue_trial({k: _from_unit(u, lo, hi, log) for (k, lo, hi, log, _), u in zip(sp, x, strict=True)})
+            es.tell(evaluate(len(xs)))
+            used += len(xs)
+        done = n_done()
     bar.close()
     best = study.best_trial
     return _to_model(best.params, model, name, fixed), float(best.value)
@@ -654,8 +711,15 @@ def run_diagnose(
         analysis = residual_analysis(cases, _losses(cases, current)[1], lab) if rnd > 1 else analysis_before
         named = [n for n in pool if n != "data_driven_term"]
         ref_res = simulate(ref.config.replace(**current.changes()))
+        # The round's null: the best model without a new effect that the round produced,
+        # by held-out loss. Each candidate's fitted base with its effect switched off is one
+        # (a candidate study that pins the slowing torque, say, is also a refit of the base);
+        # judging against the strongest null keeps an optimiser's luck out of the evidence.
+        null_h, null_bic, null_from = cur_held, cur_bic, "current model refitted"
         for name in named + (["data_driven_term"] if "data_driven_term" in pool else []):
-            if name == "data_driven_term" and any(r.evidence >= ACCEPT_EVIDENCE and r.delta_bic <= ACCEPT_DBIC for r in results):
+            if name == "data_driven_term" and any(
+                evidence_of(r.heldout_loss, null_h) >= ACCEPT_EVIDENCE and r.delta_bic + cur_bic - null_bic <= ACCEPT_DBIC for r in results
+            ):
                 log("  data_driven_term          skipped: a named effect clears the threshold")
                 continue
             eq = None
@@ -673,10 +737,18 @@ def run_diagnose(
                 cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, guess=guess, progress=progress)
             hm, _ = _losses(held, cand)
             h = heldout_loss(hm)
-            b = _bic_of(cases, cand) - cur_bic
-            ev = evidence_of(h, cur_held)
-            results.append(CandidateResult(name, cand, ref_loss, h, ev, b, equation=eq))
-            log(f"  {name:24s} evidence {ev:+.3f}  dBIC {b:+9.1f}  held-out loss {h:.4g}")
+            b = _bic_of(cases, cand) - cur_bic  # relative to the current model for now
+            off = Model(dict(cand.base), {k: v for k, v in cand.effects.items() if k != name})
+            h_off = heldout_loss(_losses(held, off)[0])
+            if h_off < null_h:
+                null_h, null_bic, null_from = h_off, _bic_of(cases, off), f"{name} switched off"
+            results.append(CandidateResult(name, cand, ref_loss, h, 0.0, b, equation=eq))
+            log(f"  {name:24s} held-out loss {h:.4g} (its base alone {h_off:.4g})")
+        log(f"  null: {null_from}, held-out loss {null_h:.4g}")
+        for r in results:
+            r.evidence = evidence_of(r.heldout_loss, null_h)
+            r.delta_bic = r.delta_bic + cur_bic - null_bic
+            log(f"  {r.name:24s} evidence {r.evidence:+.3f}  dBIC {r.delta_bic:+9.1f}")
         # the strongest candidate that clears both bars (or, if none does, the strongest)
         passing = [r for r in results if r.evidence >= ACCEPT_EVIDENCE and r.delta_bic <= ACCEPT_DBIC]
         best = max(passing or results, key=lambda r: r.evidence)
@@ -686,7 +758,7 @@ def run_diagnose(
             d = r.as_report()
             d["round"] = rnd
             all_cands.append(d)
-        rounds.append({"round": rnd, "heldout_loss_before": cur_held, "best": best.name, "accepted": ok})
+        rounds.append({"round": rnd, "heldout_loss_before": null_h, "null": null_from, "best": best.name, "accepted": ok})
         if not ok:
             log(f"  best candidate {best.name} does not clear the threshold (evidence >= {ACCEPT_EVIDENCE}, dBIC <= {ACCEPT_DBIC})")
             break
