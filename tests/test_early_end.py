@@ -225,3 +225,40 @@ def test_overrides_argument_errors(run6):
 
 def test_summary_names_are_the_summary_keys(run6):
     assert list(_core.simulate(run6, "averaged", False)["summary"]) == list(_core.SUMMARY_NAMES)
+
+
+# --- runs that share their steps up to contact ---------------------------------------
+
+
+def _group_matrix(run: dict) -> tuple[list[str], np.ndarray]:
+    """3 recipes x 4 draws (alpha, engagement angle, early end), consecutive, as a sweep
+    lays them out, and a lone run between them with alpha = 0."""
+    rng = np.random.default_rng(11)
+    rows = []
+    for i_lim in (1.9, 2.1, 2.3):
+        for d in range(4):
+            rows.append([i_lim, rng.uniform(0.8, 1.2), rng.uniform(0.0, 6.0), 0.0 if d == 0 else EARLY])
+        if i_lim == 2.1:
+            rows.append([i_lim, 0.0, 1.0, EARLY])
+    return ["rot_I_lim", "alpha", "theta_eng", "end_after_stop_s"], np.array(rows)
+
+
+@pytest.mark.parametrize("fidelity", ["averaged", "switching"])
+def test_grouped_draws_equal_simulate_run_for_run(run6, fidelity):
+    """Consecutive runs that differ only in alpha, the engagement angle and the early end
+    run their steps to contact once; every summary is still that of simulate, bit for bit."""
+    base = run6 if fidelity == "averaged" else _with(ct.config_for_test(ct.load_lab(), 6).to_core("switching"), t_end=0.62)
+    names, v = _group_matrix(base)
+    if fidelity == "switching":
+        v = v[[0, 1, 4, 8]]  # a few, the switching fidelity is slow
+        v[:, 0] = 2.1
+    summ, errs = _core.simulate_overrides(base, names, v, fidelity, None)
+    j = [k for k, n in enumerate(_core.SUMMARY_NAMES) if n != "wall_time_s"]
+    for i in range(len(v)):
+        want = _core.simulate(_with(base, **dict(zip(names, map(float, v[i]), strict=True))), fidelity, False)["summary"]
+        exp = np.array([want[n] for n in _core.SUMMARY_NAMES])
+        assert errs[i] is None
+        assert np.array_equal(summ[i, j].view(np.int64), exp[j].view(np.int64)), (i, summ[i], exp)
+    if fidelity == "averaged":
+        steps = summ[:, _core.SUMMARY_NAMES.index("steps")]
+        assert (steps[[1, 2, 3]] < steps[0]).all()  # and the early end still applies

@@ -2,7 +2,9 @@
 //! the same computation whatever the thread count, so outputs are bit-identical.
 
 use crate::error::{CoreError, CoreResult};
-use crate::model::{simulate, Fidelity, RunInputs, SimOutput, Summary};
+use crate::model::{
+    contact_groups, simulate, simulate_group, Fidelity, RunInputs, SimOutput, Summary,
+};
 use rayon::prelude::*;
 
 /// Runs every input with `threads` worker threads (None: all cores).
@@ -34,7 +36,9 @@ pub fn simulate_batch(
 /// with those values. A name the core does not know, or a `values` length other than
 /// `n_runs * names.len()`, fails the whole call; a run whose parameters are out of range
 /// or that diverges gives its error in its place. Results keep the row order and are
-/// bit-identical whatever the thread count.
+/// bit-identical whatever the thread count. Consecutive runs that differ only after
+/// contact share their first steps ([`simulate_group`]); each result is still exactly
+/// that of [`simulate`] (but `wall_time_s`, which includes the shared steps).
 pub fn simulate_overrides(
     base: &RunInputs,
     names: &[&str],
@@ -57,21 +61,33 @@ pub fn simulate_overrides(
             ),
         });
     }
-    let one = |i: usize| -> CoreResult<Summary> {
+    let mut inputs = Vec::with_capacity(n_runs);
+    for i in 0..n_runs {
         let mut inp = base.clone();
         for (name, v) in names.iter().zip(&values[i * k..(i + 1) * k]) {
             inp.params.set(name, *v)?;
         }
-        simulate(&inp, fidelity).map(|out| out.summary)
+        inputs.push(inp);
+    }
+    // Runs that share their steps up to contact (a recipe's draws) run them once.
+    let groups = contact_groups(&inputs);
+    let work = || {
+        groups
+            .par_iter()
+            .flat_map_iter(|g| simulate_group(&inputs[g.clone()], fidelity))
+            .map(|r| r.map(|out| out.summary))
+            .collect::<Vec<_>>()
     };
-    let work = || (0..n_runs).into_par_iter().map(one).collect::<Vec<_>>();
     Ok(
         match rayon::ThreadPoolBuilder::new()
             .num_threads(threads.unwrap_or(0))
             .build()
         {
             Ok(pool) => pool.install(work),
-            Err(_) => (0..n_runs).map(one).collect(),
+            Err(_) => inputs
+                .iter()
+                .map(|inp| simulate(inp, fidelity).map(|out| out.summary))
+                .collect(),
         },
     )
 }

@@ -196,7 +196,7 @@ pub struct RunInputs {
 
 /// A current loop advances the q/d currents of both axes by one step, lanes
 /// [rotational, vertical].
-trait CurrentLoop {
+trait CurrentLoop: Clone {
     /// i_d is identically zero (the torque is K_t i_q, and the i_d mean is 0).
     const ZERO_ID: bool;
     /// Given i_q,ref [A], the rotor angles theta_m [rad] and speeds omega_m [rad/s],
@@ -213,6 +213,7 @@ trait CurrentLoop {
 
 /// Ideal current loop: first-order lag i_q += (i_q,ref - i_q) a, a = 1 - exp(-dt/tau);
 /// i_d = 0.
+#[derive(Clone)]
 struct LagLoop {
     a: Pair,
     iq: Pair,
@@ -238,6 +239,7 @@ impl CurrentLoop for LagLoop {
 /// The switching fidelity for both axes: two-level inverters under per-phase hysteresis
 /// (band/2 per phase, i_d* = 0), Park of the leg voltages, and the exact-exponential dq
 /// step, lanes [rotational, vertical].
+#[derive(Clone)]
 struct HysteresisLoop {
     stepper: DqPair,
     pole_pairs: Pair,
@@ -379,8 +381,14 @@ fn motor_params(p: &Params) -> (PmsmParams, PmsmParams) {
     )
 }
 
-/// Runs one simulation.
-pub fn simulate(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<SimOutput> {
+/// The current loop of a run's fidelity.
+enum Loop {
+    Lag(LagLoop),
+    Hysteresis(Box<HysteresisLoop>),
+}
+
+/// Checks a run's inputs; its tables and current loop.
+fn prepare(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<(CamProfile, Characteristic, Loop)> {
     let p = &inp.params;
     p.validate()?;
     let (m_rot, m_vert) = motor_params(p);
@@ -398,26 +406,159 @@ pub fn simulate(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<SimOutput> {
     }
     let s_screw = p.vert_lead / TAU;
     let g_hold = p.vert_mass * p.gravity * s_screw / m_vert.k_t();
-    match fidelity {
+    let cl = match fidelity {
         Fidelity::Averaged => {
             let a = 1.0 - (-p.dt / p.current_tau).exp();
-            let lp = LagLoop {
+            Loop::Lag(LagLoop {
                 a: Pair::splat(a),
                 iq: Pair::new(0.0, g_hold),
-            };
-            dispatch(inp, &cam, &charac, lp)
+            })
         }
         Fidelity::Switching => {
             p.check_switching_step()?;
-            let sw = HysteresisLoop::new(
+            Loop::Hysteresis(Box::new(HysteresisLoop::new(
                 [m_rot, m_vert],
                 p.dt,
                 p.band,
                 p.v_dc,
                 Pair::new(0.0, g_hold),
-            );
-            dispatch(inp, &cam, &charac, sw)
+            )))
         }
+    };
+    Ok((cam, charac, cl))
+}
+
+/// Runs one simulation.
+pub fn simulate(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<SimOutput> {
+    let (cam, charac, cl) = prepare(inp, fidelity)?;
+    match cl {
+        Loop::Lag(cl) => finish(dispatch(inp, &cam, &charac, cl, None, false)),
+        Loop::Hysteresis(cl) => finish(dispatch(inp, &cam, &charac, *cl, None, false)),
+    }
+}
+
+/// The parameters a group of runs (see [`simulate_group`]) may differ in: read before
+/// contact only where the result does not depend on them (alpha times a characteristic
+/// of exactly 0, the engagement angle in a cap height and an axial force that are the
+/// contact height and 0 before contact, the early end that cannot come before contact).
+fn same_until_contact(a: &RunInputs, b: &RunInputs) -> bool {
+    let mut pb = b.params.clone();
+    pb.alpha = a.params.alpha;
+    pb.theta_eng = a.params.theta_eng;
+    pb.end_after_stop_s = a.params.end_after_stop_s;
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    pb.bits() == a.params.bits()
+        && bits(&a.cam_angle) == bits(&b.cam_angle)
+        && bits(&a.cam_height) == bits(&b.cam_height)
+        && bits(&a.poly) == bits(&b.poly)
+        && bits(&a.dd_coeffs) == bits(&b.dd_coeffs)
+        && a.params.alpha > 0.0
+        && b.params.alpha > 0.0
+        && needs_effects(&a.params, &Effects::new(&a.params, &a.dd_coeffs))
+            == needs_effects(&b.params, &Effects::new(&b.params, &b.dd_coeffs))
+}
+
+/// Splits inputs into runs of consecutive inputs that [`simulate_group`] runs from one
+/// fork (each range starts with an input the next ones share their steps to contact with).
+pub fn contact_groups(inputs: &[RunInputs]) -> Vec<std::ops::Range<usize>> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    for i in 1..=inputs.len() {
+        if i == inputs.len() || !same_until_contact(&inputs[start], &inputs[i]) {
+            out.push(start..i);
+            start = i;
+        }
+    }
+    out
+}
+
+/// Runs a group of inputs, each exactly as [`simulate`] runs it.
+///
+/// Runs that differ only in the parameters of [`same_until_contact`] (a sweep's draws
+/// of one recipe: alpha, the engagement angle, the early end) take the same steps up to
+/// contact, bit for bit: those steps run once, and every run continues from a copy of
+/// that state and of the rows so far. A run's `wall_time_s` includes the shared steps.
+/// Inputs that do not qualify, or fail their checks, run alone.
+pub fn simulate_group(inputs: &[RunInputs], fidelity: Fidelity) -> Vec<CoreResult<SimOutput>> {
+    let alone = || inputs.iter().map(|i| simulate(i, fidelity)).collect();
+    if inputs.len() < 2
+        || !inputs[1..]
+            .iter()
+            .all(|b| same_until_contact(&inputs[0], b))
+    {
+        return alone();
+    }
+    let mut prepared = Vec::with_capacity(inputs.len());
+    for inp in inputs {
+        match prepare(inp, fidelity) {
+            Ok(x) => prepared.push(x),
+            Err(_) => return alone(),
+        }
+    }
+    let mut it = prepared.into_iter();
+    let Some((cam, charac, l0)) = it.next() else {
+        return alone();
+    };
+    let (cam, charac) = (&cam, &charac);
+    let loops: Vec<Loop> = std::iter::once(l0).chain(it.map(|(_, _, l)| l)).collect();
+    match fidelity {
+        Fidelity::Averaged => {
+            let ls: Option<Vec<LagLoop>> = loops
+                .into_iter()
+                .map(|l| match l {
+                    Loop::Lag(l) => Some(l),
+                    Loop::Hysteresis(_) => None,
+                })
+                .collect();
+            match ls {
+                Some(ls) => group_from_fork(inputs, cam, charac, ls).unwrap_or_else(alone),
+                None => alone(),
+            }
+        }
+        Fidelity::Switching => {
+            let ls: Option<Vec<HysteresisLoop>> = loops
+                .into_iter()
+                .map(|l| match l {
+                    Loop::Hysteresis(l) => Some(*l),
+                    Loop::Lag(_) => None,
+                })
+                .collect();
+            match ls {
+                Some(ls) => group_from_fork(inputs, cam, charac, ls).unwrap_or_else(alone),
+                None => alone(),
+            }
+        }
+    }
+}
+
+/// The first input up to contact, then every input from its fork; None if the first run
+/// has no step before contact to fork at (or stopped before it).
+fn group_from_fork<L: CurrentLoop + Send + Sync>(
+    inputs: &[RunInputs],
+    cam: &CamProfile,
+    charac: &Characteristic,
+    loops: Vec<L>,
+) -> Option<Vec<CoreResult<SimOutput>>> {
+    use rayon::prelude::*;
+    let first = loops.first()?.clone();
+    let f = match dispatch(&inputs[0], cam, charac, first, None, true) {
+        Ok(Ran::Forked(f)) => f,
+        _ => return None,
+    };
+    Some(
+        inputs
+            .par_iter()
+            .zip(loops)
+            .map(|(inp, cl)| finish(dispatch(inp, cam, charac, cl, Some(&f), false)))
+            .collect(),
+    )
+}
+
+/// The finished run of a run not asked to fork.
+fn finish<L>(r: CoreResult<Ran<L>>) -> CoreResult<SimOutput> {
+    match r? {
+        Ran::Done(out) => Ok(out),
+        Ran::Forked(_) => unreachable_fork(),
     }
 }
 
@@ -459,6 +600,7 @@ fn axes_independent(p: &Params, dd_coeffs: &[f64]) -> bool {
 /// additions in the same order). That keeps the sums out of the registers of the
 /// switching step, which needs them all for its dependency chains; the smaller averaged
 /// step adds directly.
+#[derive(Clone)]
 struct ChannelSums {
     sum: [Pair; 5],
     buf: [[Pair; 5]; REF_BLOCK],
@@ -517,28 +659,88 @@ fn dispatch<L: CurrentLoop>(
     cam: &CamProfile,
     charac: &Characteristic,
     cl: L,
-) -> CoreResult<SimOutput> {
+    resume: Option<&Fork<L>>,
+    fork: bool,
+) -> CoreResult<Ran<L>> {
     let p = &inp.params;
     let effects = Effects::new(p, &inp.dd_coeffs);
     let fx = needs_effects(p, &effects);
     let dist = p.speed_dist_amp != 0.0;
     match (fx, dist) {
-        (false, false) => run::<L, false, false>(inp, cam, charac, &effects, cl),
-        (false, true) => run::<L, false, true>(inp, cam, charac, &effects, cl),
-        (true, false) => run::<L, true, false>(inp, cam, charac, &effects, cl),
-        (true, true) => run::<L, true, true>(inp, cam, charac, &effects, cl),
+        (false, false) => run::<L, false, false>(inp, cam, charac, &effects, cl, resume, fork),
+        (false, true) => run::<L, false, true>(inp, cam, charac, &effects, cl, resume, fork),
+        (true, false) => run::<L, true, false>(inp, cam, charac, &effects, cl, resume, fork),
+        (true, true) => run::<L, true, true>(inp, cam, charac, &effects, cl, resume, fork),
     }
+}
+
+/// A run asked not to fork never returns a fork; as an error rather than a panic.
+#[cold]
+fn unreachable_fork() -> CoreResult<SimOutput> {
+    Err(CoreError::InvalidTable {
+        name: "fork".into(),
+        reason: "internal: a run forked unasked".into(),
+    })
+}
+
+/// What [`run`] gives: the finished run, or (asked to fork) its state at the step before
+/// contact.
+enum Ran<L> {
+    Done(SimOutput),
+    Forked(Box<Fork<L>>),
+}
+
+/// Every state of the time loop after step `k`, and the rows so far: a run resumes from
+/// it as if it had run those steps itself.
+#[derive(Clone)]
+struct Fork<L> {
+    k: i64,
+    wall_s: f64,
+    rows: usize,
+    data: Vec<f64>,
+    th: Pair,
+    om: Pair,
+    th_at_contact: f64,
+    om_ref: f64,
+    tq_f1: f64,
+    tq_f2: f64,
+    t_trigger: f64,
+    t_slowing: f64,
+    tq_at_trigger: f64,
+    k_slow: i64,
+    next_event: i64,
+    rotating: bool,
+    contact: bool,
+    slowed: bool,
+    armed: bool,
+    triggered: bool,
+    target: f64,
+    held_from: i64,
+    released: bool,
+    pi: PiPair,
+    cl: L,
+    acc: ChannelSums,
+    until_out: usize,
+    y_ref_blk: [f64; REF_BLOCK],
+    ref_i: usize,
+    dist_last: (u64, f64),
 }
 
 /// The time loop. `FX`: the general resistant torque with the effect library (see
 /// [`needs_effects`]); `DIST`: the speed-sensor disturbance is on.
+///
+/// `resume`: continue from a [`Fork`] of a run with the same parameters up to contact
+/// (see [`simulate_group`]) instead of from the start. `fork`: stop after the step before
+/// contact and return the state (only where contact comes after step 1).
 fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
     inp: &RunInputs,
     cam: &CamProfile,
     charac: &Characteristic,
     effects: &Effects,
     mut cl: L,
-) -> CoreResult<SimOutput> {
+    resume: Option<&Fork<L>>,
+    fork: bool,
+) -> CoreResult<Ran<L>> {
     let wall = Instant::now();
     let p = &inp.params;
     let (m_rot, m_vert) = motor_params(p);
@@ -674,7 +876,48 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
     let mut steps_done = n;
 
     let mut data = vec![0.0; n_rows * N_OUT];
+    let mut until_out = out_every;
+    // Vertical reference y_ref(Omega t) [m] of the steps ahead.
+    let mut y_ref_blk = [0.0f64; REF_BLOCK];
+    let mut ref_i = REF_BLOCK;
+    let mut k_start = 1;
+    let mut rows_before = 0;
+    let mut wall_before = 0.0;
+    let mut acc_resumed = None;
+    if let Some(f) = resume {
+        let keep = (f.rows * N_OUT).min(data.len());
+        data[..keep].copy_from_slice(&f.data[..keep]);
+        (k_start, rows_before, wall_before) = (f.k + 1, f.rows, f.wall_s);
+        (th, om, th_at_contact, om_ref, tq_f1, tq_f2) =
+            (f.th, f.om, f.th_at_contact, f.om_ref, f.tq_f1, f.tq_f2);
+        (t_trigger, t_slowing, tq_at_trigger, k_slow, next_event) = (
+            f.t_trigger,
+            f.t_slowing,
+            f.tq_at_trigger,
+            f.k_slow,
+            f.next_event,
+        );
+        (rotating, contact, slowed, armed, triggered, target) = (
+            f.rotating,
+            f.contact,
+            f.slowed,
+            f.armed,
+            f.triggered,
+            f.target,
+        );
+        (held_from, released, pi, cl) = (f.held_from, f.released, f.pi, f.cl.clone());
+        (until_out, y_ref_blk, ref_i, dist_last) = (f.until_out, f.y_ref_blk, f.ref_i, f.dist_last);
+        acc_resumed = Some(f.acc.clone());
+    }
+    let k_fork = if fork && k_contact != NEVER && k_contact > 1 {
+        k_contact - 1
+    } else {
+        NEVER
+    };
     let mut rows = data.chunks_exact_mut(N_OUT);
+    if rows_before > 0 {
+        rows.nth(rows_before - 1);
+    }
     // The first row (k = 0) shows the initial state.
     let mut acc = ChannelSums::new([
         Pair::new(0.0, kt_v * g_hold),
@@ -724,13 +967,14 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
         }
         Ok::<(), CoreError>(())
     };
-    emit(0, 1.0, acc.take(), th, om, cam.height(0.0), 0.0, om_ref)?;
+    if let Some(a) = acc_resumed {
+        acc = a;
+    } else {
+        emit(0, 1.0, acc.take(), th, om, cam.height(0.0), 0.0, om_ref)?;
+    }
+    let mut rows_done = rows_before + usize::from(resume.is_none());
 
-    let mut until_out = out_every;
-    // Vertical reference y_ref(Omega t) [m] of the steps ahead.
-    let mut y_ref_blk = [0.0f64; REF_BLOCK];
-    let mut ref_i = REF_BLOCK;
-    for k in 1..=n {
+    for k in k_start..=n {
         if early && k_end == NEVER && until_out == 1 {
             settled_from = lane_bits([
                 om_ref,
@@ -941,6 +1185,7 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
                 0.0
             };
             emit(k, out_every as f64, acc.take(), th, om, y_ref, wrap, om_ref)?;
+            rows_done += 1;
             if early {
                 if k == k_end {
                     steps_done = k;
@@ -968,6 +1213,42 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
                         .min(n);
                 }
             }
+        }
+        if k == k_fork {
+            let mut kept = data;
+            kept.truncate(rows_done * N_OUT);
+            return Ok(Ran::Forked(Box::new(Fork {
+                k,
+                wall_s: wall_before + wall.elapsed().as_secs_f64(),
+                rows: rows_done,
+                data: kept,
+                th,
+                om,
+                th_at_contact,
+                om_ref,
+                tq_f1,
+                tq_f2,
+                t_trigger,
+                t_slowing,
+                tq_at_trigger,
+                k_slow,
+                next_event,
+                rotating,
+                contact,
+                slowed,
+                armed,
+                triggered,
+                target,
+                held_from,
+                released,
+                pi,
+                cl,
+                acc,
+                until_out,
+                y_ref_blk,
+                ref_i,
+                dist_last,
+            })));
         }
     }
     // An early end keeps the rows up to its last one.
@@ -1005,8 +1286,8 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
         },
     };
     summarise(&mut out, p, t_contact);
-    out.summary.wall_time_s = wall.elapsed().as_secs_f64();
-    Ok(out)
+    out.summary.wall_time_s = wall_before + wall.elapsed().as_secs_f64();
+    Ok(Ran::Done(out))
 }
 
 /// The bits of the spindle lane's states, for an exact comparison.

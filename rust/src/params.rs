@@ -214,6 +214,11 @@ impl Params {
         Ok(p)
     }
 
+    /// The bits of every parameter, in [`PARAM_NAMES`] order (an exact comparison).
+    pub fn bits(&self) -> Vec<u64> {
+        self.values().into_iter().map(f64::to_bits).collect()
+    }
+
     /// Sets one parameter by its name (no range check: [`Params::validate`] does that).
     pub fn set(&mut self, name: &str, value: f64) -> CoreResult<()> {
         match self.slot(name) {
