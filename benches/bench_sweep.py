@@ -8,7 +8,7 @@ Measured side by side in one run, each as the median of ``--reps`` repetitions, 
 bundled lab's test-6 twin and the default spec's ranges (sobol, averaged):
 
 1. the core alone: ``sweep.run_chunk`` over the sweep's ``--runs`` runs (its run
-   matrices: draws 1.. of each recipe ended early, ``end_after_stop_s``) on all local
+   matrices: runs ended early, ``end_after_stop_s``, but one per batch) on all local
    cores, batches of 1024 (the ceiling the sweep can reach); and the same runs all to the
    end of the cycle (what the sweep ran before the early end);
 2. an end-to-end sweep of ``--runs`` runs (``run_sweep``: run matrices, core batches, parquet
@@ -79,7 +79,7 @@ def bench(reps: int, runs: int, big: int, samples: int) -> dict[str, float]:
         dr = sw.draws(spec, twin)
         t_end = twin.config.model.t_end_s
         for kind, end in (("core", sw.early_end_s(base)), ("core_full", 0.0)):
-            ov = sw.run_matrix(rec, slow, dr, twin.config.cap, t_end, end)
+            ov = sw.run_matrix(rec, slow, dr, twin.config.cap, t_end, end, base["params"]["vert_I_lim"])
             sw.run_chunk(base, ov[:256], "averaged", None)  # warm-up
             times = []
             for _ in range(reps):

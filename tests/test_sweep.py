@@ -193,13 +193,15 @@ def test_run_matrix_equals_the_run_dicts(twin):
     per_draw = [sw.draw_overrides(a, e, twin.config.cap) for a, e in zip(dr["alpha"], dr["engagement_angle_deg"], strict=True)]
     want = [{**sw.core_overrides(r, s, t_end), **d} for r, s in zip(rec.to_dict("records"), slow, strict=True) for d in per_draw]
     assert sw.run_matrix(rec, slow, dr, twin.config.cap, t_end).dicts() == want
-    early = sw.run_matrix(rec, slow, dr, twin.config.cap, t_end, 0.04)
+    vi = twin.config.to_core("averaged")["params"]["vert_I_lim"]
+    early = sw.run_matrix(rec, slow, dr, twin.config.cap, t_end, 0.04, vi)
     assert [{k: v for k, v in d.items() if k != "end_after_stop_s"} for d in early.dicts()] == want
-    assert early.values[:, early.names.index("end_after_stop_s")].tolist() == [0.0, 0.04, 0.04, 0.04] * 5
+    # one run to the end of the cycle per vertical class: here the spec's one cam speed
+    assert early.values[:, early.names.index("end_after_stop_s")].tolist() == [0.0] + [0.04] * 19
     assert len(early) == 20 and early[4:8].dicts() == early.dicts()[4:8]
     assert sw.RunMatrix.from_dicts(want).dicts() == want
-    one = sw.run_matrix(rec, slow, dr.iloc[:1], twin.config.cap, t_end, 0.04)
-    assert "end_after_stop_s" not in one.names  # one draw: it runs the whole cycle
+    two = sw.run_matrix(rec.assign(cam_speed_deg_s=[180.0, 180.0, 200.0, 180.0, 200.0]), slow, dr, twin.config.cap, t_end, 0.04, vi)
+    assert np.flatnonzero(two.values[:, two.names.index("end_after_stop_s")] == 0.0).tolist() == [0, 8]
 
 
 def test_draws_follow_the_tester_spread(twin):
@@ -276,8 +278,9 @@ def test_small_sweep_parquet_study_report(tmp_path, lab, storage, twin, monkeypa
 
 
 def test_early_end_sweep_equals_full_runs(tmp_path, lab, storage, twin, monkeypatch):
-    """Ending draws 1.. of each recipe soon after the stop (and taking draw 0's vertical
-    peak) gives the parquet of a sweep that runs every draw to the end, bit for bit."""
+    """Ending the runs soon after the stop (and taking the vertical peak of a run to the
+    end of the cycle) gives the parquet of a sweep that runs every draw to the end, bit
+    for bit."""
     spec = sw.load_spec(small_spec(tmp_path, recipes=8, samples=4, batch_runs=16))
     steps: list[np.ndarray] = []
     real = sw.run_chunk
@@ -289,9 +292,9 @@ def test_early_end_sweep_equals_full_runs(tmp_path, lab, storage, twin, monkeypa
 
     monkeypatch.setattr(sw, "run_chunk", recording)
     early = sw.run_sweep(spec, lab, twin=twin, storage=storage, study_name="t-early", out=tmp_path / "e" / "runs.parquet", progress=False)
-    st = np.concatenate(steps).reshape(-1, 4)
-    assert (st[:, 1:] < st[:, :1]).mean() > 0.8, "most draws 1.. end early"
-    assert (st[:, 0] == st.max()).all(), "draw 0 runs the whole cycle"
+    st = np.concatenate(steps)
+    assert (st < st.max()).mean() > 0.8, "most runs end early"
+    assert (st[::16] == st.max()).all(), "the first of each batch runs the whole cycle"
     steps.clear()
     full = sw.run_sweep(spec, lab, twin=twin, storage=storage, study_name="t-noearly", out=tmp_path / "f" / "runs.parquet",
                         progress=False, early_end=False)
@@ -300,29 +303,35 @@ def test_early_end_sweep_equals_full_runs(tmp_path, lab, storage, twin, monkeypa
     pd.testing.assert_frame_equal(early.recipes.drop(columns="trial"), full.recipes.drop(columns="trial"), check_exact=True)
 
 
-def test_complete_early_reruns_a_recipe_whose_full_draw_failed():
-    """Draw 0 failed: its recipe's early-ended draws run again to the end; a recipe whose
-    draw 0 ran takes draw 0's vertical peak on its early-ended draws only."""
-    names = ("alpha", "end_after_stop_s")
-    ov = sw.RunMatrix(names, np.array([[1.0, 0.0], [1.1, 0.04], [1.2, 0.04], [1.3, 0.0], [1.4, 0.04], [1.5, 0.04]]))
+def test_complete_early_takes_the_vertical_peak_of_the_class_or_reruns():
+    """An early-ended run takes the vertical peak of its vertical class's full run; where
+    that run failed or the batch has none, it runs again to the end of the cycle."""
+    names = ("cam_speed", "t_end", "rot_I_lim", "alpha", "end_after_stop_s")
+    rows = [
+        [3.0, 2.0, 2.0, 1.0, 0.0], [3.0, 2.0, 2.1, 1.1, 0.04], [3.0, 2.0, 2.0, 1.2, 0.04],  # A: full run failed
+        [3.5, 2.0, 2.0, 1.3, 0.0], [3.5, 2.0, 2.3, 1.4, 0.04], [3.5, 2.0, 2.0, 1.5, 0.04],  # B
+        [3.5, 2.0, 9.0, 1.6, 0.04],  # C: a current limit above the vertical one's, no full run here
+    ]
+    ov = sw.RunMatrix(names, np.array(rows))
     j = sw.OUTCOMES.index("peak_vert_torque_Nm")
-    vals = np.arange(6 * len(sw.OUTCOMES), dtype=np.float64).reshape(6, -1)
+    vals = np.arange(7 * len(sw.OUTCOMES), dtype=np.float64).reshape(7, -1)
     vals[0] = np.nan
-    errs: list[str | None] = ["DivergedError: boom", None, "InvalidParameterError: x", None, None, None]
-    steps = np.array([np.nan, 900.0, np.nan, 1000.0, 600.0, 1000.0])
+    errs: list[str | None] = ["DivergedError: boom", None, "InvalidParameterError: x", None, None, None, None]
+    steps = np.array([np.nan, 900.0, np.nan, 1000.0, 600.0, 1000.0, 700.0])
     calls = []
 
     def rerun(sub):
         calls.append(sub)
         return np.full((len(sub), len(sw.OUTCOMES)), -1.0), ["again"] * len(sub), np.full(len(sub), 1000.0)
 
-    v, e = sw.complete_early(ov, (vals, errs, steps), 3, rerun)
-    assert len(calls) == 1 and calls[0].dicts() == [{"alpha": 1.1, "end_after_stop_s": 0.0}]
-    assert (v[1] == -1.0).all() and e[1] == "again"
-    assert e[2] == "InvalidParameterError: x" and np.isnan(v[0]).all()  # failed early: as in the full run
-    assert v[4, j] == vals[3, j] and v[5, j] == vals[5, j]  # only the early-ended draw takes draw 0's peak
-    assert np.array_equal(np.delete(v[3:], j, axis=1), np.delete(vals[3:], j, axis=1))
-    assert ov.values[1, 1] == 0.04  # the caller's matrix is left as it was
+    v, e = sw.complete_early(ov, (vals, errs, steps), 8.0, rerun)
+    assert len(calls) == 1
+    assert [d["alpha"] for d in calls[0].dicts()] == [1.1, 1.6] and (calls[0].values[:, -1] == 0.0).all()
+    assert (v[1] == -1.0).all() and (v[6] == -1.0).all() and e[1] == e[6] == "again"
+    assert e[2] == "InvalidParameterError: x" and np.isnan(v[0]).all()  # failed before its end: as the full run
+    assert v[4, j] == vals[3, j] and v[5, j] == vals[5, j]  # only the run that ended early takes the peak
+    assert np.array_equal(np.delete(v[3:6], j, axis=1), np.delete(vals[3:6], j, axis=1))
+    assert ov.values[1, -1] == 0.04  # the caller's matrix is left as it was
 
 
 def test_resume_skips_finished_batches_and_equals_uninterrupted(tmp_path, lab, storage, twin, monkeypatch):

@@ -18,11 +18,13 @@ number of recipes and of Monte Carlo draws per recipe, objectives and a seed.
   and draw parameters each run overrides (:func:`run_matrix`, the numbers of
   :func:`core_overrides` and :func:`draw_overrides`, which is what ``Config.replace(...)
   .to_core()`` gives), no run dict per run.
-- **Early end.** The core ends draws 1.. of each recipe :func:`early_end_s` after the head
-  has settled for good (``end_after_stop_s``) instead of simulating the lift after
-  capping; draw 0 runs the whole cycle and gives its recipe's draws the peak vertical
-  torque, which does not depend on the draw (:func:`complete_early`). Every outcome is bit
-  for bit that of full runs (``run_sweep(..., early_end=False)`` runs them all).
+- **Early end.** The core ends runs :func:`early_end_s` after the head has settled for
+  good (``end_after_stop_s``) instead of simulating the lift after capping; one run per
+  batch and :func:`vertical_class` runs the whole cycle and gives the others the peak
+  vertical torque, which does not depend on the spindle (:func:`complete_early`). The
+  draws of a recipe run their common steps up to contact once (the core's
+  ``simulate_overrides`` groups them). Every outcome is bit for bit that of full runs
+  (``run_sweep(..., early_end=False)`` runs them all to the end).
 - **Checkpoints.** Every finished batch is written as a parquet part in
   ``<out>.parts/<key>/``, ``key`` a hash of the effective spec and the twin. A re-run with
   the same key skips the finished parts; the final parquet is assembled from them.
@@ -647,13 +649,14 @@ def early_end_s(base: Mapping[str, Any]) -> float:
 
 
 def run_matrix(recipes: pd.DataFrame, slowing_model_Nm: np.ndarray, dr: pd.DataFrame, cap: Any,
-               t_end_s: float | None = None, end_after_stop_s: float = 0.0) -> RunMatrix:
+               t_end_s: float | None = None, end_after_stop_s: float = 0.0, vert_i_lim: float = 0.0) -> RunMatrix:
     """The runs of ``recipes`` x the draws ``dr``, recipe-major: per run the values of
     :func:`core_overrides` and :func:`draw_overrides`, computed with the same operations
     on whole columns (so bit for bit the same numbers).
 
-    ``end_after_stop_s`` > 0 (and more than one draw): every draw but the first of each
-    recipe gets it, the first runs the whole cycle (see :func:`complete_early`).
+    ``end_after_stop_s`` > 0: every run ends that long after the head settles but the
+    first run of each :func:`vertical_class` (``vert_i_lim``: the base's vertical current
+    limit), which runs the whole cycle (see :func:`complete_early`).
     """
     m = len(dr)
     cam = recipes["cam_speed_deg_s"].to_numpy(dtype=np.float64)
@@ -674,23 +677,38 @@ def run_matrix(recipes: pd.DataFrame, slowing_model_Nm: np.ndarray, dr: pd.DataF
     }
     cols = {k: np.repeat(v, m) for k, v in per_recipe.items()}
     cols.update({k: np.tile(v, len(cam)) for k, v in per_draw.items()})
-    if end_after_stop_s > 0.0 and m > 1:
-        cols["end_after_stop_s"] = np.tile(np.r_[0.0, np.full(m - 1, end_after_stop_s)], len(cam))
+    n = len(cam) * m
+    if end_after_stop_s > 0.0 and n > 1:
+        end = np.full(n, end_after_stop_s)
+        _, first = np.unique(vertical_class(cols["cam_speed"], cols["t_end"], cols["rot_I_lim"], vert_i_lim),
+                             axis=0, return_index=True)
+        end[first] = 0.0
+        cols["end_after_stop_s"] = end
     return RunMatrix(tuple(cols), np.stack(list(cols.values()), axis=1))
 
 
-def complete_early(ov: RunMatrix, chunk: _Chunk, samples: int,
+def vertical_class(cam_speed: np.ndarray, t_end: np.ndarray, rot_i_lim: np.ndarray, vert_i_lim: float) -> np.ndarray:
+    """Per run, what its vertical axis depends on among the parameters a sweep sets: the
+    cam speed, the end time and the runaway limit of the currents (50 x the larger current
+    limit), as the bits of those numbers (n, 3). Runs of one class have the same vertical
+    trajectory, bit for bit, whatever their spindle does, when the axes are independent."""
+    i_lim = np.maximum(np.asarray(rot_i_lim, dtype=np.float64), vert_i_lim)
+    return np.stack([np.asarray(x, dtype=np.float64).view(np.int64) for x in (cam_speed, t_end, i_lim)], axis=1)
+
+
+def complete_early(ov: RunMatrix, chunk: _Chunk, vert_i_lim: float,
                    rerun: Callable[[RunMatrix], _Chunk]) -> tuple[np.ndarray, list[str | None]]:
-    """The outcomes of full runs from a batch of :func:`run_matrix` whose draws 1.. may
-    have ended early.
+    """The outcomes of full runs from a batch of :func:`run_matrix` whose runs may have
+    ended early.
 
     What an early end changes in a run's outcomes is only the peak vertical torque (the
     lift after capping is not simulated; the spindle's outcomes are those of the full
     run, see the core's ``end_after_stop_s``). The core ends a run early only when the
-    axes are independent, and then the vertical axis does not depend on the draw (alpha,
-    engagement angle): an early-ended draw's full run has the vertical trajectory of the
-    recipe's draw 0, which ran the whole cycle, so it takes draw 0's peak. Where draw 0
-    failed, the recipe's early-ended draws run again to the end of the cycle (rare).
+    axes are independent, and then the vertical axis is that of every run of its
+    :func:`vertical_class` (it does not see alpha, the engagement angle or the spindle's
+    recipe): an early-ended run's full run has the vertical trajectory, and the vertical
+    peak, of its class's run to the end of the cycle. Where that run failed, its class's
+    early-ended runs run again to the end of the cycle (rare).
     """
     vals, errs, steps = chunk
     if "end_after_stop_s" not in ov.names:
@@ -699,19 +717,24 @@ def complete_early(ov: RunMatrix, chunk: _Chunk, samples: int,
     errs = list(errs)
     j = OUTCOMES.index("peak_vert_torque_Nm")
     n = len(steps)
-    if n % samples:
-        raise ValueError(f"{n} runs are not whole recipes of {samples} draws")
-    full = np.repeat(np.arange(0, n, samples), samples)
+    col = {k: ov.values[:, ov.names.index(k)] for k in ("cam_speed", "t_end", "rot_I_lim", "end_after_stop_s")}
+    cls = vertical_class(col["cam_speed"], col["t_end"], col["rot_I_lim"], vert_i_lim)
+    # each run's class representative: the class's first run to the end of the cycle
+    rep: dict[bytes, int] = {}
+    for i in np.flatnonzero(col["end_after_stop_s"] == 0.0):
+        rep.setdefault(cls[i].tobytes(), int(i))
+    full = np.array([rep.get(cls[i].tobytes(), -1) for i in range(n)], dtype=np.int64)
     ok = np.array([e is None for e in errs])
+    have = full >= 0
+    fi = np.where(have, full, 0)
     with np.errstate(invalid="ignore"):
-        early = ok & ~np.isnan(steps) & (np.arange(n) != full) & ~(steps >= steps[full])
-    take = early & ok[full]
-    vals[take, j] = vals[full[take], j]
-    redo = np.flatnonzero(early & ~ok[full])
+        early = ok & ~np.isnan(steps) & (col["end_after_stop_s"] > 0.0) & ~(have & (steps >= steps[fi]))
+    take = early & have & ok[fi]
+    vals[take, j] = vals[fi[take], j]
+    redo = np.flatnonzero(early & ~take)
     if len(redo):
         sub = ov[redo]
-        k = sub.names.index("end_after_stop_s")
-        sub.values[:, k] = 0.0
+        sub.values[:, sub.names.index("end_after_stop_s")] = 0.0
         rv, re, _ = rerun(sub)
         vals[redo] = rv
         for i, e in zip(redo, re, strict=True):
@@ -1148,10 +1171,10 @@ def run_sweep(
     on_batch : called with the batch number after each batch is checkpointed (grid and
         sobol: its trials may still be being written; they are complete when run_sweep
         returns or raises)
-    early_end : end the runs of draws 1.. of each recipe :func:`early_end_s` after the
-        head has settled, and give them the vertical peak of the recipe's full draw 0
-        (see :func:`complete_early`); the outcomes are bit for bit those of full runs.
-        False runs every draw to the end of the cycle.
+    early_end : end the runs :func:`early_end_s` after the head has settled, but one run
+        per :func:`vertical_class` and batch, which gives them its vertical peak (see
+        :func:`complete_early`); the outcomes are bit for bit those of full runs. False
+        runs every draw to the end of the cycle.
     """
     t0 = time.perf_counter()
     timings = {"twin_s": 0.0, "simulate_s": 0.0, "parquet_s": 0.0, "study_s": 0.0, "study_wait_s": 0.0}
@@ -1201,11 +1224,13 @@ def run_sweep(
 
     end_after = early_end_s(base) if early_end else 0.0
 
+    vert_i_lim = float(base["params"]["vert_I_lim"])
+
     def overrides(rec: pd.DataFrame, slow: np.ndarray) -> RunMatrix:
-        return run_matrix(rec, slow, dr, twin.config.cap, t_end, end_after)
+        return run_matrix(rec, slow, dr, twin.config.cap, t_end, end_after, vert_i_lim)
 
     def complete(ov: RunMatrix, chunk: _Chunk) -> tuple[np.ndarray, list[str | None]]:
-        return complete_early(ov, chunk, m, lambda o: run_chunk(base, o, spec.fidelity, jobs))
+        return complete_early(ov, chunk, vert_i_lim, lambda o: run_chunk(base, o, spec.fidelity, jobs))
 
     try:
         if not ask:
