@@ -869,11 +869,11 @@ def diagnose_plots(rep: dict[str, Any], lab: Lab, outdir: Path) -> list[Path]:
     colors = ["C2" if c["accepted"] else "C7" for c in cands]
     axs[0].barh(labels, ev, color=colors)
     axs[0].axvline(ACCEPT_EVIDENCE, color="r", ls="--", label=f"threshold {ACCEPT_EVIDENCE}")
-    axs[0].set_xlabel("evidence = held-out loss reduction")
+    axs[0].set_xlabel("evidence: drop of the typical held-out loss")
     axs[0].legend()
     axs[1].barh(labels, [c["delta_bic"] for c in cands], color=colors)
     axs[1].axvline(ACCEPT_DBIC, color="r", ls="--", label=f"threshold {ACCEPT_DBIC}")
-    axs[1].set_xlabel("delta BIC on the reference test")
+    axs[1].set_xlabel("delta BIC against the null, all tests")
     axs[1].set_xscale("symlog")
     axs[1].legend()
     fig.tight_layout()
