@@ -370,6 +370,49 @@ def test_resume_skips_finished_batches_and_equals_uninterrupted(tmp_path, lab, s
     assert len(optuna.load_study(study_name="t-resume", storage=storage).get_trials()) == 12
 
 
+@pytest.mark.parametrize("kind", ["sqlite", "journal"])
+def test_store_trials_equals_add_trials(tmp_path, kind):
+    """The sweep's one-transaction trial writes store what optuna's add_trials stores."""
+    import datetime
+    import warnings
+
+    url = f"sqlite:///{tmp_path / 's.db'}" if kind == "sqlite" else str(tmp_path / "s.journal")
+    dists = {"a": optuna.distributions.FloatDistribution(0.0, 2.0), "b": optuna.distributions.FloatDistribution(1.0, 10.0, log=True)}
+    t0 = datetime.datetime.now().replace(microsecond=0)
+
+    def trials(k: int) -> list:
+        return [optuna.trial.create_trial(params={"a": 0.1 * i, "b": 1.0 + i}, distributions=dists,
+                                          values=[0.5 * i, math.inf if i == 1 else -1.0 * i],
+                                          user_attrs={"stats": {"mean": i, "none": None}, "n": i, "s": "x"},
+                                          system_attrs={"constraints": (0.25 * i,)}) for i in range(k)]
+
+    from capper_tune.studies import make_storage
+    st = make_storage(url)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # heartbeat settings of the RDB storage
+        fast = optuna.create_study(study_name="fast", storage=st, directions=["minimize"] * 2)
+        slow = optuna.create_study(study_name="slow", storage=st, directions=["minimize"] * 2)
+    slow.add_trials(trials(3))
+    sw._store_trials(fast, trials(3))
+    slow.add_trials(trials(2))
+    sw._store_trials(fast, trials(2))
+    fast = optuna.load_study(study_name="fast", storage=make_storage(url))
+    a, b = fast.get_trials(), slow.get_trials()
+    assert [t.number for t in a] == list(range(5))
+    for x, y in zip(a, b, strict=True):
+        assert (x.number, x.state, x.values, x.params, x.distributions, x.user_attrs, x.system_attrs) == \
+            (y.number, y.state, y.values, y.params, y.distributions, y.user_attrs, y.system_attrs)
+        assert abs(x.datetime_start - t0) < datetime.timedelta(minutes=5) and x.datetime_complete >= x.datetime_start
+    if kind == "sqlite":  # a parameter of another distribution is refused, as add_trials refuses it
+        bad = {"a": optuna.distributions.IntDistribution(0, 2), "b": dists["b"]}
+        bad_trial = optuna.trial.create_trial(params={"a": 1, "b": 2.0}, distributions=bad, values=[0.0, 0.0])
+        with pytest.raises(ValueError):
+            slow.add_trials([bad_trial])
+        with pytest.raises(ValueError):
+            sw._store_trials(fast, [bad_trial])
+        assert len(optuna.load_study(study_name="fast", storage=make_storage(url)).get_trials()) == 5
+
+
 def test_study_of_another_spec_is_refused(tmp_path, lab, storage, twin):
     out = tmp_path / "a" / "runs.parquet"
     sw.run_sweep(sw.load_spec(small_spec(tmp_path, recipes=4, samples=2)), lab, twin=twin, storage=storage,

@@ -1017,11 +1017,12 @@ def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial
     storage.
 
     optuna's RDB storage writes a trial's every parameter, value and attribute in a
-    query and an upsert of its own, about 50 ms of ORM work per sweep trial, which on
-    SQLite cost more than the runs themselves. Here the rows are built from optuna's
-    own table models and added in one session: the same rows (the trial numbers counted
-    in the same locked transaction, the parameter distributions checked against the
-    study's), one flush. Other storages (journal, in-memory) take ``add_trials``.
+    query and an upsert of its own through the ORM, about 50 ms per sweep trial, which on
+    SQLite cost more than the runs themselves. Here the rows go to optuna's own tables
+    (its table models) in a few multi-row inserts in one transaction: the same rows, the
+    trial numbers counted as optuna counts them (trials of the study with a smaller id),
+    the parameter distributions checked against the study's. Other storages (journal,
+    in-memory) take ``add_trials``.
     """
     backend = getattr(study._storage, "_backend", study._storage)
     if not isinstance(backend, optuna.storages.RDBStorage) or not trials:
@@ -1030,40 +1031,47 @@ def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial
     import datetime
     import json
 
+    import sqlalchemy as sa
     from optuna.storages._rdb import models
     from optuna.storages._rdb.storage import _create_scoped_session
 
+    def utc(d: datetime.datetime | None) -> datetime.datetime:
+        return (d or datetime.datetime.now()).astimezone(datetime.timezone.utc).replace(tzinfo=None)
+
+    for t in trials:
+        if not t.state.is_finished() or t.intermediate_values:
+            raise ValueError("only finished trials without intermediate values")
     sid = study._study_id
+    T = models.TrialModel.__table__
     with _create_scoped_session(backend.scoped_session) as session:
         models.StudyModel.find_or_raise_by_id(sid, session, for_update=True)
-        number = session.query(models.TrialModel).filter(models.TrialModel.study_id == sid).count()
         for name, dist in trials[0].distributions.items():
             prev = (session.query(models.TrialParamModel).join(models.TrialModel)
                     .filter(models.TrialModel.study_id == sid, models.TrialParamModel.param_name == name).first())
             if prev is not None:
                 optuna.distributions.check_distribution_compatibility(
                     optuna.distributions.json_to_distribution(prev.distribution_json), dist)
-        rows = []
-        for t in trials:
-            if not t.state.is_finished() or t.intermediate_values:
-                raise ValueError("only finished trials without intermediate values")
-            tm = models.TrialModel(study_id=sid, number=number, state=t.state)
-            number += 1
-            tm.datetime_start = t.datetime_start or datetime.datetime.now()
-            tm.datetime_complete = t.datetime_complete or datetime.datetime.now()
-            for j, v in enumerate(t.values or []):
+        ids = session.execute(sa.insert(T).returning(T.c.trial_id, sort_by_parameter_order=True),
+                              [{"study_id": sid, "number": None, "state": t.state, "datetime_start": utc(t.datetime_start),
+                                "datetime_complete": utc(t.datetime_complete)} for t in trials]).scalars().all()
+        n0 = session.execute(sa.select(sa.func.count(T.c.trial_id)).where(T.c.study_id == sid, T.c.trial_id < ids[0])).scalar_one()
+        session.execute(sa.update(T).where(T.c.trial_id == sa.bindparam("tid")).values(number=sa.bindparam("num")),
+                        [{"tid": tid, "num": n0 + k} for k, tid in enumerate(ids)])
+        values, params, user, system = [], [], [], []
+        for tid, t in zip(ids, trials, strict=True):
+            for k, v in enumerate(t.values or []):
                 stored, kind = models.TrialValueModel.value_to_stored_repr(v)
-                tm.values.append(models.TrialValueModel(objective=j, value=stored, value_type=kind))
+                values.append({"trial_id": tid, "objective": k, "value": stored, "value_type": kind})
             for name, v in t.params.items():
                 dist = t.distributions[name]
-                tm.params.append(models.TrialParamModel(param_name=name, param_value=dist.to_internal_repr(v),
-                                                        distribution_json=optuna.distributions.distribution_to_json(dist)))
-            for k, v in t.user_attrs.items():
-                tm.user_attributes.append(models.TrialUserAttributeModel(key=k, value_json=json.dumps(v)))
-            for k, v in t.system_attrs.items():
-                tm.system_attributes.append(models.TrialSystemAttributeModel(key=k, value_json=json.dumps(v)))
-            rows.append(tm)
-        session.add_all(rows)
+                params.append({"trial_id": tid, "param_name": name, "param_value": dist.to_internal_repr(v),
+                               "distribution_json": optuna.distributions.distribution_to_json(dist)})
+            user += [{"trial_id": tid, "key": k, "value_json": json.dumps(v)} for k, v in t.user_attrs.items()]
+            system += [{"trial_id": tid, "key": k, "value_json": json.dumps(v)} for k, v in t.system_attrs.items()]
+        for model, rows in ((models.TrialValueModel, values), (models.TrialParamModel, params),
+                            (models.TrialUserAttributeModel, user), (models.TrialSystemAttributeModel, system)):
+            if rows:
+                session.execute(sa.insert(model.__table__), rows)
 
 
 # --------------------------------------------------------------------------------------
