@@ -1006,13 +1006,13 @@ def _add_trials(study: optuna.Study, spec: SweepSpec, key: str, part: pd.DataFra
         params = {p.name: float(np.clip(row[p.name], p.low, p.high)) for p in spec.swept}
         trials.append(optuna.trial.create_trial(params=params, distributions=dists, values=_values(row, spec),
                                                 user_attrs=_trial_attrs(row, key), system_attrs=_constraint_attr(row)))
-    _store_trials(study, trials)
-    for r in st["recipe"]:
-        have[int(r)] = -1  # recorded; run_sweep reads the trial numbers back at the end
+    numbers = _store_trials(study, trials) or [-1] * len(trials)
+    for r, num in zip(st["recipe"], numbers, strict=True):
+        have[int(r)] = num  # -1: recorded; run_sweep reads the trial numbers back at the end
     return len(trials)
 
 
-def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial]) -> None:
+def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial]) -> list[int] | None:
     """``study.add_trials(trials)`` for finished trials, in one transaction on an RDB
     storage.
 
@@ -1022,12 +1022,12 @@ def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial
     (its table models) in a few multi-row inserts in one transaction: the same rows, the
     trial numbers counted as optuna counts them (trials of the study with a smaller id),
     the parameter distributions checked against the study's. Other storages (journal,
-    in-memory) take ``add_trials``.
+    in-memory) take ``add_trials``. Returns the trial numbers (None from ``add_trials``).
     """
     backend = getattr(study._storage, "_backend", study._storage)
     if not isinstance(backend, optuna.storages.RDBStorage) or not trials:
         study.add_trials(trials)
-        return
+        return None
     import datetime
     import json
 
@@ -1036,7 +1036,7 @@ def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial
     from optuna.storages._rdb.storage import _create_scoped_session
 
     def utc(d: datetime.datetime | None) -> datetime.datetime:
-        return (d or datetime.datetime.now()).astimezone(datetime.timezone.utc).replace(tzinfo=None)
+        return (d or datetime.datetime.now()).astimezone(datetime.UTC).replace(tzinfo=None)
 
     for t in trials:
         if not t.state.is_finished() or t.intermediate_values:
@@ -1072,6 +1072,7 @@ def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial
                             (models.TrialUserAttributeModel, user), (models.TrialSystemAttributeModel, system)):
             if rows:
                 session.execute(sa.insert(model.__table__), rows)
+    return [n0 + k for k in range(len(ids))]
 
 
 # --------------------------------------------------------------------------------------
@@ -1320,7 +1321,8 @@ def run_sweep(
     os.replace(tmp, out_p)
     timings["parquet_s"] += time.perf_counter() - ts
     rec = recipe_stats(frame, spec)
-    have = _study_recipes(study, key)
+    if any(v < 0 for v in have.values()):  # trials whose numbers the writes did not give
+        have = _study_recipes(study, key)
     rec["trial"] = rec["recipe"].map(have).astype("Int64")
     rec["pareto"] = pareto_mask(rec["obj_cycle_time_s"].to_numpy(), rec["obj_torque_error_Nm"].to_numpy())
     rob = (rec["in_window_fraction"] >= 1.0) & (rec["failed_runs"] == 0)
