@@ -262,3 +262,33 @@ def test_grouped_draws_equal_simulate_run_for_run(run6, fidelity):
     if fidelity == "averaged":
         steps = summ[:, _core.SUMMARY_NAMES.index("steps")]
         assert (steps[[1, 2, 3]] < steps[0]).all()  # and the early end still applies
+
+
+# --- the engagement-angle path of the time loop ------------------------------------------
+
+
+@pytest.mark.parametrize("fidelity, dist", [("averaged", False), ("averaged", True), ("switching", True)])
+def test_engagement_angle_path_is_the_reference(fidelity, dist):
+    """A run whose only departure from the plain model is an engagement angle (every sweep
+    draw) takes a time loop of its own; it gives the plain-Python reference's (the general
+    formulation's) numbers exactly, on the reference tests' 20 ms window with contact,
+    slowing and the stall inside it."""
+    from capper_tune.reference import simulate_reference
+
+    lab = ct.load_lab()
+    cfg = ct.config_for_test(lab, 6)
+    a, h = cfg.recipe.cam_angle_rad, cfg.recipe.cam_height_m
+    i0 = int(np.argmax(h <= cfg.recipe.contact_height_mm * 1e-3)) - 5
+    t_end = 0.02
+    extra = {"speed_dist_amp_rpm": 3.0, "speed_dist_per_rev": 2.0, "speed_dist_phase_rad": 0.3} if dist else {}
+    cfg = cfg.replace(cam_angle_rad=a[i0:] - a[i0], cam_height_m=h[i0:], rotation_start_cam_deg=0.002 * cfg.recipe.cam_speed_deg_s,
+                      alpha=60.0, t_end_s=t_end, out_dt_s=5e-5 if fidelity == "averaged" else 5e-6,
+                      engagement_angle_deg=0.4, **extra)
+    run = cfg.to_core(fidelity)
+    assert run["params"]["theta_eng"] > 0.0 and run["params"].get("kt_scale", 1.0) == 1.0
+    core = _core.simulate(run, fidelity, True)["data"]
+    ref = simulate_reference(run, t_end, fidelity)
+    assert np.array_equal(core, ref), f"{np.count_nonzero(core != ref)} samples differ"
+    wrap = core[:, list(_core.OUTPUT_NAMES).index("wrap_angle_rad")]
+    load = core[:, list(_core.OUTPUT_NAMES).index("load_torque_Nm")]
+    assert wrap[-1] > run["params"]["theta_eng"] and load.max() > 0.0, "engaged inside the window"

@@ -454,8 +454,8 @@ fn same_until_contact(a: &RunInputs, b: &RunInputs) -> bool {
         && bits(&a.dd_coeffs) == bits(&b.dd_coeffs)
         && a.params.alpha > 0.0
         && b.params.alpha > 0.0
-        && needs_effects(&a.params, &Effects::new(&a.params, &a.dd_coeffs))
-            == needs_effects(&b.params, &Effects::new(&b.params, &b.dd_coeffs))
+        && torque_path(&a.params, &Effects::new(&a.params, &a.dd_coeffs))
+            == torque_path(&b.params, &Effects::new(&b.params, &b.dd_coeffs))
 }
 
 /// Splits inputs into runs of consecutive inputs that [`simulate_group`] runs from one
@@ -580,6 +580,26 @@ fn needs_effects(p: &Params, effects: &Effects) -> bool {
     !effects.all_off() || p.theta_eng != 0.0 || p.kt_scale != 1.0
 }
 
+/// The resistant-torque path of a run: `Plain` (see [`needs_effects`]), `Engagement`
+/// (the general path's values where an engagement angle is all it needs: a sweep's
+/// draws), or `General`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TorquePath {
+    Plain,
+    Engagement,
+    General,
+}
+
+fn torque_path(p: &Params, effects: &Effects) -> TorquePath {
+    if !needs_effects(p, effects) {
+        TorquePath::Plain
+    } else if effects.all_off() && p.kt_scale == 1.0 {
+        TorquePath::Engagement
+    } else {
+        TorquePath::General
+    }
+}
+
 /// Whether the two axes are independent of each other: no axial force (top_load_friction
 /// off: the force is 0 + 0 x compression = 0) and no data-driven term on the compression
 /// (which reads the head height). Then the spindle's lane never reads the vertical one,
@@ -664,13 +684,25 @@ fn dispatch<L: CurrentLoop>(
 ) -> CoreResult<Ran<L>> {
     let p = &inp.params;
     let effects = Effects::new(p, &inp.dd_coeffs);
-    let fx = needs_effects(p, &effects);
     let dist = p.speed_dist_amp != 0.0;
-    match (fx, dist) {
-        (false, false) => run::<L, false, false>(inp, cam, charac, &effects, cl, resume, fork),
-        (false, true) => run::<L, false, true>(inp, cam, charac, &effects, cl, resume, fork),
-        (true, false) => run::<L, true, false>(inp, cam, charac, &effects, cl, resume, fork),
-        (true, true) => run::<L, true, true>(inp, cam, charac, &effects, cl, resume, fork),
+    use TorquePath::{Engagement, General, Plain};
+    match (torque_path(p, &effects), dist) {
+        (Plain, false) => {
+            run::<L, false, false, false>(inp, cam, charac, &effects, cl, resume, fork)
+        }
+        (Plain, true) => run::<L, false, true, false>(inp, cam, charac, &effects, cl, resume, fork),
+        (Engagement, false) => {
+            run::<L, false, false, true>(inp, cam, charac, &effects, cl, resume, fork)
+        }
+        (Engagement, true) => {
+            run::<L, false, true, true>(inp, cam, charac, &effects, cl, resume, fork)
+        }
+        (General, false) => {
+            run::<L, true, false, false>(inp, cam, charac, &effects, cl, resume, fork)
+        }
+        (General, true) => {
+            run::<L, true, true, false>(inp, cam, charac, &effects, cl, resume, fork)
+        }
     }
 }
 
@@ -727,12 +759,13 @@ struct Fork<L> {
 }
 
 /// The time loop. `FX`: the general resistant torque with the effect library (see
-/// [`needs_effects`]); `DIST`: the speed-sensor disturbance is on.
+/// [`needs_effects`]); `DIST`: the speed-sensor disturbance is on; `ENG` (without `FX`):
+/// the engagement angle is the only thing that needs the general path.
 ///
 /// `resume`: continue from a [`Fork`] of a run with the same parameters up to contact
 /// (see [`simulate_group`]) instead of from the start. `fork`: stop after the step before
 /// contact and return the state (only where contact comes after step 1).
-fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
+fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: bool>(
     inp: &RunInputs,
     cam: &CamProfile,
     charac: &Characteristic,
@@ -1117,13 +1150,21 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool>(
             (tau_res.max(0.0), f_ax)
         } else {
             // No effects: the axial force and the effect torques are zero, and
-            // theta_eng = 0.
+            // theta_eng = 0. `ENG`: an engagement angle, and the general path's values
+            // otherwise: its effect torque is exactly +0 (0 + 0 omega, 0 x 0 with the
+            // effects off), added as it adds it; its axial force is 0 + 0 x compression =
+            // 0, so the vertical load is the one of gravity alone; 1 x T is T.
             let f_theta = if contact {
-                charac.eval(th.rot() - th_at_contact)
+                let wrap = th.rot() - th_at_contact;
+                charac.eval(if ENG { wrap - p.theta_eng } else { wrap })
             } else {
                 0.0
             };
-            let mut tau_res = alpha * f_theta;
+            let mut tau_res = if ENG {
+                alpha * f_theta + 0.0
+            } else {
+                alpha * f_theta
+            };
             if rotating && !slowed {
                 tau_res += t_noload;
             }
