@@ -60,7 +60,10 @@ def simulate_overrides(
     """Runs of one base run dict, run i with parameters ``names[j] = values[i, j]``, in
     parallel (rayon, GIL released); summaries only, as an (n, len(SUMMARY_NAMES)) array
     (a row of NaN where a run failed) and each run's exception or None. An unknown name
-    or a column count other than ``len(names)`` raises."""
+    or a column count other than ``len(names)`` raises. Consecutive runs that differ only
+    in ``alpha``, ``theta_eng`` and ``end_after_stop_s`` run their common steps up to
+    contact once; every result is still that of ``simulate`` (``wall_time_s`` includes the
+    shared steps)."""
 
 def design_speed_pi(
     k_t: float, inertia: float, pole_pairs: float, t_i: float, t_omega: float, k_i: float = 1.0
