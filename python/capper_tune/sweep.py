@@ -1026,19 +1026,29 @@ def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial
     SQLite cost more than the runs themselves. Here the rows go to optuna's own tables
     (its table models) in a few multi-row inserts in one transaction: the same rows, the
     trial numbers counted as optuna counts them (trials of the study with a smaller id),
-    the parameter distributions checked against the study's. Other storages (journal,
-    in-memory) take ``add_trials``. Returns the trial numbers (None from ``add_trials``).
+    the parameter distributions checked against the study's. It is used on SQLite only,
+    where the ORM cost is the bottleneck and one writer holds the database at a time;
+    other storages (PostgreSQL and other RDBs, journal, in-memory) take optuna's public
+    ``add_trials``, and so does SQLite should optuna's private table models not be there
+    (another optuna version). Returns the trial numbers (None from ``add_trials``).
     """
     backend = getattr(study._storage, "_backend", study._storage)
-    if not isinstance(backend, optuna.storages.RDBStorage) or not trials:
+    is_sqlite = isinstance(backend, optuna.storages.RDBStorage) and getattr(getattr(backend, "engine", None), "dialect", None) is not None \
+        and backend.engine.dialect.name == "sqlite"
+    try:
+        import sqlalchemy as sa
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        models.TrialModel.__table__  # noqa: B018 (the private models this path needs)
+        models.TrialValueModel.value_to_stored_repr  # noqa: B018
+    except (ImportError, AttributeError):
+        is_sqlite = False
+    if not is_sqlite or not trials:
         study.add_trials(trials)
         return None
     import datetime
     import json
-
-    import sqlalchemy as sa
-    from optuna.storages._rdb import models
-    from optuna.storages._rdb.storage import _create_scoped_session
 
     def utc(d: datetime.datetime | None) -> datetime.datetime:
         return (d or datetime.datetime.now()).astimezone(datetime.UTC).replace(tzinfo=None)
