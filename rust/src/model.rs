@@ -1007,9 +1007,10 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: bool>(
     }
     let mut rows_done = rows_before + usize::from(resume.is_none());
 
-    for k in k_start..=n {
-        if early && k_end == NEVER && until_out == 1 {
-            settled_from = lane_bits([
+    // Every state of the spindle lane, bit for bit (the early end's settledness test).
+    macro_rules! spindle_bits {
+        () => {
+            lane_bits([
                 om_ref,
                 pi.integ.rot(),
                 cl.rot_state(),
@@ -1017,7 +1018,12 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: bool>(
                 om.rot(),
                 tq_f1,
                 tq_f2,
-            ]);
+            ])
+        };
+    }
+    for k in k_start..=n {
+        if early && k_end == NEVER && until_out == 1 {
+            settled_from = spindle_bits!();
         }
         // --- rotational reference generator: events ---
         if k == next_event {
@@ -1235,15 +1241,7 @@ fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: bool>(
                 if k_end == NEVER
                     && next_event == NEVER
                     && (!dist_in_time || released)
-                    && lane_bits([
-                        om_ref,
-                        pi.integ.rot(),
-                        cl.rot_state(),
-                        th.rot(),
-                        om.rot(),
-                        tq_f1,
-                        tq_f2,
-                    ]) == settled_from
+                    && spindle_bits!() == settled_from
                 {
                     // The first row at least `end_after_stop_s` on (at most the last step).
                     let k_e = k.saturating_add(early_steps);
