@@ -69,3 +69,25 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
     for k, v in params.items():
         assert np.isfinite(fitted[k])
         assert 0.2 * v <= fitted[k] <= 5.0 * v, (k, fitted[k], v)
+
+
+@pytest.mark.slow
+def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
+    """A top load and a 6 ms slowing latency together: the first round names the top load
+    (the larger drop), the second the latency, and alpha returns to the planted value."""
+    d = tmp_path / "lab"
+    generate_campaign(d, effect="top_load_friction", effect_params={"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0},
+                      also={"slowing_latency": {"delay_s": 0.006}}, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
+    rep = run_diagnose(
+        load_lab(d), 3, max_effects=2, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
+    )
+    assert rep["accepted"] == ["top_load_friction", "slowing_latency"]
+    for rnd in (1, 2):
+        acc = next(c for c in rep["candidates"] if c["accepted"] and c["round"] == rnd)
+        assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
+    lat = rep["final_model"]["effects"]["slowing_latency"]
+    assert 0.5 * 0.006 <= lat["delay_s"] + lat["filter_s"] <= 2.0 * 0.006, lat
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(1.15, rel=0.05)
+    s = rep["summary"]["all"]
+    assert s["after"]["torque_angle_rms_Nm"] < 0.6 * s["before"]["torque_angle_rms_Nm"]
+    assert s["after"]["closure_time_error_ms"] < 0.5 * s["before"]["closure_time_error_ms"]

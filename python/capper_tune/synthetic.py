@@ -369,6 +369,7 @@ def generate_campaign(
     *,
     effect: str | None = None,
     effect_params: Mapping[str, float] | None = None,
+    also: Mapping[str, Mapping[str, float]] | None = None,
     alpha_nominal: float = 1.15,
     slowing_torque_Nm: float = 0.6,
     true_slowing_torque_Nm: float | None = None,
@@ -389,6 +390,9 @@ def generate_campaign(
     effect, effect_params
         An effect of :data:`capper_tune.effects.EFFECTS` planted in every run, with its
         parameters (names as in the effect's spec), or None for the null case.
+    also
+        Further effects planted in every run, ``{name: {param: value}}`` (a campaign
+        with more than one missing effect).
     alpha_nominal
         The lot's torque-load rate on the machine; each capping sample gets
         ``alpha_nominal`` x its own lot factor.
@@ -445,6 +449,9 @@ def generate_campaign(
         if not (v > 0 and math.isfinite(v)):
             raise InputError("must be a positive number", key=key)
     eff_name, eff_params = _effect_config(effect, effect_params)
+    also_cfg = dict(_effect_config(n, p) for n, p in (also or {}).items())
+    if eff_name is not None and eff_name in also_cfg:
+        raise InputError("the same effect given twice", key=f"also.{eff_name}")
     known = {f.name for f in dataclasses.fields(ModelSettings)} - {
         "fidelity",
         "out_dt_s",
@@ -540,6 +547,8 @@ def generate_campaign(
         )
         if eff_name is not None:
             cfg = cfg.with_effect(eff_name, **eff_params)
+        for name, params in also_cfg.items():
+            cfg = cfg.with_effect(name, **params)
         cfgs.append(cfg)
     tests: dict[str, dict[str, Any]] = {}
     reopen_lines = ["sample,opening_torque_Nm"]
@@ -588,6 +597,7 @@ def generate_campaign(
         "template": str(tpl.resolve()),
         "effect": eff_name,
         "effect_params": eff_params,
+        "also": also_cfg,
         "alpha_nominal": float(alpha_nominal),
         "alpha_note": "alpha relative to this campaign's own characteristic f "
         "(fitted to its tester files), the one config_for_test uses",
