@@ -392,7 +392,8 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
             guess_points.append(pt)
     if not study.trials:
         # Stage 1, a scan: the candidate at its "off" point first (so it never ends worse on
-        # the reference test than the model it extends), a scrambled Sobol design of its own
+        # the reference test than the model it extends), the traced start points, a
+        # scrambled Sobol design of its own
         # parameters with the rest at the current model (effects such as a latency have
         # narrow valleys that a local search from one start point misses), the same with
         # the base at its nominal values, then a Sobol design over everything.
@@ -403,15 +404,12 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
                 if k in start and p.low <= p.off <= p.high:
                     start[k] = p.off
         study.enqueue_trial(start)
-        if guess:
-            # the start point traced from the residuals (initial_guess), with the rest of
-            # the base at the current model and at its nominal values
-            for pt in guess_points:
-                study.enqueue_trial(pt)
+        for pt in guess_points:
+            study.enqueue_trial(pt)
         from scipy.stats import qmc
 
-        # then a Sobol design over every free parameter: with an effect present, the base
-        # parameters' best values can be far from those of the model without it
+        # the Sobol designs; over every free parameter last: with an effect present, the
+        # base parameters' best values can be far from those of the model without it
         for group, count, centre in ((own, n_own, x0), (own, n_own, nominal), (every, n_all, x0)):
             if not group or not count:
                 continue
@@ -421,6 +419,7 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
                 for (k, lo, hi, log), v in zip(group, row, strict=True):
                     pt[k] = _from_unit(v, lo, hi, log)
                 study.enqueue_trial(pt)
+
     def n_done() -> int:
         return len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
 
