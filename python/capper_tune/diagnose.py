@@ -803,6 +803,8 @@ def diagnose_plots(rep: dict[str, Any], lab: Lab, outdir: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from capper_tune.plots import save_figure
+
     outdir.mkdir(parents=True, exist_ok=True)
     cases: list[Case] = rep["_cases"]
     base, final = rep["_models"]
@@ -828,11 +830,7 @@ def diagnose_plots(rep: dict[str, Any], lab: Lab, outdir: Path) -> list[Path]:
         axs[-1, j].set_xlabel("time since contact [s] (blue: low series, red: high)")
     for ax in axs.flat:
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    p = outdir / "residuals_time.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, outdir / "residuals_time.png", dpi=100))
 
     from capper_tune.metrics import torque_angle_curve
 
@@ -855,11 +853,7 @@ def diagnose_plots(rep: dict[str, Any], lab: Lab, outdir: Path) -> list[Path]:
         ax.set_ylabel("rotational torque [Nm]")
         ax.grid(alpha=0.3)
         ax.legend()
-    fig.tight_layout()
-    p = outdir / "torque_vs_angle.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, outdir / "torque_vs_angle.png", dpi=110))
 
     fig, axs = plt.subplots(1, 2, figsize=(13, 4.5))
     cands = rep["candidates"]
@@ -875,22 +869,14 @@ def diagnose_plots(rep: dict[str, Any], lab: Lab, outdir: Path) -> list[Path]:
     axs[1].set_xlabel("delta BIC against the null, all tests")
     axs[1].set_xscale("symlog")
     axs[1].legend()
-    fig.tight_layout()
-    p = outdir / "evidence.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, outdir / "evidence.png", dpi=110))
 
     corr = rep["residual_analysis"]["before"]["torque_residual_correlation"]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     ax.barh(list(corr), list(corr.values()))
     ax.set_xlabel("correlation with the torque residual (base fit, all tests)")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    p = outdir / "residual_correlations.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, outdir / "residual_correlations.png", dpi=110))
     return paths
 
 

@@ -418,6 +418,8 @@ def _from_contact(f: pd.DataFrame, t_contact: float) -> pd.DataFrame:
 def _plot_trials(study: optuna.Study, path: Path) -> None:
     import matplotlib.pyplot as plt
 
+    from capper_tune.plots import save_figure
+
     tr = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     x = [t.params["slowing_torque_Nm"] for t in tr]
     y = [t.params["alpha"] for t in tr]
@@ -437,9 +439,7 @@ def _plot_trials(study: optuna.Study, path: Path) -> None:
     axs[1].set_ylabel("loss")
     axs[1].legend()
     fig.suptitle(f"study {study.study_name}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def fit_command(a: argparse.Namespace) -> int:

@@ -14,7 +14,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-__all__ = ["plot_error_table", "plot_overlay", "plot_simulation", "spiral_axes"]
+__all__ = ["plot_error_table", "plot_overlay", "plot_simulation", "save_figure", "spiral_axes"]
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> Path:
+    """Lay out, write and close a figure; returns its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return Path(path)
 
 
 def spiral_axes(ax: Any, wrap_deg: np.ndarray, height_mm: np.ndarray, pitch_mm: float, label: str, color: str | None = None, thread: bool = True) -> None:
@@ -61,10 +69,7 @@ def plot_simulation(frame: pd.DataFrame, summary: dict[str, Any], pitch_mm: floa
     spiral_axes(axs[2, 1], frame["wrap_angle_deg"][after].to_numpy(), frame["head_height_mm"][after].to_numpy(), pitch_mm, "head path")
     axs[2, 1].legend(fontsize=8)
     fig.suptitle(title or "capper-tune simulation")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def plot_overlay(
@@ -97,10 +102,7 @@ def plot_overlay(
         ax.legend(fontsize=8)
     axs[2, 1].legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def plot_error_table(rows: list[dict[str, Any]], metrics: Sequence[str], path: str | Path, title: str) -> Path:
@@ -119,7 +121,4 @@ def plot_error_table(rows: list[dict[str, Any]], metrics: Sequence[str], path: s
     ax.set_yticks(range(len(tests)), tests, fontsize=8)
     ax.xaxis.tick_top()
     ax.set_title(title, pad=40)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

@@ -1524,6 +1524,8 @@ def sweep_plots(res: SweepResult, outdir: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from capper_tune.plots import save_figure
+
     outdir.mkdir(parents=True, exist_ok=True)
     rec, spec = res.recipes, res.spec
     paths = []
@@ -1561,11 +1563,7 @@ def sweep_plots(res: SweepResult, outdir: Path) -> list[Path]:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
     fig.suptitle(f"sweep {spec.name}")
-    fig.tight_layout()
-    p = outdir / "pareto.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, outdir / "pareto.png", dpi=110))
 
     sw = [p.name for p in spec.swept]
     rows = [("closure_torque_Nm_mean", "closure torque [Nm]"), ("cycle_time_s_mean", "cycle time [s]"),
@@ -1593,11 +1591,7 @@ def sweep_plots(res: SweepResult, outdir: Path) -> list[Path]:
             ax.grid(alpha=0.3)
     fig.suptitle(f"sweep {spec.name}: effect of each parameter (one point per recipe, statistics over {spec.samples} "
                  "draws; event outcomes over the draws that stopped)")
-    fig.tight_layout()
-    p = outdir / "effects.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, outdir / "effects.png", dpi=100))
     return paths
 
 
