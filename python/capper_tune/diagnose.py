@@ -64,6 +64,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.optimize import lsq_linear, nnls
 import optuna
 import pandas as pd
 from cmaes import CMA
@@ -566,10 +567,12 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     has no linear signature). The measured torque while the head turns steadily (contact to
     stop, without the slowing transient) is regressed as
 
-        T_meas - T_nl [before slowing] = alpha f(theta - theta_eng) + sum_j c_j phi_j
+        T_meas - T_other = alpha f(theta - theta_eng) + sum_j c_j phi_j
 
-    with phi the effect's own signature: omega (viscous), 1 (Coulomb), sin and cos of
-    k theta (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
+    with T_other what the current model adds to alpha f (the no-load torque before the
+    slowing, the effects already in it; read off its own run) and phi the effect's own
+    signature: omega (viscous), 1 and exp(-omega / omega_S) (Coulomb and Stribeck, omega_S
+    on a grid), sin and cos of k theta (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
     come first from a regression of the force in the vertical torque (see
     :func:`axial_force_estimate`) on the compression x of the head-cap compliance. Returns
     the effect's parameters and ``base.alpha``, keyed as the candidate study's space."""
@@ -582,14 +585,28 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     steady &= om > 0.5
     if steady.sum() < 20:
         return None
-    t_nl = lab.machine.rotational.mechanics.no_load_torque_Nm
-    y = cm["torque_Nm"].to_numpy() - np.where(t < em.t_slowing_s, t_nl, 0.0)
+    # What the current model adds to alpha f (the no-load torque before the slowing, the
+    # effects already accepted), read off its own run: its resistant torque minus alpha f.
+    ts = res.si("time_s")
+    f_sim = characteristic_for_lab(lab).evaluate(res.si("wrap_angle_rad") - math.radians(max(res.config.cap.engagement_angle_deg + res.config.cap.engagement_offset_deg, 0.0)))
+    other = np.interp(t, ts, res.si("load_torque_Nm") - res.config.cap.alpha * np.where(ts >= res.summary["t_contact_s"], f_sim, 0.0))
+    steady &= np.interp(t, ts, res.si("head_speed_rad_s")) > 0.5
+    y = cm["torque_Nm"].to_numpy() - other
     f = feats["f_theta"].to_numpy()
     out: dict[str, float] = {}
     if name == "viscous_friction":
         cols, keys = [om], ["b_Nms_per_rad"]
     elif name == "coulomb_friction":
-        cols, keys = [np.ones_like(om)], ["torque_Nm"]
+        # T_c + T_S exp(-omega / omega_S): linear in (T_c, T_S) for each omega_S; the
+        # omega_S of the smallest residual on a log grid
+        best = None
+        for w_s in np.geomspace(0.5, 100.0, 16):
+            a = np.column_stack([f, np.ones_like(om), np.exp(-om / w_s)])[steady]
+            sse = float(nnls(a, y[steady])[1]) ** 2
+            if best is None or sse < best[0]:
+                best = (sse, w_s)
+        out["stribeck_speed_rad_s"] = float(best[1])
+        cols, keys = [np.ones_like(om), np.exp(-om / best[1])], ["torque_Nm", "stribeck_Nm"]
     elif name == "angle_periodic_torque":
         k = float(fixed.get("harmonic_per_rev", 1.0))
         cols, keys = [np.sin(k * th), np.cos(k * th)], ["_sin", "_cos"]
@@ -605,8 +622,10 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
         cols, keys = [np.where(engaged, f0 + kk * x, 0.0)], ["mu_r_m"]
     else:
         return None
+    # alpha and the effect's coefficients are >= 0 (the periodic term's sin and cos are not)
     A = np.column_stack([f, *cols])[steady]
-    coef, *_ = np.linalg.lstsq(A, y[steady], rcond=None)
+    lo = [-np.inf if k.startswith("_") else 0.0 for k in ["alpha", *keys]]
+    coef = lsq_linear(A, y[steady], bounds=(lo, np.inf)).x
     out["alpha"] = float(coef[0])
     for key, c in zip(keys, coef[1:], strict=True):
         out[key] = float(c)

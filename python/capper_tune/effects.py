@@ -61,8 +61,14 @@ EFFECTS: dict[str, EffectSpec] = {
         ),
         EffectSpec(
             "coulomb_friction",
-            "Coulomb friction T_c on the spindle while it turns (kept after slowing).",
-            (ParamSpec("torque_Nm", "coulomb_T", 0.0, 0.5, 0.0, "Nm"),),
+            "Dry friction on the spindle while it turns (kept after slowing): the Coulomb "
+            "level T_c plus a Stribeck rise towards rest, T_c + T_S exp(-omega / omega_S) "
+            "(velocity weakening; at rest T_c + T_S is the breakaway torque).",
+            (
+                ParamSpec("torque_Nm", "coulomb_T", 0.0, 0.5, 0.0, "Nm"),
+                ParamSpec("stribeck_Nm", "stribeck_T", 0.0, 0.5, 0.0, "Nm"),
+                ParamSpec("stribeck_speed_rad_s", "stribeck_omega", 0.5, 100.0, 1.0, "rad/s", log=True),
+            ),
         ),
         EffectSpec(
             "angle_periodic_torque",

@@ -390,6 +390,8 @@ def _spindle_effects(p: Mapping[str, float], dd: Sequence[float], omega: float, 
     tau = 0.0
     if rotating:
         tau += p["coulomb_T"] + p["viscous_b"] * omega
+        if p["stribeck_T"] != 0.0:
+            tau += p["stribeck_T"] * math.exp(-omega / p["stribeck_omega"])
     if contact:
         if engaged:  # the axial force loads the engaged thread flanks
             tau += p["top_load_mu_r"] * f_axial
@@ -411,7 +413,7 @@ _DEFAULTS = {
     "torque_filter": 1.0e-3, "rot_ref_ramp": 0.0, "out_dt": 1.0e-3, "alpha": 1.0,
     "theta_eng": 0.0, "speed_dist_amp": 0.0, "speed_dist_freq": 0.0,
     "speed_dist_per_rev": 0.0, "speed_dist_phase": 0.0, "top_load_k": 0.0,
-    "top_load_mu_r": 0.0, "top_load_preload": 0.0, "viscous_b": 0.0, "coulomb_T": 0.0, "periodic_amp": 0.0,
+    "top_load_mu_r": 0.0, "top_load_preload": 0.0, "viscous_b": 0.0, "coulomb_T": 0.0, "stribeck_T": 0.0, "stribeck_omega": 1.0, "periodic_amp": 0.0,
     "periodic_harmonic": 1.0, "periodic_phase": 0.0, "slowing_delay": 0.0,
     "slowing_filter": 0.0, "kt_scale": 1.0, "inertia_scale": 1.0,
 }  # fmt: skip

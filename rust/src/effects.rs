@@ -51,6 +51,8 @@ pub struct Effects {
     top_load_preload: f64,
     viscous_b: f64,
     coulomb_t: f64,
+    stribeck_t: f64,
+    stribeck_omega: f64,
     periodic_amp: f64,
     periodic_k: f64,
     periodic_phase: f64,
@@ -71,6 +73,8 @@ impl Effects {
             top_load_preload: p.top_load_preload,
             viscous_b: p.viscous_b,
             coulomb_t: p.coulomb_t,
+            stribeck_t: p.stribeck_t,
+            stribeck_omega: p.stribeck_omega,
             periodic_amp: p.periodic_amp,
             periodic_k: p.periodic_harmonic,
             periodic_phase: p.periodic_phase,
@@ -87,6 +91,7 @@ impl Effects {
             && self.top_load_preload == 0.0
             && self.viscous_b == 0.0
             && self.coulomb_t == 0.0
+            && self.stribeck_t == 0.0
             && self.periodic_amp == 0.0
             && !self.any_dd
     }
@@ -109,6 +114,11 @@ impl Effects {
         let mut tau = 0.0;
         if s.rotating {
             tau += self.coulomb_t + self.viscous_b * s.omega;
+            if self.stribeck_t != 0.0 {
+                // Stribeck: friction rises towards rest, T_S exp(-omega / omega_S); at rest it
+                // is the breakaway torque the hold logic resists with.
+                tau += self.stribeck_t * (-s.omega / self.stribeck_omega).exp();
+            }
         }
         if s.contact {
             if s.engaged {

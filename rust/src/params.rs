@@ -166,6 +166,11 @@ params! {
     viscous_b: "viscous_b" = 0.0, NonNeg;
     /// Effect coulomb_friction: T_c [Nm], while the head turns.
     coulomb_t: "coulomb_T" = 0.0, NonNeg;
+    /// Effect coulomb_friction, its Stribeck part: the extra friction at rest T_S [Nm],
+    /// fading with the head speed as T_S exp(-omega / omega_S) (velocity weakening).
+    stribeck_t: "stribeck_T" = 0.0, NonNeg;
+    /// Effect coulomb_friction: the Stribeck speed omega_S [rad/s].
+    stribeck_omega: "stribeck_omega" = 1.0, Pos;
     /// Effect angle_periodic_torque: amplitude [Nm].
     periodic_amp: "periodic_amp" = 0.0, NonNeg;
     /// Effect angle_periodic_torque: harmonic [cycles/rev of the head].
