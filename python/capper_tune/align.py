@@ -34,8 +34,12 @@ base, without latency bias:
     itself the smoother: a zero-phase pre-smoothing (Savitzky-Golay, 7 samples) was
     tried and moved the estimate ~0.5-1 ms early on synthetic traces with a 3 ms torque
     rise, so the torque enters the fit unsmoothed. On synthetic traces with the measured
-    noise (0.012 Nm) the error is unbiased to within 0.2 ms with ~0.5 ms rms at 300 and
-    600 rpm: the 1 kHz sampling, not the method, sets the limit.
+    noise (0.012 Nm) and a stiff speed loop the error is unbiased to within 0.2 ms with
+    ~0.5 ms rms at 300 and 600 rpm. With the lab's own soft speed PI the torque rises
+    more slowly after the onset, and the estimate comes late by about 0.75 ms: +1.35 deg
+    at 300 rpm and +2.2 deg at 500 rpm on a synthetic campaign with that controller
+    (scatter +-0.2 deg). The fits' engagement offset takes up the part at the reference
+    test's speed.
 ``t_slowing_s``
     The start of the ramp of the reference from the head speed towards the closure
     speed, back-extrapolated like the rotation start.

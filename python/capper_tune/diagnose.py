@@ -585,12 +585,17 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     steady &= om > 0.5
     if steady.sum() < 20:
         return None
-    # What the current model adds to alpha f (the no-load torque before the slowing, the
-    # effects already accepted), read off its own run: its resistant torque minus alpha f.
-    ts = res.si("time_s")
-    f_sim = characteristic_for_lab(lab).evaluate(res.si("wrap_angle_rad") - math.radians(max(res.config.cap.engagement_angle_deg + res.config.cap.engagement_offset_deg, 0.0)))
-    other = np.interp(t, ts, res.si("load_torque_Nm") - res.config.cap.alpha * np.where(ts >= res.summary["t_contact_s"], f_sim, 0.0))
-    steady &= np.interp(t, ts, res.si("head_speed_rad_s")) > 0.5
+    # What the current model adds to alpha f: the no-load torque before the slowing and,
+    # when it has effects already, their torque read off its own run (its resistant torque
+    # minus alpha f and the no-load torque, where that run's head moves)
+    t_nl = lab.machine.rotational.mechanics.no_load_torque_Nm
+    other = np.where(t < em.t_slowing_s, t_nl, 0.0)
+    if res.config.effects:
+        ts = res.si("time_s")
+        theta_eng = math.radians(max(res.config.cap.engagement_angle_deg + res.config.cap.engagement_offset_deg, 0.0))
+        f_sim = np.where(ts >= res.summary["t_contact_s"], characteristic_for_lab(lab).evaluate(res.si("wrap_angle_rad") - theta_eng), 0.0)
+        extra = res.si("load_torque_Nm") - res.config.cap.alpha * f_sim - np.where(ts < res.summary["t_slowing_s"], t_nl, 0.0)
+        other = other + np.interp(t, ts, np.where(res.si("head_speed_rad_s") > 0.5, extra, 0.0))
     y = cm["torque_Nm"].to_numpy() - other
     f = feats["f_theta"].to_numpy()
     out: dict[str, float] = {}
