@@ -64,10 +64,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import lsq_linear, nnls
 import optuna
 import pandas as pd
 from cmaes import CMA
+from scipy.optimize import lsq_linear, nnls
 from tqdm import tqdm
 
 from capper_tune import _core
