@@ -67,7 +67,7 @@ import numpy as np
 import optuna
 import pandas as pd
 from cmaes import CMA
-from scipy.optimize import lsq_linear, nnls
+from scipy.optimize import lsq_linear
 from tqdm import tqdm
 
 from capper_tune import _core
@@ -310,7 +310,7 @@ def _space(model: Model, name: str | None, fixed: Mapping[str, float]) -> list[t
         if eff == "data_driven_term":
             continue
         for p in EFFECTS[eff].params:
-            if p.name in fixed and eff == name:
+            if (p.name in fixed and eff == name) or not p.searched:
                 continue
             cur = model.effects.get(eff, {}).get(p.name)
             if cur is None:
@@ -571,8 +571,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
 
     with T_other what the current model adds to alpha f (the no-load torque before the
     slowing, the effects already in it; read off its own run) and phi the effect's own
-    signature: omega (viscous), 1 and exp(-omega / omega_S) (Coulomb and Stribeck, omega_S
-    on a grid), sin and cos of k theta (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
+    signature: omega (viscous), 1 (Coulomb), sin and cos of k theta (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
     come first from a regression of the force in the vertical torque (see
     :func:`axial_force_estimate`) on the compression x of the head-cap compliance. Returns
     the effect's parameters and ``base.alpha``, keyed as the candidate study's space."""
@@ -602,16 +601,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     if name == "viscous_friction":
         cols, keys = [om], ["b_Nms_per_rad"]
     elif name == "coulomb_friction":
-        # T_c + T_S exp(-omega / omega_S): linear in (T_c, T_S) for each omega_S; the
-        # omega_S of the smallest residual on a log grid
-        best = None
-        for w_s in np.geomspace(0.5, 100.0, 16):
-            a = np.column_stack([f, np.ones_like(om), np.exp(-om / w_s)])[steady]
-            sse = float(nnls(a, y[steady])[1]) ** 2
-            if best is None or sse < best[0]:
-                best = (sse, w_s)
-        out["stribeck_speed_rad_s"] = float(best[1])
-        cols, keys = [np.ones_like(om), np.exp(-om / best[1])], ["torque_Nm", "stribeck_Nm"]
+        cols, keys = [np.ones_like(om)], ["torque_Nm"]
     elif name == "angle_periodic_torque":
         k = float(fixed.get("harmonic_per_rev", 1.0))
         cols, keys = [np.sin(k * th), np.cos(k * th)], ["_sin", "_cos"]

@@ -20,7 +20,9 @@ class ParamSpec:
     """One parameter of an effect.
 
     ``core`` is the Rust parameter name; ``low``/``high`` the search range; ``off`` the
-    value at which the effect does nothing; ``log`` whether to search on a log scale.
+    value at which the effect does nothing; ``log`` whether to search on a log scale;
+    ``searched`` whether ``diagnose`` fits it (a parameter that is not stays at its
+    configured value, "off" by default, and can still be set in a config).
     """
 
     name: str
@@ -30,6 +32,7 @@ class ParamSpec:
     off: float
     unit: str
     log: bool = False
+    searched: bool = True
 
 
 @dataclass(frozen=True)
@@ -66,8 +69,10 @@ EFFECTS: dict[str, EffectSpec] = {
             "(velocity weakening; at rest T_c + T_S is the breakaway torque).",
             (
                 ParamSpec("torque_Nm", "coulomb_T", 0.0, 0.5, 0.0, "Nm"),
-                ParamSpec("stribeck_Nm", "stribeck_T", 0.0, 0.5, 0.0, "Nm"),
-                ParamSpec("stribeck_speed_rad_s", "stribeck_omega", 0.5, 100.0, 1.0, "rad/s", log=True),
+                # Model code and config, not searched: on one reference test a friction
+                # rising towards rest trades against alpha (README, "Diagnose").
+                ParamSpec("stribeck_Nm", "stribeck_T", 0.0, 0.5, 0.0, "Nm", searched=False),
+                ParamSpec("stribeck_speed_rad_s", "stribeck_omega", 0.5, 100.0, 1.0, "rad/s", log=True, searched=False),
             ),
         ),
         EffectSpec(
