@@ -5,9 +5,10 @@ state the motor's shaft torque K_t i_q equals
 
     T_nl + T_c + T_S exp(-omega / omega_S) + b omega
 
-(``coulomb_friction`` with its Stribeck part, ``viscous_friction``). The speed PI has an
-integrator, so the head turns at exactly the head speed, and the difference of two runs
-that differ only in the friction is that closed form at that speed.
+(``coulomb_friction`` with its Stribeck part, ``viscous_friction``). The speed PI's
+integrator holds the head at the head speed (within 1 % over the window), and the
+difference of two runs that differ only in the friction is that closed form at the speed
+the head turns.
 """
 
 from __future__ import annotations

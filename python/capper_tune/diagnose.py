@@ -570,8 +570,9 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
         T_meas - T_other = alpha f(theta - theta_eng) + sum_j c_j phi_j
 
     with T_other what the current model adds to alpha f (the no-load torque before the
-    slowing, the effects already in it; read off its own run) and phi the effect's own
-    signature: omega (viscous), 1 (Coulomb), sin and cos of k theta (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
+    slowing, and the torque of the effects it has already, read off its own run) and phi
+    the effect's own signature: omega (viscous), 1 (Coulomb), sin and cos of k theta
+    (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
     come first from a regression of the force in the vertical torque (see
     :func:`axial_force_estimate`) on the compression x of the head-cap compliance. Returns
     the effect's parameters and ``base.alpha``, keyed as the candidate study's space."""
