@@ -81,6 +81,8 @@ from capper_tune.fit import (
     _print_table,
     case_metrics,
     prepare_cases,
+    reference_check,
+    reference_check_text,
     run_fit,
     series_summary,
 )
@@ -696,6 +698,8 @@ def run_diagnose(
     cases = prepare_cases(lab, model=ref_model, progress=progress)
     ref = next(c for c in cases if c.test == test)
     held = [c for c in cases if c.test != test]
+    ref_check = reference_check(cases, test)
+    log(reference_check_text(ref_check))
     current = Model(dict(fr.fitted))
     base_model = Model(dict(fr.fitted))
     log(f"base fit (study fit-test-{test}): slowing_torque_Nm = {fr.fitted['slowing_torque_Nm']:.4f}, alpha = {fr.fitted['alpha']:.4f}")
@@ -800,6 +804,7 @@ def run_diagnose(
         "base_fit": fr.fitted,
         "candidates": all_cands,
         "rounds": rounds,
+        "reference_check": ref_check,
         "thresholds": {"evidence": ACCEPT_EVIDENCE, "delta_bic": ACCEPT_DBIC},
         "residual_analysis": {"before": analysis_before, "after": residual_analysis(cases, after_res, lab)},
         "tests": rows,
