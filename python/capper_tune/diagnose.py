@@ -1,7 +1,9 @@
 """Closing the loop: ``capper-tune diagnose`` (DESIGN.md, "Closing the loop").
 
 1. **Base.** The fit of :mod:`capper_tune.fit` on the reference test (its stored study is
-   reused): this is "before".
+   reused): this is "before". The reference check (:func:`capper_tune.fit.reference_check`)
+   says how typical the reference sample is of its series, since every prediction carries
+   its difference from the others.
 2. **Residuals.** Every test is simulated with the base; residuals (simulation minus
    measurement) are formed in time and against the wrap angle for the rotational torque,
    the angle, the speed, the vertical torque and the vertical position, and the torque
