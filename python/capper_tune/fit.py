@@ -307,7 +307,7 @@ def reference_check(cases: Sequence[Case], ref_test: int) -> dict[str, Any]:
 
 
 def reference_check_text(chk: Mapping[str, Any]) -> str:
-    """One line for the terminal: the reference sample against its series."""
+    """Two lines for the terminal: the reference sample against its series, and the verdict."""
     sa, rt = chk["others"]["seat_angle_deg"], chk["others"]["rundown_torque_Nm"]
     line = (f"reference check: test {chk['test']} seats {chk['seat_angle_deg']:.1f} deg after engagement "
             f"({chk['seat_angle_z']:+.1f} sd from the other {chk['series']} tests, {sa['mean']:.1f} +- {sa['sd']:.1f} deg), "
