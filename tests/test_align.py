@@ -11,13 +11,14 @@ import pytest
 from capper_tune.align import (
     STOP_TOLERANCE_RAD,
     Alignment,
+    _onset,
     align_trace,
     aligned_frame,
     speed_disturbance,
 )
 from capper_tune.errors import InputError
 from capper_tune.lab import Cam, Lab, Machine, TestRow, load_lab, parse_trace
-from capper_tune.torque_char import noise_sigma
+from capper_tune.torque_char import detect_onset, noise_sigma
 
 
 @pytest.fixture(scope="module")
@@ -425,3 +426,46 @@ def test_synthetic_errors(lab: Lab) -> None:
         with pytest.raises(InputError, match="engagement not found") as ei:
             align_trace(tr, row, lab.machine, cam)
         assert "test_01.csv" in str(ei.value)
+
+
+def _wrap_torque(seed: int, eng_deg: float, amp: float = 0.05, k: int = 3, phase: float = 0.5, from_engagement: bool = False):
+    """Torque against the wrap angle (1.8 deg a sample, 300 rpm at 1 kHz): a no-load level,
+    noise of 0.012 Nm, the thread from ``eng_deg`` (a 0.12 Nm step, then a rise), and a
+    torque amp sin(k theta + phase) from contact (or, with ``from_engagement``, as part of
+    the thread torque only)."""
+    rng = np.random.default_rng(seed)
+    w = np.radians(np.arange(-120.0, 560.0, 1.8))
+    te = math.radians(eng_deg)
+    thread = np.where(w >= te, 0.12 + 0.01 * np.degrees(np.clip(w - te, 0.0, None)) / 8.0, 0.0)
+    per = np.where(w >= (te if from_engagement else 0.0), amp * np.sin(k * w + phase), 0.0)
+    return w, 0.05 + thread + per + rng.normal(0.0, 0.012, len(w)), te
+
+
+def test_onset_sees_through_a_periodic_torque_from_contact() -> None:
+    """A 0.05 Nm torque at 3/rev from contact swings the torque before the thread engages;
+    the plain onset detector takes its first rise for the thread, the alignment's onset
+    removes the periodic part measured on the run-down and finds the thread."""
+    plain_off, errs = 0, []
+    for seed in range(4):
+        w, y, te = _wrap_torque(seed, 45.0)
+        plain_off += abs(detect_onset(w, y) - te) > math.radians(20.0)
+        errs.append(abs(_onset(w, y) - te))
+    assert plain_off >= 3  # the premise: the plain detector is fooled
+    assert max(errs) < math.radians(1.5), np.degrees(errs)
+    w, y, te = _wrap_torque(7, 70.0, k=4, phase=-1.0)
+    assert abs(_onset(w, y) - te) < math.radians(1.5)
+
+
+@pytest.mark.parametrize("case", ["none", "thread_harmonics"])
+def test_onset_keeps_the_plain_estimate_without_a_periodic_torque_from_contact(case: str) -> None:
+    """With no periodic torque, or with one that belongs to the thread torque (it starts at
+    engagement, so removing it from contact on would add, not remove, variance before the
+    engagement), the estimate stays the plain detector's."""
+    for seed in range(3):
+        w, y, te = _wrap_torque(seed, 45.0, amp=0.0 if case == "none" else 0.05, from_engagement=case != "none")
+        if case == "none":
+            # what is fitted is noise: any correction it makes is far below a sample
+            assert abs(_onset(w, y) - detect_onset(w, y)) < math.radians(0.2)
+        else:
+            assert _onset(w, y) == detect_onset(w, y)  # the correction is refused
+        assert abs(_onset(w, y) - te) < math.radians(1.5)

@@ -373,6 +373,65 @@ def _ripple_model(theta_base: np.ndarray, y_base: np.ndarray, theta: np.ndarray)
     return out
 
 
+#: start of the run-down window used to measure a torque periodic in the wrap angle,
+#: past the engagement found first [rad] (beyond any early miss of that first estimate)
+PERIODIC_FROM_RAD = math.radians(120.0)
+#: samples between contact and engagement needed to judge a periodic correction
+PERIODIC_MIN_SAMPLES = 8
+
+
+def _contact_periodic(w: np.ndarray, y: np.ndarray, eng: float) -> np.ndarray:
+    """The part of ``y`` periodic in the wrap angle ``w`` [rad], measured on the run-down.
+
+    From ``eng`` + PERIODIC_FROM_RAD to the end of the window the thread torque is smooth:
+    harmonics k of the wrap angle with at least two periods there (k <= RIPPLE_HARMONICS)
+    are fitted by least squares together with a cubic trend. Returns them evaluated from
+    contact on (zero for w < 0), or zeros when the run-down is too short.
+    """
+    m = w >= eng + PERIODIC_FROM_RAD
+    out = np.zeros_like(y)
+    if m.sum() < 50:
+        return out
+    wm = w[m]
+    span = float(np.ptp(wm))
+    ks = [k for k in range(1, RIPPLE_HARMONICS + 1) if k * span >= 4.0 * math.pi]
+    if not ks:
+        return out
+    u = (wm - wm.mean()) / span
+    x = np.column_stack([u**j for j in range(4)] + [f(k * wm) for k in ks for f in (np.cos, np.sin)])
+    c = np.linalg.lstsq(x, y[m], rcond=None)[0]
+    per = sum(c[4 + 2 * j] * np.cos(k * w) + c[5 + 2 * j] * np.sin(k * w) for j, k in enumerate(ks))
+    return np.where(w >= 0.0, per, 0.0)
+
+
+def _onset(w: np.ndarray, y: np.ndarray) -> float:
+    """Thread onset [rad] in the torque ``y`` against the wrap angle ``w``, robust to a
+    torque periodic in the wrap angle that acts from contact on.
+
+    Such a torque (an eccentric cap or head, say) swings the torque between contact and
+    engagement, and :func:`detect_onset` takes its first rise for the thread. So the
+    periodic part is measured on the run-down (:func:`_contact_periodic`), removed, and the
+    onset found again. The second estimate is kept only if the periodic part it removed
+    is really there before the engagement it finds: the variance of the torque between
+    contact and that engagement must drop when the periodic part is removed. A harmonic
+    content of the thread torque itself (which starts at engagement) fails that test, as
+    does a run-down too short to judge (fewer than PERIODIC_MIN_SAMPLES samples).
+    """
+    eng = detect_onset(w, y)
+    per = _contact_periodic(w, y, eng)
+    if not per.any():
+        return eng
+    try:
+        eng2 = detect_onset(w, y - per)
+    except InputError:
+        return eng
+    dw = float(np.median(np.diff(w)))
+    seg = (w >= 0.0) & (w < eng2 - 2.0 * dw)
+    if seg.sum() < PERIODIC_MIN_SAMPLES:
+        return eng
+    return eng2 if np.var(y[seg] - per[seg]) < np.var(y[seg]) else eng
+
+
 def _moving_average(y: np.ndarray, n: int) -> np.ndarray:
     n = max(1, min(int(n), len(y)))
     s = pd.Series(y).rolling(n, center=True, min_periods=1).mean()
@@ -473,7 +532,7 @@ def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam) -> Align
         base = np.arange(i_start, max(i_base_end, i_start + 5))
         ripple = _ripple_model(angle[base], torque[base], angle[idx])
         try:
-            eng = detect_onset(w_win, torque[idx] - ripple)
+            eng = _onset(w_win, torque[idx] - ripple)
         except InputError as e:
             raise _fail(
                 trace, f"thread engagement not found: {e.message}", "rot_torque_Nm"
