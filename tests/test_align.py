@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -11,14 +12,15 @@ import pytest
 from capper_tune.align import (
     STOP_TOLERANCE_RAD,
     Alignment,
-    _onset,
+    align_lab,
     align_trace,
     aligned_frame,
+    contact_periodic,
     speed_disturbance,
 )
 from capper_tune.errors import InputError
 from capper_tune.lab import Cam, Lab, Machine, TestRow, load_lab, parse_trace
-from capper_tune.torque_char import detect_onset, noise_sigma
+from capper_tune.torque_char import noise_sigma
 
 
 @pytest.fixture(scope="module")
@@ -428,44 +430,76 @@ def test_synthetic_errors(lab: Lab) -> None:
         assert "test_01.csv" in str(ei.value)
 
 
-def _wrap_torque(seed: int, eng_deg: float, amp: float = 0.05, k: int = 3, phase: float = 0.5, from_engagement: bool = False):
-    """Torque against the wrap angle (1.8 deg a sample, 300 rpm at 1 kHz): a no-load level,
-    noise of 0.012 Nm, the thread from ``eng_deg`` (a 0.12 Nm step, then a rise), and a
-    torque amp sin(k theta + phase) from contact (or, with ``from_engagement``, as part of
-    the thread torque only)."""
-    rng = np.random.default_rng(seed)
-    w = np.radians(np.arange(-120.0, 560.0, 1.8))
-    te = math.radians(eng_deg)
-    thread = np.where(w >= te, 0.12 + 0.01 * np.degrees(np.clip(w - te, 0.0, None)) / 8.0, 0.0)
-    per = np.where(w >= (te if from_engagement else 0.0), amp * np.sin(k * w + phase), 0.0)
-    return w, 0.05 + thread + per + rng.normal(0.0, 0.012, len(w)), te
+
+def _coeffs(rng: np.random.Generator, n: int, k: int, locked_to: str, amp: float = 0.04, noise: float = 0.005):
+    """Run-down harmonics of n tests: a periodic torque of ``amp`` locked to contact (the
+    same phase in every test) or to the engagement (its phase moves by k theta_e), plus
+    measurement noise, and the tests' engagement angles (20-90 deg, as on the lab)."""
+    th = np.radians(rng.uniform(20.0, 90.0, n))
+    phase = 0.7 + (k * th if locked_to == "engagement" else 0.0)
+    z = amp * np.exp(1j * phase) + noise * (rng.normal(size=n) + 1j * rng.normal(size=n))
+    return [{k: complex(v)} for v in z], th
 
 
-def test_onset_sees_through_a_periodic_torque_from_contact() -> None:
-    """A 0.05 Nm torque at 3/rev from contact swings the torque before the thread engages;
-    the plain onset detector takes its first rise for the thread, the alignment's onset
-    removes the periodic part measured on the run-down and finds the thread."""
-    plain_off, errs = 0, []
-    for seed in range(4):
-        w, y, te = _wrap_torque(seed, 45.0)
-        plain_off += abs(detect_onset(w, y) - te) > math.radians(20.0)
-        errs.append(abs(_onset(w, y) - te))
-    assert plain_off >= 3  # the premise: the plain detector is fooled
-    assert max(errs) < math.radians(1.5), np.degrees(errs)
-    w, y, te = _wrap_torque(7, 70.0, k=4, phase=-1.0)
-    assert abs(_onset(w, y) - te) < math.radians(1.5)
+def test_contact_periodic_takes_a_torque_locked_to_contact() -> None:
+    rng = np.random.default_rng(1)
+    for k in (2, 3, 4):
+        rd, th = _coeffs(rng, 8, k, "contact")
+        found = contact_periodic(rd, th)
+        assert set(found) == {k}
+        assert abs(found[k] - 0.04 * np.exp(0.7j)) < 0.005
 
 
-@pytest.mark.parametrize("case", ["none", "thread_harmonics"])
-def test_onset_keeps_the_plain_estimate_without_a_periodic_torque_from_contact(case: str) -> None:
-    """With no periodic torque, or with one that belongs to the thread torque (it starts at
-    engagement, so removing it from contact on would add, not remove, variance before the
-    engagement), the estimate stays the plain detector's."""
-    for seed in range(3):
-        w, y, te = _wrap_torque(seed, 45.0, amp=0.0 if case == "none" else 0.05, from_engagement=case != "none")
-        if case == "none":
-            # what is fitted is noise: any correction it makes is far below a sample
-            assert abs(_onset(w, y) - detect_onset(w, y)) < math.radians(0.2)
+@pytest.mark.parametrize("case", ["engagement", "noise", "too_few"])
+def test_contact_periodic_refuses_what_is_not_locked_to_contact(case: str) -> None:
+    """Harmonics of the thread torque (locked to the engagement), noise alone, or fewer
+    tests than the decision needs: nothing is taken as acting from contact."""
+    rng = np.random.default_rng(2)
+    for k in (2, 3, 4):
+        if case == "engagement":
+            rd, th = _coeffs(rng, 8, k, "engagement")
+        elif case == "noise":
+            rd, th = _coeffs(rng, 8, k, "contact", amp=0.0)
         else:
-            assert _onset(w, y) == detect_onset(w, y)  # the correction is refused
-        assert abs(_onset(w, y) - te) < math.radians(1.5)
+            rd, th = _coeffs(rng, 3, k, "contact")
+        assert contact_periodic(rd, th) == {}
+
+
+def _engagement_errors(truth: dict, als: dict) -> np.ndarray:
+    return np.array([abs(math.degrees(als[n].engagement_angle_rad) - truth["tests"][str(n)]["engagement_angle_deg"]) for n in sorted(als)])
+
+
+def test_align_lab_sees_through_a_periodic_torque_from_contact(tmp_path: Path) -> None:
+    """A 0.05 Nm torque at 3/rev from contact swings the torque before the thread engages
+    by as much as the engagement step: aligned test by test, the onset is taken at its
+    first rise; aligned as a campaign, the periodic torque is found in both series,
+    removed, and the thread's onset found."""
+    from capper_tune.synthetic import generate_campaign
+
+    d = tmp_path / "lab"
+    truth = generate_campaign(d, effect="angle_periodic_torque", effect_params={"amplitude_Nm": 0.05, "harmonic_per_rev": 3.0, "phase_rad": 0.5},
+                              seed=3, n_low=5, n_high=5, model_overrides={"rot_kp": 0.0177, "rot_ki": 1.12, "speed_dist_amp_rpm": 11.6})
+    lab = load_lab(d)
+    alone = {n: align_trace(lab.trace(n), lab.row(n), lab.machine, lab.cam(n)) for n in lab.tests}
+    together = align_lab(lab)
+    per = lab.derived["contact_periodic"]
+    assert all(set(per[s]) == {3} for s in ("low", "high")), per
+    # the measured torque's ripple is the applied one through the speed loop: same order
+    assert all(0.025 < abs(per[s][3]) < 0.075 for s in ("low", "high")), per
+    e_alone, e_together = _engagement_errors(truth, alone), _engagement_errors(truth, together)
+    assert e_alone.mean() > 10.0  # the premise: test by test, the onset is fooled
+    assert e_together.mean() < 3.0 and e_together.max() < 5.0, e_together
+
+
+def test_align_lab_changes_nothing_without_a_periodic_torque(lab: Lab, tmp_path: Path) -> None:
+    """On the bundled lab and on a synthetic campaign without a periodic torque, the
+    thread's own harmonics (locked to the engagement) are not taken for one, and every
+    alignment is the test-by-test one."""
+    from capper_tune.synthetic import generate_campaign
+
+    generate_campaign(tmp_path / "lab", seed=4, n_low=5, n_high=5)
+    for campaign in (lab, load_lab(tmp_path / "lab")):
+        together = align_lab(campaign)
+        assert all(v == {} for v in campaign.derived["contact_periodic"].values())
+        for n in campaign.tests:
+            assert together[n] == align_trace(campaign.trace(n), campaign.row(n), campaign.machine, campaign.cam(n))

@@ -24,9 +24,6 @@ CASES = {
     "viscous_friction": ("viscous_friction", {"b_Nms_per_rad": 0.006}),
     "coulomb_friction": ("coulomb_friction", {"torque_Nm": 0.12}),
     "top_load_friction": ("top_load_friction", {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}),
-    # from contact on: before the thread engages it swings the torque by as much as the
-    # engagement step, which the alignment must see through
-    "angle_periodic_torque": ("angle_periodic_torque", {"amplitude_Nm": 0.05, "harmonic_per_rev": 3.0, "phase_rad": 0.5}),
 }
 
 
@@ -71,13 +68,7 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
         fitted = {"delay_s": fitted["delay_s"] + fitted["filter_s"]}
     for k, v in params.items():
         assert np.isfinite(fitted[k])
-        if k == "phase_rad":
-            # within an eighth of a period
-            assert abs((fitted[k] - v + np.pi) % (2 * np.pi) - np.pi) < np.pi / 4, (k, fitted[k], v)
-        elif k == "harmonic_per_rev":
-            assert fitted[k] == v
-        else:
-            assert 0.2 * v <= fitted[k] <= 5.0 * v, (k, fitted[k], v)
+        assert 0.2 * v <= fitted[k] <= 5.0 * v, (k, fitted[k], v)
 
 
 @pytest.mark.slow

@@ -102,12 +102,13 @@ def test_fit_with_the_true_engagement_recovers_the_truth(
 ) -> None:
     lab, truth = campaign
 
-    def oracle(trace, row, machine, cam):  # type: ignore[no-untyped-def]
-        al = align_trace(trace, row, machine, cam)
-        eng = math.radians(truth["tests"][str(row.test)]["engagement_angle_deg"])
+    def oracle(lab: Lab, test: int):  # type: ignore[no-untyped-def]
+        row = lab.plan.row(test)
+        al = align_trace(lab.trace(test), row, lab.machine, lab.cams[row.cam_sheet])
+        eng = math.radians(truth["tests"][str(test)]["engagement_angle_deg"])
         return dataclasses.replace(al, engagement_angle_rad=eng)
 
-    monkeypatch.setattr(fit_mod, "align_trace", oracle)
+    monkeypatch.setattr(fit_mod, "_alignment", oracle)
     # with the true engagement there is no detector bias to fit: fit alpha and the slowing
     # torque alone, as the seed does
     monkeypatch.setattr(

@@ -40,6 +40,20 @@ base, without latency bias:
     at 300 rpm and +2.2 deg at 500 rpm on a synthetic campaign with that controller
     (scatter +-0.2 deg). The fits' engagement offset takes up the part at the reference
     test's speed.
+
+    A torque periodic in the wrap angle that acts from contact (an eccentric cap or head)
+    swings the torque before the thread engages, and the detector would take its first
+    rise for the onset. It is seen through over a campaign (:func:`align_lab`): each
+    test's run-down (120 deg past the engagement to the slowing) gives its harmonics of
+    the wrap angle; per series, harmonic k is taken as acting from contact when its mean
+    is nonzero (Hotelling's T^2, p < 0.01) and its phase is more consistent across the
+    tests as locked to contact than as locked to the engagement. The thread torque's own
+    harmonics move with the engagement angle, which differs from test to test, so they
+    are refused. The series is then aligned again with that torque removed from contact
+    on. On synthetic campaigns with 0.05 Nm at 3 or 4/rev, or 0.03 Nm at 2/rev, this brings
+    the mean engagement error from 20, 14 and 4.6 deg to 1.8, 1.5 and 2.4 deg. On six
+    synthetic campaigns without one, and on the bundled lab, it finds nothing and changes
+    nothing.
 ``t_slowing_s``
     The start of the ramp of the reference from the head speed towards the closure
     speed, back-extrapolated like the rotation start.
@@ -59,6 +73,7 @@ average, analysed against the counter angle (harmonics per revolution) and in ti
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -68,7 +83,7 @@ from scipy.optimize import minimize_scalar
 from scipy.signal import savgol_filter
 
 from capper_tune.errors import InputError
-from capper_tune.lab import Cam, Machine, TestRow, Trace
+from capper_tune.lab import Cam, Lab, Machine, TestRow, Trace
 from capper_tune.torque_char import detect_onset
 
 __all__ = [
@@ -373,63 +388,80 @@ def _ripple_model(theta_base: np.ndarray, y_base: np.ndarray, theta: np.ndarray)
     return out
 
 
-#: start of the run-down window used to measure a torque periodic in the wrap angle,
-#: past the engagement found first [rad] (beyond any early miss of that first estimate)
+#: start of the run-down window in which the harmonics of the wrap angle are measured,
+#: past the engagement [rad]
 PERIODIC_FROM_RAD = math.radians(120.0)
-#: samples between contact and engagement needed to judge a periodic correction
-PERIODIC_MIN_SAMPLES = 8
+#: a series' contact-locked harmonic must have a mean that is nonzero at this level
+#: (Hotelling's T^2 over the tests of the series)
+PERIODIC_P = 0.01
+#: fewest tests in a series for the decision
+PERIODIC_MIN_TESTS = 4
 
 
-def _contact_periodic(w: np.ndarray, y: np.ndarray, eng: float) -> np.ndarray:
-    """The part of ``y`` periodic in the wrap angle ``w`` [rad], measured on the run-down.
-
-    From ``eng`` + PERIODIC_FROM_RAD to the end of the window the thread torque is smooth:
-    harmonics k of the wrap angle with at least two periods there (k <= RIPPLE_HARMONICS)
-    are fitted by least squares together with a cubic trend. Returns them evaluated from
-    contact on (zero for w < 0), or zeros when the run-down is too short.
-    """
+def _rundown_harmonics(w: np.ndarray, y: np.ndarray, eng: float) -> dict[int, complex]:
+    """Harmonics of the torque ``y`` against the wrap angle ``w`` [rad] on the run-down,
+    from ``eng`` + PERIODIC_FROM_RAD to the end: k = 1..RIPPLE_HARMONICS with at least two
+    periods there, fitted by least squares with a cubic trend, as a_k + i b_k of
+    a_k cos(k w) + b_k sin(k w) [Nm]. Empty when the run-down is too short."""
     m = w >= eng + PERIODIC_FROM_RAD
-    out = np.zeros_like(y)
     if m.sum() < 50:
-        return out
+        return {}
     wm = w[m]
     span = float(np.ptp(wm))
     ks = [k for k in range(1, RIPPLE_HARMONICS + 1) if k * span >= 4.0 * math.pi]
     if not ks:
-        return out
+        return {}
     u = (wm - wm.mean()) / span
     x = np.column_stack([u**j for j in range(4)] + [f(k * wm) for k in ks for f in (np.cos, np.sin)])
     c = np.linalg.lstsq(x, y[m], rcond=None)[0]
-    per = sum(c[4 + 2 * j] * np.cos(k * w) + c[5 + 2 * j] * np.sin(k * w) for j, k in enumerate(ks))
-    return np.where(w >= 0.0, per, 0.0)
+    return {k: complex(c[4 + 2 * j], c[5 + 2 * j]) for j, k in enumerate(ks)}
 
 
-def _onset(w: np.ndarray, y: np.ndarray) -> float:
-    """Thread onset [rad] in the torque ``y`` against the wrap angle ``w``, robust to a
-    torque periodic in the wrap angle that acts from contact on.
+def _periodic_torque(w: np.ndarray, harmonics: Mapping[int, complex]) -> np.ndarray:
+    """sum_k a_k cos(k w) + b_k sin(k w) from contact on (w >= 0), zero before [Nm]."""
+    out = np.zeros_like(w)
+    for k, z in harmonics.items():
+        out += z.real * np.cos(k * w) + z.imag * np.sin(k * w)
+    return np.where(w >= 0.0, out, 0.0)
 
-    Such a torque (an eccentric cap or head, say) swings the torque between contact and
-    engagement, and :func:`detect_onset` takes its first rise for the thread. So the
-    periodic part is measured on the run-down (:func:`_contact_periodic`), removed, and the
-    onset found again. The second estimate is kept only if the periodic part it removed
-    is really there before the engagement it finds: the variance of the torque between
-    contact and that engagement must drop when the periodic part is removed. A harmonic
-    content of the thread torque itself (which starts at engagement) fails that test, as
-    does a run-down too short to judge (fewer than PERIODIC_MIN_SAMPLES samples).
+
+def contact_periodic(rundown: Sequence[Mapping[int, complex]], engagement_rad: Sequence[float]) -> dict[int, complex]:
+    """The torque periodic in the wrap angle that a series of tests shares from contact on.
+
+    Each test's run-down harmonics (:func:`_rundown_harmonics`) hold two kinds of periodic
+    torque. One acts from contact (an eccentric cap or head): it has the same phase in the
+    wrap angle in every test. The other is part of the thread torque (the characteristic's
+    own wiggles): it is locked to the engagement, whose angle after contact differs from
+    test to test, so its phase in the wrap angle moves by k times the engagement angle.
+    Harmonic k is taken as acting from contact when both
+    - its mean over the tests is nonzero (Hotelling's T^2, p < PERIODIC_P), and
+    - it is more consistent across the tests as locked to contact than as locked to the
+      engagement: sum |z_i - mean z|^2 < sum |u_i - mean u|^2, u_i = z_i exp(-i k theta_e,i).
+
+    Returns {k: mean z_k} of the harmonics that pass, empty for fewer than
+    PERIODIC_MIN_TESTS tests.
     """
-    eng = detect_onset(w, y)
-    per = _contact_periodic(w, y, eng)
-    if not per.any():
-        return eng
-    try:
-        eng2 = detect_onset(w, y - per)
-    except InputError:
-        return eng
-    dw = float(np.median(np.diff(w)))
-    seg = (w >= 0.0) & (w < eng2 - 2.0 * dw)
-    if seg.sum() < PERIODIC_MIN_SAMPLES:
-        return eng
-    return eng2 if np.var(y[seg] - per[seg]) < np.var(y[seg]) else eng
+    from scipy.stats import f as f_dist
+
+    n = len(rundown)
+    out: dict[int, complex] = {}
+    if n < PERIODIC_MIN_TESTS:
+        return out
+    th = np.asarray(engagement_rad, dtype=float)
+    for k in sorted(set.intersection(*(set(r) for r in rundown))):
+        z = np.array([r[k] for r in rundown])
+        u = z * np.exp(-1j * k * th)
+        if np.sum(np.abs(z - z.mean()) ** 2) >= np.sum(np.abs(u - u.mean()) ** 2):
+            continue
+        x = np.column_stack([z.real, z.imag])
+        cov = np.cov(x.T)
+        if np.linalg.det(cov) <= 0:
+            continue
+        mu = x.mean(axis=0)
+        t2 = n * float(mu @ np.linalg.solve(cov, mu))
+        if f_dist.sf((n - 2) / (2 * (n - 1)) * t2, 2, n - 2) < PERIODIC_P:
+            out[k] = complex(z.mean())
+    return out
 
 
 def _moving_average(y: np.ndarray, n: int) -> np.ndarray:
@@ -443,7 +475,7 @@ def _moving_average(y: np.ndarray, n: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
-def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam) -> Alignment:
+def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam, periodic: Mapping[int, complex] | None = None) -> Alignment:
     """Align one measured test (see the module docstring for the methods).
 
     Parameters
@@ -456,6 +488,10 @@ def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam) -> Align
         The data sheet (contact height).
     cam
         The cam sheet of the test.
+    periodic
+        A torque periodic in the wrap angle that acts from contact, {k: a_k + i b_k} of
+        a_k cos(k theta) + b_k sin(k theta) [Nm], removed before the engagement is
+        detected (:func:`contact_periodic`, found over a series by :func:`align_lab`).
 
     Returns
     -------
@@ -467,6 +503,11 @@ def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam) -> Align
         Naming the trace file, when an event cannot be found or the events are
         inconsistent (e.g. no slowing, no engagement, torque rising before contact).
     """
+    return _align(trace, row, machine, cam, periodic)[0]
+
+
+def _align(trace: Trace, row: TestRow, machine: Machine, cam: Cam, periodic: Mapping[int, complex] | None) -> tuple[Alignment, dict[int, complex]]:
+    """:func:`align_trace`, and the run-down harmonics of the ripple-corrected torque."""
     f = trace.frame
     t = f["time_s"].to_numpy()
     r = f["ref_rot_speed_rad_s"].to_numpy()
@@ -531,8 +572,9 @@ def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam) -> Align
     for _ in range(2):
         base = np.arange(i_start, max(i_base_end, i_start + 5))
         ripple = _ripple_model(angle[base], torque[base], angle[idx])
+        y_win = torque[idx] - ripple
         try:
-            eng = _onset(w_win, torque[idx] - ripple)
+            eng = detect_onset(w_win, y_win - _periodic_torque(w_win, periodic or {}))
         except InputError as e:
             raise _fail(
                 trace, f"thread engagement not found: {e.message}", "rot_torque_Nm"
@@ -602,7 +644,7 @@ def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam) -> Align
             "inconsistent events: expected engagement <= slowing < stop, got "
             f"{t_engage:.4f}, {t_slow:.4f}, {t_stop:.4f} s",
         )
-    return Alignment(
+    al = Alignment(
         t_cam0_s=t_cam0,
         t_rot_start_s=t_rot,
         t_contact_s=t_contact,
@@ -619,6 +661,43 @@ def align_trace(trace: Trace, row: TestRow, machine: Machine, cam: Cam) -> Align
         closure_speed_rad_s=closure,
         cam_fit_rms_m=cam_rms,
     )
+    return al, _rundown_harmonics(w_win, y_win, float(eng))
+
+
+def align_lab(lab: Lab) -> dict[int, Alignment | InputError]:
+    """Align every test of a campaign, seeing through a torque periodic from contact.
+
+    Each test is aligned on its own first; then, per series (one head speed, so one
+    response of the speed loop), :func:`contact_periodic` decides from all its tests
+    whether a periodic torque acts from contact, and if so the series is aligned again with
+    it removed before the engagement is detected. A test whose trace cannot be aligned
+    keeps its InputError (raised by whoever asks for that test) and takes no part. The
+    result is cached on the Lab.
+    """
+    cached = lab.derived.get("alignments")
+    if cached is not None:
+        return cached
+    first: dict[int, tuple[Alignment, dict[int, complex]] | InputError] = {}
+    for n in lab.tests:
+        row = lab.plan.row(n)
+        try:
+            first[n] = _align(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], None)
+        except InputError as e:
+            first[n] = e
+    out: dict[int, Alignment | InputError] = {n: v if isinstance(v, InputError) else v[0] for n, v in first.items()}
+    for s in dict.fromkeys(lab.plan.row(n).series for n in lab.tests):
+        ok = [n for n in lab.tests if lab.plan.row(n).series == s and not isinstance(first[n], InputError)]
+        per = contact_periodic([first[n][1] for n in ok], [first[n][0].engagement_angle_rad for n in ok])
+        lab.derived.setdefault("contact_periodic", {})[s] = per
+        if per:
+            for n in ok:
+                row = lab.plan.row(n)
+                try:
+                    out[n] = align_trace(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], per)
+                except InputError as e:
+                    out[n] = e
+    lab.derived["alignments"] = out
+    return out
 
 
 def aligned_frame(trace: Trace, alignment: Alignment) -> pd.DataFrame:

@@ -38,7 +38,7 @@ import optuna
 import pandas as pd
 from tqdm import tqdm
 
-from capper_tune.align import Alignment, align_trace
+from capper_tune.align import Alignment, align_lab
 from capper_tune.config import Config, ModelSettings, config_for_test
 from capper_tune.errors import InputError
 from capper_tune.lab import Lab, Trace, load_lab
@@ -181,6 +181,16 @@ def measured_settings(trace: Trace, al: Alignment, machine: Any = None, i_lim: f
     return out
 
 
+def _alignment(lab: Lab, test: int) -> Alignment:
+    """The alignment of ``test`` within its campaign (:func:`capper_tune.align.align_lab`);
+    raises the InputError of a trace that cannot be aligned."""
+    lab.plan.row(test)  # InputError naming tests.csv when absent from the plan
+    al = align_lab(lab)[test]
+    if isinstance(al, InputError):
+        raise al
+    return al
+
+
 def prepare_cases(lab: Lab, tests: Iterable[int] | None = None, model: ModelSettings | None = None, progress: bool = False) -> list[Case]:
     """Align each test and build its config with its own detected engagement angle."""
     out = []
@@ -188,7 +198,7 @@ def prepare_cases(lab: Lab, tests: Iterable[int] | None = None, model: ModelSett
     for n in tqdm(tests, desc="aligning tests", unit="test", disable=not progress, leave=False):
         row = lab.plan.row(n)
         tr = lab.trace(n)
-        al = align_trace(tr, row, lab.machine, lab.cams[row.cam_sheet])
+        al = _alignment(lab, n)
         cfg = config_for_test(lab, n, model=model).replace(engagement_angle_deg=math.degrees(al.engagement_angle_rad))
         out.append(Case(n, row.series, al, measured_comparison(tr, al), cfg))
     return out
@@ -368,7 +378,7 @@ def run_fit(
         raise InputError("must be >= 1", key="--trials")
     row = lab.plan.row(test)
     tr = lab.trace(test)
-    al = align_trace(tr, row, lab.machine, lab.cams[row.cam_sheet])
+    al = _alignment(lab, test)
     settings = measured_settings(tr, al, lab.machine, row.current_limit_rot_A)
     model = dataclasses.replace(model or ModelSettings(), **settings)
     ref = prepare_cases(lab, [test], model=model)[0]

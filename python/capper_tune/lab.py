@@ -1607,6 +1607,8 @@ class Lab:
         self.tester: dict[str, TesterCurve] = dict(tester)
         self._traces: dict[int, Trace] = {}
         self._lock = threading.Lock()
+        #: results derived from the whole campaign, computed once (align.align_lab)
+        self.derived: dict[str, Any] = {}
 
     def __repr__(self) -> str:
         return f"Lab(root={str(self.root)!r}, tests={len(self.plan)}, tester={sorted(self.tester)})"
