@@ -465,6 +465,14 @@ def test_contact_periodic_refuses_what_is_not_locked_to_contact(case: str) -> No
         assert contact_periodic(rd, th) == {}
 
 
+def test_contact_periodic_judges_each_harmonic_on_the_tests_that_hold_it() -> None:
+    """A test whose run-down is too short for a harmonic does not veto it for the others."""
+    rng = np.random.default_rng(3)
+    rd, th = _coeffs(rng, 8, 3, "contact")
+    rd[0] = {}
+    assert set(contact_periodic(rd, th)) == {3}
+
+
 def _engagement_errors(truth: dict, als: dict) -> np.ndarray:
     return np.array([abs(math.degrees(als[n].engagement_angle_rad) - truth["tests"][str(n)]["engagement_angle_deg"]) for n in sorted(als)])
 

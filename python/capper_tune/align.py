@@ -438,19 +438,20 @@ def contact_periodic(rundown: Sequence[Mapping[int, complex]], engagement_rad: S
     - it is more consistent across the tests as locked to contact than as locked to the
       engagement: sum |z_i - mean z|^2 < sum |u_i - mean u|^2, u_i = z_i exp(-i k theta_e,i).
 
-    Returns {k: mean z_k} of the harmonics that pass, empty for fewer than
-    PERIODIC_MIN_TESTS tests.
+    Each harmonic is judged on the tests whose run-down holds it, at least
+    PERIODIC_MIN_TESTS of them. Returns {k: mean z_k} of the harmonics that pass.
     """
     from scipy.stats import f as f_dist
 
-    n = len(rundown)
     out: dict[int, complex] = {}
-    if n < PERIODIC_MIN_TESTS:
-        return out
-    th = np.asarray(engagement_rad, dtype=float)
-    for k in sorted(set.intersection(*(set(r) for r in rundown))):
-        z = np.array([r[k] for r in rundown])
-        u = z * np.exp(-1j * k * th)
+    theta = np.asarray(engagement_rad, dtype=float)
+    for k in sorted(set().union(*rundown)):
+        has = [i for i, r in enumerate(rundown) if k in r]  # a short run-down lacks some k
+        n = len(has)
+        if n < PERIODIC_MIN_TESTS:
+            continue
+        z = np.array([rundown[i][k] for i in has])
+        u = z * np.exp(-1j * k * theta[has])
         if np.sum(np.abs(z - z.mean()) ** 2) >= np.sum(np.abs(u - u.mean()) ** 2):
             continue
         x = np.column_stack([z.real, z.imag])
