@@ -286,15 +286,16 @@ def reference_check(cases: Sequence[Case], ref_test: int) -> dict[str, Any]:
         raise KeyError(ref_test)
     stats: dict[str, dict[str, Any]] = {}
     z: dict[int, tuple[float, float]] = {}
+    others: dict[int, list[dict[str, float]]] = {}  # mean and sd of the other tests
     for s in dict.fromkeys(v[0] for v in sig.values()):
         tests = [t for t, v in sig.items() if v[0] == s]
         cols = np.array([[sig[t][1], sig[t][2]] for t in tests])
         for i, t in enumerate(tests):
-            others = np.delete(cols, i, axis=0)
-            if len(others) < 2:
+            rest = np.delete(cols, i, axis=0)
+            others[t] = ms = [_mean_sd(rest[:, j]) for j in range(2)]
+            if len(rest) < 2:
                 z[t] = (0.0, 0.0)
                 continue
-            ms = [_mean_sd(others[:, j]) for j in range(2)]
             z[t] = tuple(float((x - m["mean"]) / m["sd"]) if m["sd"] > 0 and math.isfinite(x) else 0.0 for x, m in zip(cols[i], ms, strict=True))
         typical = min(tests, key=lambda t: z[t][0] ** 2 + z[t][1] ** 2)
         stats[s] = {"tests": len(tests),
@@ -302,7 +303,6 @@ def reference_check(cases: Sequence[Case], ref_test: int) -> dict[str, Any]:
                     "most_typical_test": typical}
     series, seat, level = sig[ref_test]
     zs, zl = z[ref_test]
-    others = np.array([[v[1], v[2]] for t, v in sig.items() if v[0] == series and t != ref_test]).reshape(-1, 2)
     return {
         "test": ref_test,
         "series": series,
@@ -310,7 +310,7 @@ def reference_check(cases: Sequence[Case], ref_test: int) -> dict[str, Any]:
         "seat_angle_z": zs,
         "rundown_torque_Nm": level,
         "rundown_torque_z": zl,
-        "others": {"tests": len(others), "seat_angle_deg": _mean_sd(others[:, 0]), "rundown_torque_Nm": _mean_sd(others[:, 1])},
+        "others": {"tests": stats[series]["tests"] - 1, "seat_angle_deg": others[ref_test][0], "rundown_torque_Nm": others[ref_test][1]},
         "atypical": bool(max(abs(zs), abs(zl)) > TYPICAL_SD and stats[series]["tests"] >= 3),
         "series_stats": stats,
     }
