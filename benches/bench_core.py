@@ -11,7 +11,7 @@ Measured side by side in one run, each as the median of ``--reps`` repetitions:
 2. averaged fidelity, the test-6 cycle (dt = 50 us): wall per cycle (target <= 1 ms),
    and the same run ended 40 ms after the head settles (``end_after_stop_s``, what the
    sweep runs; not the cycle figure's target);
-3. the plain-Python reference (``capper_tune.reference``) against the core on the same
+3. the plain-Python reference (``capper_tune.twin.reference``) against the core on the same
    short switching window (target: core >= 200x faster);
 4. ``simulate_batch`` of ``--batch`` averaged test-6 variants at threads = 1 and 2
    (target speed-up >= 1.8x).
@@ -35,7 +35,7 @@ from typing import Any
 
 import capper_tune as ct
 from capper_tune import _core
-from capper_tune.reference import simulate_reference
+from capper_tune.twin.reference import simulate_reference
 
 
 def _median_timed(fn, reps: int) -> tuple[float, Any]:

@@ -42,7 +42,7 @@ from typing import Any
 
 import capper_tune as ct
 from capper_tune import sweep as sw
-from capper_tune.fit import run_fit
+from capper_tune.identify.fit import run_fit
 
 
 def _spec(runs: int, samples: int) -> sw.SweepSpec:

@@ -9,18 +9,22 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from capper_tune.align import (
+from capper_tune.errors import InputError
+from capper_tune.identify.align import (
     STOP_TOLERANCE_RAD,
     Alignment,
     align_lab,
     align_trace,
     aligned_frame,
-    contact_periodic,
     speed_disturbance,
 )
-from capper_tune.errors import InputError
-from capper_tune.lab import Cam, Lab, Machine, TestRow, load_lab, parse_trace
-from capper_tune.torque_char import noise_sigma
+from capper_tune.identify.periodic import contact_periodic
+from capper_tune.io.cam import Cam
+from capper_tune.io.campaign import Lab, load_lab
+from capper_tune.io.machine import Machine
+from capper_tune.io.onset import noise_sigma
+from capper_tune.io.plan import TestRow
+from capper_tune.io.trace import parse_trace
 
 
 @pytest.fixture(scope="module")
@@ -482,7 +486,7 @@ def test_align_lab_sees_through_a_periodic_torque_from_contact(tmp_path: Path) -
     by as much as the engagement step: aligned test by test, the onset is taken at its
     first rise; aligned as a campaign, the periodic torque is found in both series,
     removed, and the thread's onset found."""
-    from capper_tune.synthetic import generate_campaign
+    from capper_tune.twin.synthetic.campaign import generate_campaign
 
     d = tmp_path / "lab"
     truth = generate_campaign(d, effect="angle_periodic_torque", effect_params={"amplitude_Nm": 0.05, "harmonic_per_rev": 3.0, "phase_rad": 0.5},
@@ -503,7 +507,7 @@ def test_align_lab_changes_nothing_without_a_periodic_torque(lab: Lab, tmp_path:
     """On the bundled lab and on a synthetic campaign without a periodic torque, the
     thread's own harmonics (locked to the engagement) are not taken for one, and every
     alignment is the test-by-test one."""
-    from capper_tune.synthetic import generate_campaign
+    from capper_tune.twin.synthetic.campaign import generate_campaign
 
     generate_campaign(tmp_path / "lab", seed=4, n_low=5, n_high=5)
     for campaign in (lab, load_lab(tmp_path / "lab")):

@@ -25,7 +25,7 @@ import openpyxl
 import pandas as pd
 import pytest
 from capper_tune.cli import main
-from capper_tune.lab import bundled_lab_path
+from capper_tune.io.campaign import bundled_lab_path
 
 HashFn = Callable[[Path], dict[str, str]]
 Mutator = Callable[[Path], list[str]]

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from capper_tune import _core
 from capper_tune.errors import InputError
-from capper_tune.sim import (
+from capper_tune.twin.gains import design_speed_pi
+from capper_tune.twin.sim import (
     CoreException,
     DivergedError,
     InvalidParameterError,
     InvalidTableError,
-    design_speed_pi,
     simulate,
     simulate_batch,
 )

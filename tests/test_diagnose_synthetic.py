@@ -1,6 +1,6 @@
 """diagnose on synthetic campaigns with a planted effect the fitting model does not declare.
 
-Each campaign is written in the lab formats by the project's own model (capper_tune.synthetic)
+Each campaign is written in the lab formats by the project's own model (capper_tune.twin.synthetic)
 with noise, the alpha spread between samples, random engagement angles, trigger and angle
 offsets, the speed-sensor disturbance, a reference ramp, the drive's switch-off, and the
 controller of the real lab (PI gains identified from it). ``diagnose`` must name the planted
@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from capper_tune.diagnose import run_diagnose
-from capper_tune.lab import load_lab
-from capper_tune.synthetic import generate_campaign
+from capper_tune.identify.diagnose.run import run_diagnose
+from capper_tune.io.campaign import load_lab
+from capper_tune.twin.synthetic.campaign import generate_campaign
 
 #: the real lab's controller and sensor, so the campaigns behave like the lab
 LIKE_LAB = {"rot_kp": 0.0177, "rot_ki": 1.12, "speed_dist_amp_rpm": 11.6}

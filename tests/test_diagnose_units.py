@@ -6,15 +6,8 @@ from __future__ import annotations
 import math
 
 import pytest
-from capper_tune.diagnose import (
-    DIAG_SCALES,
-    _from_unit,
-    _popsize,
-    _to_unit,
-    diag_loss,
-    evidence_of,
-    heldout_loss,
-)
+from capper_tune.identify.diagnose.scoring import DIAG_SCALES, diag_loss, evidence_of, heldout_loss
+from capper_tune.identify.diagnose.search import _from_unit, _popsize, _to_unit
 
 
 def _metrics(scale: float) -> dict[str, float]:

@@ -28,7 +28,7 @@ from pathlib import Path
 import optuna
 import pandas as pd
 import pytest
-from capper_tune.fit import FIT_PARAMS
+from capper_tune.identify.fit import FIT_PARAMS
 from optuna.storages import JournalStorage
 from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
@@ -242,7 +242,7 @@ def test_kill_9_sweep_then_same_command_finishes(
     they are, runs the rest, and the study ends with one trial per recipe; every trial it
     held before the kill is unchanged."""
     from capper_tune.cli import main
-    from capper_tune.sweep import DEFAULT_SPEC
+    from capper_tune.sweep.spec import DEFAULT_SPEC
 
     spec = tmp_path / "spec.toml"
     lines = []

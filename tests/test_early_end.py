@@ -273,7 +273,7 @@ def test_engagement_angle_path_is_the_reference(fidelity, dist):
     draw) takes a time loop of its own; it gives the plain-Python reference's (the general
     formulation's) numbers exactly, on the reference tests' 20 ms window with contact,
     slowing and the stall inside it."""
-    from capper_tune.reference import simulate_reference
+    from capper_tune.twin.reference import simulate_reference
 
     lab = ct.load_lab()
     cfg = ct.config_for_test(lab, 6)

@@ -10,7 +10,7 @@ import sys
 import optuna
 import pytest
 from capper_tune.cli import main
-from capper_tune.metrics import METRICS
+from capper_tune.identify.metrics import METRICS
 
 
 def _complete(url: str, name: str) -> list[optuna.trial.FrozenTrial]:
@@ -46,7 +46,7 @@ def test_fit_report_shape(tmp_path, monkeypatch):
     assert main(["fit", "--test", "6", "--trials", "8", "--storage", f"sqlite:///{tmp_path}/s.db", "--report", str(rep), "--plots", str(tmp_path / "p")]) == 0
     r = json.loads(rep.read_text())
     assert r["reference_test"] == 6
-    from capper_tune.fit import FIT_PARAMS
+    from capper_tune.identify.fit import FIT_PARAMS
 
     assert set(r["fitted"]) == set(FIT_PARAMS) >= {"slowing_torque_Nm", "alpha"}
     assert r["study"]["name"] == "fit-test-6" and r["study"]["trials"] == 8

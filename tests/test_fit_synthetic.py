@@ -25,12 +25,14 @@ import dataclasses
 import math
 from pathlib import Path
 
-import capper_tune.fit as fit_mod
+import capper_tune.identify.cases as cases_mod
+import capper_tune.identify.fit as fit_mod
 import pytest
-from capper_tune.align import align_trace
-from capper_tune.fit import measured_settings, run_fit
-from capper_tune.lab import Lab, load_lab
-from capper_tune.synthetic import TRUE_MODEL_SETTINGS, generate_campaign
+from capper_tune.identify.align import align_trace
+from capper_tune.identify.drive import measured_settings
+from capper_tune.identify.fit import run_fit
+from capper_tune.io.campaign import Lab, load_lab
+from capper_tune.twin.synthetic.campaign import TRUE_MODEL_SETTINGS, generate_campaign
 
 ALPHA_NOMINAL = 1.15
 T_SLOW_TRUE = 0.68
@@ -108,7 +110,7 @@ def test_fit_with_the_true_engagement_recovers_the_truth(
         eng = math.radians(truth["tests"][str(test)]["engagement_angle_deg"])
         return dataclasses.replace(al, engagement_angle_rad=eng)
 
-    monkeypatch.setattr(fit_mod, "_alignment", oracle)
+    monkeypatch.setattr(cases_mod, "_alignment", oracle)
     # with the true engagement there is no detector bias to fit: fit alpha and the slowing
     # torque alone, as the seed does
     monkeypatch.setattr(

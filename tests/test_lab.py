@@ -14,24 +14,12 @@ import openpyxl
 import pandas as pd
 import pytest
 from capper_tune.errors import CapperError, InputError, SimulationError
-from capper_tune.lab import (
-    FRAME_COLUMNS,
-    Cam,
-    Lab,
-    Machine,
-    TestRow,
-    bundled_lab_path,
-    load_cam,
-    load_lab,
-    load_machine,
-    load_reopen,
-    load_test_plan,
-    load_tester_curve,
-    load_trace,
-    machine_from_mapping,
-    parse_tester_curve,
-    parse_trace,
-)
+from capper_tune.io.cam import Cam, load_cam
+from capper_tune.io.campaign import Lab, bundled_lab_path, load_lab
+from capper_tune.io.machine import Machine, load_machine, machine_from_mapping
+from capper_tune.io.plan import TestRow, load_reopen, load_test_plan
+from capper_tune.io.tester import load_tester_curve, parse_tester_curve
+from capper_tune.io.trace import FRAME_COLUMNS, load_trace, parse_trace
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

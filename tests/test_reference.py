@@ -22,7 +22,7 @@ import capper_tune as ct
 import numpy as np
 import pytest
 from capper_tune import _core
-from capper_tune.reference import OUTPUT_NAMES, simulate_reference
+from capper_tune.twin.reference import OUTPUT_NAMES, simulate_reference
 
 T_END = 0.02
 TOL = 1e-9

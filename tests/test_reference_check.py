@@ -1,5 +1,5 @@
 """The reference check: how typical the reference test's sample is of its series, from the
-measurements alone (capper_tune.fit.reference_check).
+measurements alone (capper_tune.identify.reference_check.reference_check).
 
 The cases are built by hand with known seat angles and torque levels, so every figure the
 check reports has a closed form here; one campaign written by the project's generator
@@ -14,8 +14,9 @@ from types import SimpleNamespace
 import numpy as np
 import pandas as pd
 import pytest
-from capper_tune.fit import Case, prepare_cases, reference_check, reference_check_text
-from capper_tune.metrics import Events
+from capper_tune.identify.cases import Case, prepare_cases
+from capper_tune.identify.metrics import Events
+from capper_tune.identify.reference_check import reference_check, reference_check_text
 
 #: wrap angle of engagement and of the slowing in the hand-made cases [deg]
 ENGAGE_DEG, SLOWING_DEG = 40.0, 500.0
@@ -85,8 +86,8 @@ def test_an_unknown_reference_is_refused():
 def test_on_a_synthetic_campaign_the_torque_level_follows_the_planted_alpha(tmp_path):
     """Through the real alignment: the seat angle is the detected one, and the run-down
     torque ranks the samples as their planted torque-load rates do."""
-    from capper_tune.lab import load_lab
-    from capper_tune.synthetic import generate_campaign
+    from capper_tune.io.campaign import load_lab
+    from capper_tune.twin.synthetic.campaign import generate_campaign
 
     truth = generate_campaign(tmp_path / "lab", seed=5, n_low=3, n_high=3)
     cases = prepare_cases(load_lab(tmp_path / "lab"))

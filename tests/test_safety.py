@@ -25,7 +25,7 @@ from pathlib import Path
 import optuna
 import pytest
 from capper_tune.cli import build_parser, main
-from capper_tune.lab import bundled_lab_path
+from capper_tune.io.campaign import bundled_lab_path
 
 HashFn = Callable[[Path], dict[str, str]]
 

@@ -21,7 +21,9 @@ import pytest
 from capper_tune import sweep as sw
 from capper_tune.cli import build_parser, main
 from capper_tune.errors import InputError
-from capper_tune.fit import run_fit
+from capper_tune.identify.fit import run_fit
+from capper_tune.sweep import runs as sweep_runs
+from capper_tune.sweep._fast_rows import _store_trials
 
 SMALL_SPEC = """
 name = "small"
@@ -77,7 +79,7 @@ def twin(lab, storage) -> sw.Twin:
 
 
 def _count_runs(monkeypatch) -> list[int]:
-    """Count the runs that reach the core through sweep.run_chunk."""
+    """Count the runs that reach the core through capper_tune.sweep.runs.run_chunk."""
     counted: list[int] = []
     real = sw.run_chunk
 
@@ -85,7 +87,7 @@ def _count_runs(monkeypatch) -> list[int]:
         counted.append(len(overrides))
         return real(base, overrides, fidelity, threads)
 
-    monkeypatch.setattr(sw, "run_chunk", counting)
+    monkeypatch.setattr(sweep_runs, "run_chunk", counting)
     return counted
 
 
@@ -290,7 +292,7 @@ def test_early_end_sweep_equals_full_runs(tmp_path, lab, storage, twin, monkeypa
         steps.append(out[2])
         return out
 
-    monkeypatch.setattr(sw, "run_chunk", recording)
+    monkeypatch.setattr(sweep_runs, "run_chunk", recording)
     early = sw.run_sweep(spec, lab, twin=twin, storage=storage, study_name="t-early", out=tmp_path / "e" / "runs.parquet", progress=False)
     st = np.concatenate(steps)
     assert (st < st.max()).mean() > 0.8, "most runs end early"
@@ -393,9 +395,9 @@ def test_store_trials_equals_add_trials(tmp_path, kind):
         fast = optuna.create_study(study_name="fast", storage=st, directions=["minimize"] * 2)
         slow = optuna.create_study(study_name="slow", storage=st, directions=["minimize"] * 2)
     slow.add_trials(trials(3))
-    sw._store_trials(fast, trials(3))
+    _store_trials(fast, trials(3))
     slow.add_trials(trials(2))
-    sw._store_trials(fast, trials(2))
+    _store_trials(fast, trials(2))
     fast = optuna.load_study(study_name="fast", storage=make_storage(url))
     a, b = fast.get_trials(), slow.get_trials()
     assert [t.number for t in a] == list(range(5))
@@ -409,7 +411,7 @@ def test_store_trials_equals_add_trials(tmp_path, kind):
         with pytest.raises(ValueError):
             slow.add_trials([bad_trial])
         with pytest.raises(ValueError):
-            sw._store_trials(fast, [bad_trial])
+            _store_trials(fast, [bad_trial])
         assert len(optuna.load_study(study_name="fast", storage=make_storage(url)).get_trials()) == 5
 
 

@@ -1,4 +1,4 @@
-"""Synthetic campaigns (capper_tune.synthetic): the lab formats, determinism, and the
+"""Synthetic campaigns (capper_tune.twin.synthetic): the lab formats, determinism, and the
 alignment's recovery of the planted truth.
 
 Tolerances of the alignment checks against the truth:
@@ -27,10 +27,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from capper_tune.align import Alignment, align_trace
 from capper_tune.errors import InputError
-from capper_tune.lab import Lab, bundled_lab_path, load_lab
-from capper_tune.synthetic import NOISE, TRACE_HEADER, generate_campaign, main
+from capper_tune.identify.align import Alignment, align_trace
+from capper_tune.io.campaign import Lab, bundled_lab_path, load_lab
+from capper_tune.twin.synthetic._format import TRACE_HEADER
+from capper_tune.twin.synthetic.campaign import NOISE, generate_campaign
+from capper_tune.twin.synthetic.cli import main
 
 TLF = {"stiffness_N_per_m": 6e4, "mu_r_m": 2e-3}
 

@@ -7,14 +7,10 @@ import math
 import numpy as np
 import pytest
 from capper_tune.errors import InputError
-from capper_tune.lab import TesterCurve, load_lab
-from capper_tune.torque_char import (
-    Characteristic,
-    alpha_spread,
-    detect_onset,
-    fit_characteristic,
-    noise_sigma,
-)
+from capper_tune.io.campaign import load_lab
+from capper_tune.io.onset import detect_onset, noise_sigma
+from capper_tune.io.tester import TesterCurve
+from capper_tune.twin.characteristic import Characteristic, alpha_spread, fit_characteristic
 
 STEP = math.radians(0.5)  # the tester's angle step
 SIGMA = 0.004  # the tester's noise level [Nm] (measured on the bundled files)

@@ -11,16 +11,16 @@ from typing import Any
 __version__ = "0.1.0"
 
 _LAZY = {
-    "load_lab": ("capper_tune.lab", "load_lab"),
-    "Lab": ("capper_tune.lab", "Lab"),
+    "load_lab": ("capper_tune.io", "load_lab"),
+    "Lab": ("capper_tune.io", "Lab"),
     "InputError": ("capper_tune.errors", "InputError"),
-    "config_for_test": ("capper_tune.config", "config_for_test"),
-    "load_config": ("capper_tune.config", "load_config"),
-    "Config": ("capper_tune.config", "Config"),
-    "simulate": ("capper_tune.sim", "simulate"),
-    "simulate_batch": ("capper_tune.sim", "simulate_batch"),
-    "SimResult": ("capper_tune.sim", "SimResult"),
-    "design_speed_pi": ("capper_tune.sim", "design_speed_pi"),
+    "config_for_test": ("capper_tune.twin.config", "config_for_test"),
+    "load_config": ("capper_tune.twin.config", "load_config"),
+    "Config": ("capper_tune.twin.config", "Config"),
+    "simulate": ("capper_tune.twin.sim", "simulate"),
+    "simulate_batch": ("capper_tune.twin.sim", "simulate_batch"),
+    "SimResult": ("capper_tune.twin.sim", "SimResult"),
+    "design_speed_pi": ("capper_tune.twin.gains", "design_speed_pi"),
 }
 
 __all__ = sorted(_LAZY)

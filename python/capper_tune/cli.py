@@ -8,13 +8,11 @@ was closed (``| head``). ``--debug`` shows tracebacks.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
 import traceback
 from collections.abc import Sequence
-from pathlib import Path
 
 from capper_tune.errors import InputError, SimulationError
 
@@ -99,94 +97,26 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _config_inputs(path: Path) -> list[Path]:
-    """A config file and the files it reads (its cam sheet, its tester folder): outputs may
-    not overwrite any of them."""
-    import tomllib
-
-    out = [path]
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return out
-    sheet = (doc.get("recipe") or {}).get("cam_sheet")
-    tdir = (doc.get("cap") or {}).get("tester_dir")
-    for rel in (sheet, tdir):
-        if isinstance(rel, str) and rel:
-            out.append(path.parent / rel)
-    return out
-
-
-def cmd_simulate(a: argparse.Namespace) -> int:
-    import capper_tune as ct
-    from capper_tune.paths import check_output
-    from capper_tune.plots import plot_simulation
-
-    if (a.test is None) == (a.config is None):
-        raise InputError("give exactly one of --test N or --config FILE.toml", key="--test")
-    inputs: list[Path] = []
-    if a.config is not None:
-        cfg = ct.load_config(a.config)
-        inputs.extend(_config_inputs(Path(a.config)))
-    else:
-        lab = ct.load_lab(a.data)
-        inputs.append(lab.root)
-        cfg = ct.config_for_test(lab, a.test)
-    if a.plot and Path(a.plot).suffix.lower() not in (".png", ".pdf", ".svg"):
-        raise InputError("expected a .png, .pdf or .svg file", path=a.plot, key="--plot")
-    if a.out and Path(a.out).suffix not in (".parquet", ".csv"):
-        raise InputError("expected a .parquet or .csv file", path=a.out, key="--out")
-    outs = {k: check_output(v, inputs, f"--{k}") for k, v in (("out", a.out), ("summary", a.summary), ("plot", a.plot)) if v}
-    res = ct.simulate(cfg, a.fidelity)
-    s = res.summary
-    print(f"{cfg.label} [{a.fidelity}]: {s['steps']} steps in {s['wall_time_s'] * 1e3:.1f} ms")
-    for k in ("final_wrap_angle_deg", "closure_time_ms", "closure_torque_Nm", "t_contact_s", "t_slowing_s", "t_stop_s",
-              "cycle_time_s", "peak_rot_torque_Nm", "peak_vert_torque_Nm", "max_vert_error_capping_mm"):
-        print(f"  {k:28s} {s[k]:10.4f}")
-    if a.fidelity == "switching":
-        print(f"  {'switching_freq_rot_hz':28s} {s['switching_freq_rot_hz']:10.0f}")
-    if "out" in outs:
-        p = outs["out"]
-        if p.suffix == ".csv":
-            res.frame.to_csv(p, index=False)
-        elif p.suffix == ".parquet":
-            res.frame.to_parquet(p, index=False)
-        else:
-            raise InputError("expected a .parquet or .csv file", path=p, key="--out")
-        print(f"wrote trace: {p}")
-    if "summary" in outs:
-        outs["summary"].write_text(json.dumps({k: (v if not isinstance(v, float) or v == v else None) for k, v in s.items()}, indent=2))
-        print(f"wrote summary: {outs['summary']}")
-    if "plot" in outs:
-        plot_simulation(res.frame, s, cfg.machine.container.thread_pitch_mm, outs["plot"], f"{cfg.label} [{a.fidelity}]")
-        print(f"wrote plot: {outs['plot']}")
-    return EXIT_OK
-
-
 def _dispatch(a: argparse.Namespace) -> int:
     if a.command == "simulate":
-        return cmd_simulate(a)
+        from capper_tune.twin.command import simulate_command
+
+        return simulate_command(a)
     if a.command == "fit":
-        from capper_tune.fit import fit_command
+        from capper_tune.identify.fit import fit_command
 
         return fit_command(a)
     if a.command == "diagnose":
-        try:
-            from capper_tune.diagnose import diagnose_command
-        except ModuleNotFoundError:
-            raise InputError("'diagnose' is not implemented yet") from None
+        from capper_tune.identify.diagnose.run import diagnose_command
+
         return diagnose_command(a)
     if a.command == "sweep":
-        try:
-            from capper_tune.sweep import sweep_command
-        except ModuleNotFoundError:
-            raise InputError("'sweep' is not implemented yet") from None
+        from capper_tune.sweep.command import sweep_command
+
         return sweep_command(a)
     if a.command == "dashboard":
-        try:
-            from capper_tune.dashboard import dashboard_command
-        except ModuleNotFoundError:
-            raise InputError("'dashboard' is not implemented yet") from None
+        from capper_tune.dashboard import dashboard_command
+
         return dashboard_command(a)
     raise InputError(f"unknown command {a.command!r}")
 

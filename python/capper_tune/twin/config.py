@@ -20,11 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from capper_tune.effects import effect_core_params, validate_effects
 from capper_tune.errors import InputError
-from capper_tune.lab import Cam, Lab, Machine, load_cam, machine_from_mapping
+from capper_tune.io.cam import Cam, load_cam
+from capper_tune.io.campaign import Lab
+from capper_tune.io.machine import Machine, machine_from_mapping
+from capper_tune.twin.effects import effect_core_params, validate_effects
 
-__all__ = ["CapPair", "Config", "ModelSettings", "Recipe", "config_for_test", "load_config", "characteristic_for_lab"]
+__all__ = ["CapPair", "Config", "ModelSettings", "Recipe", "characteristic_for_lab", "config_for_test", "load_config"]
+
+
 
 _DEG = math.pi / 180.0
 _RPM = 2.0 * math.pi / 60.0
@@ -200,7 +204,7 @@ class Config:
 
     def speed_gains(self) -> tuple[float, float, float, float]:
         """(rot_kp, rot_ki, vert_kp, vert_ki) from the SO design or the overrides."""
-        from capper_tune.sim import design_speed_pi
+        from capper_tune.twin.gains import design_speed_pi
 
         m, ms = self.machine, self.model
         rot, vert = m.rotational, m.vertical
@@ -298,7 +302,7 @@ def characteristic_for_lab(lab: Lab) -> Any:
     """f(theta) fitted to the lab's tester curves (cached per lab object)."""
     cached = getattr(lab, "_capper_characteristic", None)
     if cached is None:
-        from capper_tune.torque_char import fit_characteristic
+        from capper_tune.twin.characteristic import fit_characteristic
 
         cached = fit_characteristic(list(lab.tester.values()))
         lab._capper_characteristic = cached  # type: ignore[attr-defined]
@@ -378,8 +382,8 @@ def load_config(path: str | Path) -> Config:
     recipe = _section_from(Recipe, rdoc, "recipe", path, {"cam_angle_rad": cam.angle_rad, "cam_height_m": cam.height_m})
     cdoc = dict(doc.get("cap") or {})
     if "tester_dir" in cdoc:
-        from capper_tune.lab import load_tester_curve
-        from capper_tune.torque_char import fit_characteristic
+        from capper_tune.io.tester import load_tester_curve
+        from capper_tune.twin.characteristic import fit_characteristic
 
         tdir = path.parent / str(cdoc.pop("tester_dir"))
         files = sorted(tdir.glob("*.txt"))

@@ -37,6 +37,8 @@ import numpy as np
 
 __all__ = ["OUTPUT_NAMES", "ReferenceDiverged", "simulate_reference"]
 
+
+
 TAU = 2.0 * math.pi
 SQRT3_2 = 0.8660254037844386  # sqrt(3)/2, as in transforms.rs
 

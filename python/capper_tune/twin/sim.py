@@ -16,18 +16,11 @@ import numpy as np
 import pandas as pd
 
 from capper_tune import _core
-from capper_tune.config import Config
+from capper_tune.twin.config import Config
 
-__all__ = [
-    "CoreException",
-    "DivergedError",
-    "InvalidParameterError",
-    "InvalidTableError",
-    "SimResult",
-    "design_speed_pi",
-    "simulate",
-    "simulate_batch",
-]
+__all__ = ["CoreException", "DivergedError", "InvalidParameterError", "InvalidTableError", "SimResult", "simulate", "simulate_batch"]
+
+
 
 CoreException = _core.CoreException
 InvalidParameterError = _core.InvalidParameterError
@@ -61,28 +54,6 @@ _FRAME = {
 }
 FRAME_COLUMNS = [_FRAME[n][0] for n in _core.OUTPUT_NAMES]
 _FACTORS = np.array([_FRAME[n][1] for n in _core.OUTPUT_NAMES])
-
-
-def design_speed_pi(
-    k_t: float, inertia: float, pole_pairs: float, t_i: float, t_omega: float, k_i: float = 1.0
-) -> tuple[float, float]:
-    """Symmetric-optimum speed PI (seed section 3.4), computed in the core.
-
-    Parameters
-    ----------
-    k_t : torque constant [Nm/A]
-    inertia : total inertia on the motor [kg m^2]
-    pole_pairs : P; the loop runs on electrical speed (H_omega = P)
-    t_i : current-loop time constant [s]
-    t_omega : speed-measurement time constant [s]
-    k_i : closed current-loop gain [-]
-
-    Returns
-    -------
-    (K_ps [A/(rad/s)], K_is [A/rad]): K_ps = 4/(9 K_g T_wi), K_is = 1/(27 K_g T_wi^2),
-    K_g = K_i K_t P / J, T_wi = T_omega + T_i.
-    """
-    return _core.design_speed_pi(k_t, inertia, pole_pairs, t_i, t_omega, k_i)
 
 
 def _summary(raw: dict[str, float]) -> dict[str, float]:

@@ -27,7 +27,7 @@ base, without latency bias:
     slowing. The speed sensor's angle-locked disturbance reaches the torque through the
     speed loop as a ripple at the same harmonics of the counter angle; that ripple is
     fitted on the no-load part of the window (harmonics 1..4, least squares) and
-    subtracted, then :func:`capper_tune.torque_char.detect_onset` finds where the torque
+    subtracted, then :func:`capper_tune.io.onset.detect_onset` finds where the torque
     leaves its baseline (hinge least-squares fit, back-extrapolated to the baseline; a
     second pass refits the ripple on everything before the first estimate). Working in
     the angle domain, the estimate does not grow with the head speed. The hinge fit is
@@ -73,26 +73,34 @@ average, analysed against the counter angle (harmonics per revolution) and in ti
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import pandas as pd
 from scipy.optimize import minimize_scalar
-from scipy.signal import savgol_filter
 
 from capper_tune.errors import InputError
-from capper_tune.lab import Cam, Lab, Machine, TestRow, Trace
-from capper_tune.torque_char import detect_onset
+from capper_tune.identify._detect import _crossing_down, _fail, _fit_cam0, _levels, _ramp_time
+from capper_tune.identify.periodic import (
+    _moving_average,
+    _periodic_torque,
+    _ripple_model,
+    _rundown_harmonics,
+    _smooth,
+    contact_periodic,
+)
+from capper_tune.io.cam import Cam
+from capper_tune.io.campaign import Lab
+from capper_tune.io.machine import Machine
+from capper_tune.io.onset import detect_onset
+from capper_tune.io.plan import TestRow
+from capper_tune.io.trace import Trace
 
-__all__ = [
-    "Alignment",
-    "STOP_TOLERANCE_RAD",
-    "align_trace",
-    "aligned_frame",
-    "speed_disturbance",
-]
+__all__ = ["Alignment", "STOP_TOLERANCE_RAD", "align_trace", "aligned_frame", "speed_disturbance"]
+
+
 
 #: the head counts as stopped once it is within this angle of its final wrap angle [rad]
 STOP_TOLERANCE_RAD = math.radians(0.5)
@@ -100,8 +108,6 @@ STOP_TOLERANCE_RAD = math.radians(0.5)
 SETTLE_TOLERANCE = 0.03
 #: head revolutions of no-load baseline before contact used for the engagement detection
 BASELINE_REVS = 2.0
-#: highest harmonic (per revolution) of the angle-locked torque ripple that is removed
-RIPPLE_HARMONICS = 4
 
 
 @dataclass(frozen=True)
@@ -200,275 +206,6 @@ class Alignment:
     def as_dict(self) -> dict[str, float]:
         """All fields as a plain dict."""
         return asdict(self)
-
-
-# --------------------------------------------------------------------------------------
-# helpers
-# --------------------------------------------------------------------------------------
-
-
-def _fail(trace: Trace, msg: str, column: str | None = None) -> InputError:
-    col = trace.channels.get(column) if column else None
-    return InputError(msg, path=trace.path, column=col)
-
-
-def _ramp_time(t: np.ndarray, y: np.ndarray, i0: int, i1: int, y_from: float, y_to: float) -> float:
-    """Back-extrapolated start of a ramp of ``y`` from ``y_from`` to ``y_to``.
-
-    ``i0`` is the last sample at ``y_from`` and ``i1`` the first sample at ``y_to``; the
-    samples strictly between them lie on the ramp. A line is fitted to them (time against
-    value) and evaluated at ``y_from``. With one ramp sample the line goes through that
-    sample and the mid-point of the step; with none, the mid-point between i0 and i1 is
-    returned.
-    """
-    inner = np.arange(i0 + 1, i1)
-    if len(inner) >= 2:
-        p = np.polyfit(y[inner], t[inner], 1)
-        return float(np.polyval(p, y_from))
-    if len(inner) == 1:
-        k = int(inner[0])
-        frac = (y[k] - y_from) / (y_to - y_from)
-        dt = t[i1] - t[i0]
-        # assume the ramp spans [i0, i1] linearly through sample k
-        return float(t[k] - frac * dt) if 0 < frac < 1 else float(0.5 * (t[i0] + t[i1]))
-    return float(0.5 * (t[i0] + t[i1]))
-
-
-def _levels(trace: Trace) -> tuple[int, int, float, int, int, float]:
-    """Segment the reference speed: rotation start ramp and slowing ramp.
-
-    Returns (i_last_zero, i_first_head, head_level, i_last_head, i_first_closure,
-    closure_level) as sample indices and rad/s.
-    """
-    f = trace.frame
-    r = f["ref_rot_speed_rad_s"].to_numpy()
-    rmax = float(np.max(np.abs(r)))
-    tol = 1e-6 * rmax
-    moving = np.abs(r) > tol
-    i_first = int(np.argmax(moving))
-    if i_first == 0:
-        raise _fail(
-            trace,
-            "the reference rotational speed is already non-zero at the start; "
-            "the trace does not show the rotation start",
-            "ref_rot_speed_rad_s",
-        )
-    i_last_zero = i_first - 1
-    head = float(np.median(r[r >= 0.98 * rmax]))
-    reached = np.nonzero(r[i_first:] >= head - tol)[0]
-    if len(reached) == 0:
-        raise _fail(
-            trace, "the reference rotational speed never reaches its plateau", "ref_rot_speed_rad_s"
-        )
-    i_head = i_first + int(reached[0])
-    below = np.nonzero(r[i_head:] < head - max(tol, 1e-3 * head))[0]
-    if len(below) == 0:
-        raise _fail(
-            trace,
-            "the reference speed never slows down to the closure speed",
-            "ref_rot_speed_rad_s",
-        )
-    i_last_head = i_head + int(below[0]) - 1
-    # the ramp ends where the reference stops changing
-    d = np.abs(np.diff(r))
-    flat = np.nonzero(d[i_last_head + 1 :] <= tol)[0]
-    if len(flat) == 0:
-        raise _fail(
-            trace, "the reference speed never settles at the closure speed", "ref_rot_speed_rad_s"
-        )
-    i_closure = i_last_head + 1 + int(flat[0])
-    closure = float(r[i_closure])
-    if not (0 < closure < head):
-        raise _fail(
-            trace,
-            f"closure speed level {closure:.4g} rad/s is not between 0 and the "
-            f"head speed {head:.4g} rad/s",
-            "ref_rot_speed_rad_s",
-        )
-    return i_last_zero, i_head, head, i_last_head, i_closure, closure
-
-
-def _descent(cam: Cam) -> tuple[np.ndarray, np.ndarray]:
-    """Table points of the whole descent: last top point to the first bottom point."""
-    h = cam.height_m
-    i_bot = int(np.argmin(h))
-    top = float(np.max(h[: i_bot + 1]))
-    tops = np.nonzero(h[: i_bot + 1] >= top - 1e-9)[0]
-    i_top = int(tops[-1])
-    if i_bot - i_top < 2:
-        raise InputError("the cam table has no descent", path=cam.path)
-    return cam.angle_rad[i_top : i_bot + 1], h[i_top : i_bot + 1]
-
-
-def _fit_cam0(trace: Trace, cam: Cam, omega: float, t_rot_start: float) -> tuple[float, float]:
-    f = trace.frame
-    t = f["time_s"].to_numpy()
-    rh = f["ref_height_m"].to_numpy()
-    phis, hs = _descent(cam)
-    tau = phis / omega
-
-    def obj(t0: float) -> float:
-        return float(np.mean((np.interp(t0 + tau, t, rh) - hs) ** 2))
-
-    dt = float(np.median(np.diff(t)))
-    period = 2.0 * math.pi / omega
-    lo = max(t[0] - tau[0], t_rot_start - period)
-    hi = min(t[-1] - tau[-1], t_rot_start + 0.05 * period)
-    if not hi > lo:
-        raise _fail(
-            trace,
-            "the trace does not cover the cam descent before the rotation start",
-            "ref_height_m",
-        )
-    grid = np.arange(lo, hi + 0.5 * dt, dt)
-    grid = grid[grid <= hi]
-    if len(grid) == 0:
-        grid = np.array([lo])
-    vals = np.array([obj(g) for g in grid])
-    ib = int(np.argmin(vals))
-    a, b = max(grid[ib] - dt, lo), min(grid[ib] + dt, hi)
-    if b > a:
-        res = minimize_scalar(obj, bounds=(a, b), method="bounded", options={"xatol": 1e-7})
-        t0, v = (
-            (float(res.x), float(res.fun)) if res.fun <= vals[ib] else (float(grid[ib]), vals[ib])
-        )
-    else:
-        t0, v = float(grid[ib]), float(vals[ib])
-    rms = math.sqrt(v)
-    stroke = float(np.max(hs) - np.min(hs))
-    if rms > 0.05 * stroke:
-        raise _fail(
-            trace,
-            f"the cam reference does not match the cam sheet {cam.name} "
-            f"(RMS {rms * 1e3:.3g} mm over the descent)",
-            "ref_height_m",
-        )
-    return t0, rms
-
-
-def _crossing_down(t: np.ndarray, y: np.ndarray, level: float, i_from: int) -> float | None:
-    above = y >= level
-    idx = np.nonzero(above[i_from:-1] & ~above[i_from + 1 :])[0]
-    if len(idx) == 0:
-        return None
-    i = i_from + int(idx[0])
-    frac = (y[i] - level) / (y[i] - y[i + 1])
-    return float(t[i] + frac * (t[i + 1] - t[i]))
-
-
-def _smooth(y: np.ndarray, window: int = 7) -> np.ndarray:
-    """Light zero-phase smoothing (Savitzky-Golay, order 2)."""
-    w = min(window, len(y) - (1 - len(y) % 2))
-    if w < 5:
-        return y.copy()
-    return savgol_filter(y, w, 2, mode="interp")
-
-
-def _ripple_model(theta_base: np.ndarray, y_base: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Angle-locked ripple (zero mean) fitted on a no-load baseline, evaluated at ``theta``.
-
-    The speed sensor's disturbance is locked to the shaft angle and the speed loop turns it
-    into a torque ripple at the same harmonics. Harmonics k = 1..RIPPLE_HARMONICS of the
-    counter angle are fitted by least squares on the baseline (together with a constant
-    and a linear trend); only harmonics with at least one full period in the baseline are
-    used.
-    """
-    span = float(np.ptp(theta_base)) if len(theta_base) else 0.0
-    ks = [k for k in range(1, RIPPLE_HARMONICS + 1) if k * span >= 2.0 * math.pi]
-    if not ks or len(theta_base) < 2 * len(ks) + 4:
-        return np.zeros_like(theta)
-    mid = float(np.mean(theta_base))
-    cols = [np.ones_like(theta_base), theta_base - mid]
-    for k in ks:
-        cols += [np.cos(k * theta_base), np.sin(k * theta_base)]
-    c = np.linalg.lstsq(np.column_stack(cols), y_base, rcond=None)[0]
-    out = np.zeros_like(theta)
-    for j, k in enumerate(ks):
-        out += c[2 + 2 * j] * np.cos(k * theta) + c[3 + 2 * j] * np.sin(k * theta)
-    return out
-
-
-#: start of the run-down window in which the harmonics of the wrap angle are measured,
-#: past the engagement [rad]
-PERIODIC_FROM_RAD = math.radians(120.0)
-#: a series' contact-locked harmonic must have a mean that is nonzero at this level
-#: (Hotelling's T^2 over the tests of the series)
-PERIODIC_P = 0.01
-#: fewest tests in a series for the decision
-PERIODIC_MIN_TESTS = 4
-
-
-def _rundown_harmonics(w: np.ndarray, y: np.ndarray, eng: float) -> dict[int, complex]:
-    """Harmonics of the torque ``y`` against the wrap angle ``w`` [rad] on the run-down,
-    from ``eng`` + PERIODIC_FROM_RAD to the end: k = 1..RIPPLE_HARMONICS with at least two
-    periods there, fitted by least squares with a cubic trend, as a_k + i b_k of
-    a_k cos(k w) + b_k sin(k w) [Nm]. Empty when the run-down is too short."""
-    m = w >= eng + PERIODIC_FROM_RAD
-    if m.sum() < 50:
-        return {}
-    wm = w[m]
-    span = float(np.ptp(wm))
-    ks = [k for k in range(1, RIPPLE_HARMONICS + 1) if k * span >= 4.0 * math.pi]
-    if not ks:
-        return {}
-    u = (wm - wm.mean()) / span
-    x = np.column_stack([u**j for j in range(4)] + [f(k * wm) for k in ks for f in (np.cos, np.sin)])
-    c = np.linalg.lstsq(x, y[m], rcond=None)[0]
-    return {k: complex(c[4 + 2 * j], c[5 + 2 * j]) for j, k in enumerate(ks)}
-
-
-def _periodic_torque(w: np.ndarray, harmonics: Mapping[int, complex]) -> np.ndarray:
-    """sum_k a_k cos(k w) + b_k sin(k w) from contact on (w >= 0), zero before [Nm]."""
-    out = np.zeros_like(w)
-    for k, z in harmonics.items():
-        out += z.real * np.cos(k * w) + z.imag * np.sin(k * w)
-    return np.where(w >= 0.0, out, 0.0)
-
-
-def contact_periodic(rundown: Sequence[Mapping[int, complex]], engagement_rad: Sequence[float]) -> dict[int, complex]:
-    """The torque periodic in the wrap angle that a series of tests shares from contact on.
-
-    Each test's run-down harmonics (:func:`_rundown_harmonics`) hold two kinds of periodic
-    torque. One acts from contact (an eccentric cap or head): it has the same phase in the
-    wrap angle in every test. The other is part of the thread torque (the characteristic's
-    own wiggles): it is locked to the engagement, whose angle after contact differs from
-    test to test, so its phase in the wrap angle moves by k times the engagement angle.
-    Harmonic k is taken as acting from contact when both
-    - its mean over the tests is nonzero (Hotelling's T^2, p < PERIODIC_P), and
-    - it is more consistent across the tests as locked to contact than as locked to the
-      engagement: sum |z_i - mean z|^2 < sum |u_i - mean u|^2, u_i = z_i exp(-i k theta_e,i).
-
-    Each harmonic is judged on the tests whose run-down holds it, at least
-    PERIODIC_MIN_TESTS of them. Returns {k: mean z_k} of the harmonics that pass.
-    """
-    from scipy.stats import f as f_dist
-
-    out: dict[int, complex] = {}
-    theta = np.asarray(engagement_rad, dtype=float)
-    for k in sorted(set().union(*rundown)):
-        has = [i for i, r in enumerate(rundown) if k in r]  # a short run-down lacks some k
-        n = len(has)
-        if n < PERIODIC_MIN_TESTS:
-            continue
-        z = np.array([rundown[i][k] for i in has])
-        u = z * np.exp(-1j * k * theta[has])
-        if np.sum(np.abs(z - z.mean()) ** 2) >= np.sum(np.abs(u - u.mean()) ** 2):
-            continue
-        x = np.column_stack([z.real, z.imag])
-        cov = np.cov(x.T)
-        if np.linalg.det(cov) <= 0:
-            continue
-        mu = x.mean(axis=0)
-        t2 = n * float(mu @ np.linalg.solve(cov, mu))
-        if f_dist.sf((n - 2) / (2 * (n - 1)) * t2, 2, n - 2) < PERIODIC_P:
-            out[k] = complex(z.mean())
-    return out
-
-
-def _moving_average(y: np.ndarray, n: int) -> np.ndarray:
-    n = max(1, min(int(n), len(y)))
-    s = pd.Series(y).rolling(n, center=True, min_periods=1).mean()
-    return s.to_numpy()
 
 
 # --------------------------------------------------------------------------------------

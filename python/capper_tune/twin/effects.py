@@ -15,6 +15,7 @@ from capper_tune.errors import InputError
 __all__ = ["EFFECTS", "EffectSpec", "ParamSpec", "effect_core_params", "validate_effects"]
 
 
+
 @dataclass(frozen=True)
 class ParamSpec:
     """One parameter of an effect.

@@ -30,11 +30,13 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from capper_tune.align import Alignment, aligned_frame
-from capper_tune.lab import Trace
-from capper_tune.sim import SimResult
+from capper_tune.identify.align import Alignment, aligned_frame
+from capper_tune.io.trace import Trace
+from capper_tune.twin.sim import SimResult
 
-__all__ = ["METRICS", "Events", "compare", "measured_comparison", "sim_comparison", "torque_angle_curve"]
+__all__ = ["Events", "METRICS", "compare", "measured_comparison", "sim_comparison", "torque_angle_curve"]
+
+
 
 METRICS = (
     "final_angle_error_deg",

@@ -1,0 +1,211 @@
+"""Residual analysis of the current model, the start points traced from the residuals
+(:func:`initial_guess`), and the sparse data-driven term (LassoCV).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import lsq_linear
+
+from capper_tune import _core
+from capper_tune.identify.cases import Case
+from capper_tune.identify.metrics import sim_comparison
+from capper_tune.io.campaign import Lab
+from capper_tune.twin.config import characteristic_for_lab
+from capper_tune.twin.sim import SimResult
+
+# --------------------------------------------------------------------------------------
+# residual analysis and the data-driven term
+# --------------------------------------------------------------------------------------
+
+
+def _features(case: Case, lab: Lab) -> tuple[pd.DataFrame, np.ndarray]:
+    """Measured-signal features (as in ``_core.DATA_DRIVEN_FEATURES``) on the moving part of
+    the capping window, and the mask of usable samples (away from the slowing transient)."""
+    cm, em = case.measured
+    ch = characteristic_for_lab(lab)
+    th = np.radians(cm["wrap_deg"].to_numpy())
+    om = cm["speed_rpm"].to_numpy() * 2 * math.pi / 60
+    eng = math.radians(case.config.cap.engagement_angle_deg)
+    pitch = lab.machine.container.thread_pitch_mm * 1e-3 * lab.machine.container.thread_starts
+    y = cm["height_mm"].to_numpy() * 1e-3
+    zc = np.maximum(case.config.recipe.contact_height_mm * 1e-3 - pitch / (2 * math.pi) * np.maximum(th - eng, 0.0), 0.0)
+    feats = pd.DataFrame(
+        {
+            "omega": om,
+            "sign_omega": (om > 0.5).astype(float),
+            "omega_sq": om * om,
+            "f_theta": ch.evaluate(th - eng),
+            "theta_wrap": th,
+            "sin_theta": np.sin(th),
+            "cos_theta": np.cos(th),
+            "sin_2theta": np.sin(2 * th),
+            "cos_2theta": np.cos(2 * th),
+            "compression": np.maximum(zc - y, 0.0),
+        }
+    )
+    t = cm["t_s"].to_numpy()
+    mask = (t >= em.t_contact_s) & (t <= em.t_stop_s - 0.005) & ~((t > em.t_slowing_s - 0.005) & (t < em.t_slowing_s + 0.04))
+    return feats, mask
+
+
+def _torque_residual(case: Case, res: SimResult) -> np.ndarray:
+    cm, _ = case.measured
+    cs, _ = sim_comparison(res)
+    return np.interp(cm["t_s"], cs["t_s"], cs["torque_Nm"]) - cm["torque_Nm"].to_numpy()
+
+
+def data_driven_coeffs(ref: Case, res: SimResult, lab: Lab) -> tuple[dict[str, float], str]:
+    """Sparse regression (LassoCV) of the missing torque (measured - simulated) on measured
+    features; returns coefficients in feature units and the equation."""
+    from sklearn.linear_model import LassoCV
+
+    feats, mask = _features(ref, lab)
+    target = -_torque_residual(ref, res)[mask]
+    X = feats[mask].to_numpy()
+    mu, sd = X.mean(axis=0), X.std(axis=0)
+    sd[sd == 0] = 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reg = LassoCV(cv=5, random_state=0, max_iter=20000).fit((X - mu) / sd, target)
+    coef = reg.coef_ / sd
+    intercept = float(reg.intercept_ - np.sum(coef * mu))
+    names = list(_core.DATA_DRIVEN_FEATURES)
+    out = {n: float(c) for n, c in zip(names, coef, strict=True) if abs(c) > 1e-12}
+    # the intercept acts while the cap turns: carry it on sign_omega
+    out["sign_omega"] = out.get("sign_omega", 0.0) + intercept
+    eq = "tau_dd [Nm] = " + " + ".join(f"{c:.4g}*{n}" for n, c in out.items() if abs(c) > 1e-12)
+    return out, eq
+
+
+def axial_force_estimate(case: Case, res: SimResult, lab: Lab) -> tuple[np.ndarray, np.ndarray]:
+    """The axial force the measured vertical torque shows, where the model has none [N]:
+    F = (T_v,sim - T_v,meas) / s over the capping window (each relative to its level before
+    contact; s = lead / 2 pi [m/rad]), since the axial force loads the screw with s F.
+    Returns the force on the measured time axis (0 outside contact..stop) and the mask of
+    the window."""
+    cm, em = case.measured
+    cs, _ = sim_comparison(res)
+    s = lab.machine.vertical.mechanics.screw_lead_mm * 1e-3 / (2 * math.pi)
+    t = cm["t_s"].to_numpy()
+    d = np.interp(t, cs["t_s"], cs["vert_torque_Nm"]) - cm["vert_torque_Nm"].to_numpy()
+    pre = (t >= em.t_contact_s - 0.05) & (t < em.t_contact_s)
+    win = (t >= em.t_contact_s) & (t <= em.t_stop_s)
+    f = np.where(win, (d - (d[pre].mean() if pre.any() else 0.0)) / s, 0.0)
+    return f, win
+
+
+def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping[str, float]) -> dict[str, float] | None:
+    """A start point for ``name`` traced from the residuals of the current model on the
+    reference test, by linear least squares on measured signals (``None`` where the effect
+    has no linear signature). The measured torque while the head turns steadily (contact to
+    stop, without the slowing transient) is regressed as
+
+        T_meas - T_other = alpha f(theta - theta_eng) + sum_j c_j phi_j
+
+    with T_other what the current model adds to alpha f (the no-load torque before the
+    slowing, and the torque of the effects it has already, read off its own run) and phi
+    the effect's own signature: omega (viscous), 1 (Coulomb), sin and cos of k theta
+    (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
+    come first from a regression of the force in the vertical torque (see
+    :func:`axial_force_estimate`) on the compression x of the head-cap compliance. Returns
+    the effect's parameters and ``base.alpha``, keyed as the candidate study's space."""
+    feats, _ = _features(ref, lab)
+    cm, em = ref.measured
+    t = cm["t_s"].to_numpy()
+    om = feats["omega"].to_numpy()
+    th = np.radians(cm["wrap_deg"].to_numpy())
+    steady = ((t >= em.t_contact_s + 0.005) & (t <= em.t_slowing_s - 0.005)) | ((t >= em.t_slowing_s + 0.04) & (t <= em.t_stop_s - 0.005))
+    steady &= om > 0.5
+    if steady.sum() < 20:
+        return None
+    # What the current model adds to alpha f: the no-load torque before the slowing and,
+    # when it has effects already, their torque read off its own run (its resistant torque
+    # minus alpha f and the no-load torque, where that run's head moves)
+    t_nl = lab.machine.rotational.mechanics.no_load_torque_Nm
+    other = np.where(t < em.t_slowing_s, t_nl, 0.0)
+    if res.config.effects:
+        ts = res.si("time_s")
+        theta_eng = math.radians(max(res.config.cap.engagement_angle_deg + res.config.cap.engagement_offset_deg, 0.0))
+        f_sim = np.where(ts >= res.summary["t_contact_s"], characteristic_for_lab(lab).evaluate(res.si("wrap_angle_rad") - theta_eng), 0.0)
+        extra = res.si("load_torque_Nm") - res.config.cap.alpha * f_sim - np.where(ts < res.summary["t_slowing_s"], t_nl, 0.0)
+        other = other + np.interp(t, ts, np.where(res.si("head_speed_rad_s") > 0.5, extra, 0.0))
+    y = cm["torque_Nm"].to_numpy() - other
+    f = feats["f_theta"].to_numpy()
+    out: dict[str, float] = {}
+    if name == "viscous_friction":
+        cols, keys = [om], ["b_Nms_per_rad"]
+    elif name == "coulomb_friction":
+        cols, keys = [np.ones_like(om)], ["torque_Nm"]
+    elif name == "angle_periodic_torque":
+        k = float(fixed.get("harmonic_per_rev", 1.0))
+        cols, keys = [np.sin(k * th), np.cos(k * th)], ["_sin", "_cos"]
+    elif name == "top_load_friction":
+        fv, win = axial_force_estimate(ref, res, lab)
+        x = feats["compression"].to_numpy()
+        w = win & (t >= em.t_contact_s + 0.005)
+        if w.sum() < 20:
+            return None
+        (f0, kk), *_ = np.linalg.lstsq(np.column_stack([np.ones(w.sum()), x[w]]), fv[w], rcond=None)
+        out["preload_N"], out["stiffness_N_per_m"] = float(f0), float(kk)
+        engaged = th >= math.radians(ref.config.cap.engagement_angle_deg)
+        cols, keys = [np.where(engaged, f0 + kk * x, 0.0)], ["mu_r_m"]
+    else:
+        return None
+    # alpha and the effect's coefficients are >= 0 (the periodic term's sin and cos are not)
+    A = np.column_stack([f, *cols])[steady]
+    lo = [-np.inf if k.startswith("_") else 0.0 for k in ["alpha", *keys]]
+    coef = lsq_linear(A, y[steady], bounds=(lo, np.inf)).x
+    out["alpha"] = float(coef[0])
+    for key, c in zip(keys, coef[1:], strict=True):
+        out[key] = float(c)
+    if name == "angle_periodic_torque":
+        a, b = out.pop("_sin"), out.pop("_cos")
+        out["amplitude_Nm"], out["phase_rad"] = math.hypot(a, b), math.atan2(b, a)
+    guess = {f"{name}.{k}": v for k, v in out.items() if k != "alpha"}
+    guess["base.alpha"] = out["alpha"]
+    return guess
+
+
+def residual_analysis(cases: Sequence[Case], results: Sequence[SimResult | Exception], lab: Lab) -> dict[str, Any]:
+    """Correlations of the torque residual with candidate regressors, pooled over tests."""
+    rows: dict[str, list[np.ndarray]] = {}
+    resid: list[np.ndarray] = []
+    s = lab.machine.vertical.mechanics.screw_lead_mm * 1e-3 / (2 * math.pi)
+    for c, r in zip(cases, results, strict=True):
+        if isinstance(r, Exception):
+            continue
+        feats, mask = _features(c, lab)
+        cm, em = c.measured
+        cs, _ = sim_comparison(r)
+        t = cm["t_s"].to_numpy()
+        tq = _torque_residual(c, r)[mask]
+        vres = np.interp(t, cs["t_s"], cs["vert_torque_Nm"]) - cm["vert_torque_Nm"].to_numpy()
+        om = feats["omega"].to_numpy()
+        acc = np.gradient(pd.Series(om).rolling(15, center=True, min_periods=1).mean().to_numpy(), t)
+        reg = {
+            "speed": om,
+            "sign_speed": feats["sign_omega"].to_numpy(),
+            **{f"sin_{k}theta": np.sin(k * np.radians(cm["wrap_deg"].to_numpy())) for k in (1, 2, 3, 4)},
+            **{f"cos_{k}theta": np.cos(k * np.radians(cm["wrap_deg"].to_numpy())) for k in (1, 2, 3, 4)},
+            "axial_load_from_vertical_torque_N": vres / s,
+            "time_since_slowing_s": np.maximum(t - em.t_slowing_s, 0.0),
+            "acceleration": acc,
+            "f_theta": feats["f_theta"].to_numpy(),
+        }
+        for k, v in reg.items():
+            rows.setdefault(k, []).append(v[mask])
+        resid.append(tq)
+    y = np.concatenate(resid) if resid else np.zeros(0)
+    corr = {}
+    for k, vs in rows.items():
+        x = np.concatenate(vs)
+        corr[k] = float(np.corrcoef(x, y)[0, 1]) if len(y) > 2 and np.std(x) > 0 and np.std(y) > 0 else 0.0
+    harm = {k: math.hypot(corr[f"sin_{k}theta"], corr[f"cos_{k}theta"]) for k in (1, 2, 3, 4)}
+    return {"torque_residual_correlation": corr, "periodic_strength_by_harmonic": harm, "torque_residual_rms_Nm": float(np.sqrt(np.mean(y * y))) if len(y) else float("nan")}
