@@ -16,6 +16,8 @@ from collections.abc import Sequence
 
 from capper_tune.errors import InputError, SimulationError
 
+ARTIFACTS_FLAG_HELP = "folder of the plots attached to the study (default: artifacts/ beside the storage file)"
+
 __all__ = ["entry", "main"]
 
 EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_INTERRUPT, EXIT_PIPE = 0, 2, 3, 130, 141
@@ -63,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--report", metavar="FILE.json", default=None)
     f.add_argument("--plots", metavar="DIR", default=None)
     f.add_argument("--no-validate", action="store_true", help="skip the 20-test validation (workers)")
+    f.add_argument("--artifacts", metavar="DIR", help=ARTIFACTS_FLAG_HELP)
 
     d = sub.add_parser("diagnose", help="find the missing physical effect, add it, report before/after")
     d.add_argument("--test", type=int, default=6)
@@ -73,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--max-effects", type=int, default=2)
     d.add_argument("--trials", type=int, default=None, help="trials per candidate study")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--artifacts", metavar="DIR", help=ARTIFACTS_FLAG_HELP)
     _fidelity(d)
 
     w = sub.add_parser("sweep", help="sweep capping recipes over many parallel runs")
@@ -88,11 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--report", metavar="FILE.json")
     w.add_argument("--plots", metavar="DIR")
     w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--artifacts", metavar="DIR", help=ARTIFACTS_FLAG_HELP)
 
     b = sub.add_parser("dashboard", help="open optuna-dashboard on the stored studies")
     b.add_argument("--storage", metavar="URL")
     b.add_argument("--host", default="127.0.0.1")
     b.add_argument("--port", type=int, default=8080)
+    b.add_argument("--artifacts", metavar="DIR", help="artifact folder to serve (default: artifacts/ beside the storage file)")
     b.add_argument("--debug", action="store_true")
     return ap
 

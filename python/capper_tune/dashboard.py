@@ -51,7 +51,10 @@ def dashboard_args(a: argparse.Namespace) -> dict[str, Any]:
 
     host = a.host
     shown = f"[{host}]" if ":" in host else host
-    return {"storage": make_storage(url), "host": host, "port": a.port, "url": f"http://{shown}:{a.port}/", "storage_url": url}
+    from capper_tune.publish import artifact_dir
+
+    return {"storage": make_storage(url), "host": host, "port": a.port, "url": f"http://{shown}:{a.port}/", "storage_url": url,
+            "artifacts": artifact_dir(url, getattr(a, "artifacts", None))}
 
 
 def dashboard_command(a: argparse.Namespace) -> int:
@@ -64,11 +67,27 @@ def dashboard_command(a: argparse.Namespace) -> int:
     print(f"studies in {args['storage_url']}: {', '.join(names) if names else '(none yet)'}")
     if not is_loopback(args["host"]):
         print(f"warning: serving on {args['host']}, not loopback; optuna-dashboard has no authentication")
-    print(f"optuna-dashboard on {args['url']} (Ctrl-C to stop)", flush=True)
+    art = args["artifacts"]
+    store = None
+    if art.is_dir():
+        from optuna.artifacts import FileSystemArtifactStore
+
+        store = FileSystemArtifactStore(str(art))
+        print(f"artifacts (plots attached to the studies) from {art}")
+    else:
+        print(f"no artifact folder {art} yet: the studies' plots will not show")
+    # optuna-dashboard's WSGI app on a server that does not lose a Ctrl-C (capper_tune.serve)
+    from capper_tune.serve import make_dashboard_server
+
     try:
-        optuna_dashboard.run_server(args["storage"], host=args["host"], port=args["port"])
-    except KeyboardInterrupt:
-        print("dashboard stopped")
+        srv = make_dashboard_server(optuna_dashboard.wsgi(args["storage"], artifact_store=store), args["host"], args["port"])
     except OSError as e:  # e.g. the port is taken
         raise InputError(f"cannot serve on {args['host']}:{args['port']}: {e.strerror or e}", key="--port") from None
+    print(f"optuna-dashboard on {args['url']} (Ctrl-C to stop)", flush=True)
+    try:
+        srv.serve_forever()
+    except KeyboardInterrupt:
+        print("dashboard stopped")
+    finally:
+        srv.server_close()
     return 0

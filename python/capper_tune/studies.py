@@ -155,8 +155,9 @@ class TrialCounter:
     def __call__(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
         done = count_trials(study)
         if self.bar is not None:
-            self.bar.n = min(done, self.total)
-            self.bar.refresh()
+            from capper_tune.progress import advance_to
+
+            advance_to(self.bar, min(done, self.total))
         if self.on_trial:
             self.on_trial(trial)
         if done >= self.total:

@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 import optuna
 import pandas as pd
-from tqdm import tqdm
 
 from capper_tune.errors import InputError
 from capper_tune.identify.align import Alignment, align_lab
@@ -24,6 +23,7 @@ from capper_tune.identify.metrics import (
     sim_comparison,
 )
 from capper_tune.io.campaign import Lab
+from capper_tune.progress import progress_bar
 from capper_tune.twin.config import Config, ModelSettings, config_for_test
 from capper_tune.twin.sim import SimResult, simulate_batch
 
@@ -62,7 +62,7 @@ def prepare_cases(lab: Lab, tests: Iterable[int] | None = None, model: ModelSett
     """Align each test and build its config with its own detected engagement angle."""
     out = []
     tests = list(tests if tests is not None else lab.plan.tests)
-    for n in tqdm(tests, desc="aligning tests", unit="test", disable=not progress, leave=False):
+    for n in progress_bar(tests, desc="aligning tests", unit="test", enabled=progress, leave=False):
         row = lab.plan.row(n)
         tr = lab.trace(n)
         al = _alignment(lab, n)

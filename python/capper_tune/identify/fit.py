@@ -36,7 +36,6 @@ from typing import Any
 import numpy as np
 import optuna
 import pandas as pd
-from tqdm import tqdm
 
 from capper_tune.errors import InputError
 from capper_tune.identify.cases import (
@@ -58,6 +57,8 @@ from capper_tune.identify.metrics import (
 from capper_tune.identify.reference_check import reference_check, reference_check_text
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name
+from capper_tune.progress import progress_bar
+from capper_tune.publish import artifact_dir, loss_metric_name, set_metric_names, share
 from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
 from capper_tune.twin.config import ModelSettings
 from capper_tune.twin.sim import DivergedError, simulate
@@ -76,6 +77,8 @@ FIT_PARAMS: dict[str, tuple[float, float]] = {
     "engagement_offset_deg": (-30.0, 30.0),
 }
 DEFAULT_TRIALS = 200
+#: the study's metric name (optuna-dashboard shows it instead of "Objective 0")
+FIT_METRIC = loss_metric_name("fit", LOSS_SCALES)
 
 
 def _explore_count(trials: int) -> int:
@@ -145,6 +148,7 @@ def run_fit(
     study.set_user_attr("reference_test", test)
     study.set_user_attr("kind", "fit")
     study.set_user_attr("measured_settings", settings)
+    set_metric_names(study, [FIT_METRIC])
 
     def objective(trial: optuna.Trial) -> float:
         tag_trial(trial)
@@ -153,7 +157,10 @@ def run_fit(
         m = case_metrics(ref, res)
         for k, v in m.items():
             trial.set_user_attr(k, v if math.isfinite(v) else None)
-        return fit_loss(m)
+        loss = fit_loss(m)
+        # the history plot's readable target: a run that misses an event costs 1e4 per term
+        trial.set_user_attr("log10_loss", math.log10(max(loss, 1e-12)))
+        return loss
 
     done = count_trials(study)
     remaining = trials - done
@@ -162,7 +169,7 @@ def run_fit(
         # trade against each other on one test), so a quasi-random global stage comes first,
         # then CMA-ES refines from the best point; the stage follows from the trial count,
         # so a resumed study continues where it stopped.
-        bar = tqdm(total=trials, initial=done, desc=f"fit {name}", unit="trial", disable=not progress)
+        bar = progress_bar(total=trials, initial=done, desc=f"fit {name}", unit="trial", enabled=progress)
         try:
             n_explore = _explore_count(trials)
             if done < n_explore:
@@ -297,6 +304,8 @@ def fit_command(a: argparse.Namespace) -> int:
     report_path = check_output(a.report or f"out/{name}/report.json", [lab.root], "--report")
     plots_dir = Path(a.plots or f"out/{name}/plots")
     check_output(plots_dir / "x.png", [lab.root], "--plots")
+    artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
+    check_output(artifacts / "x", [lab.root], "--artifacts")
     lab.plan.row(a.test)
     trials = a.trials if a.trials is not None else DEFAULT_TRIALS
     fr = run_fit(lab, a.test, trials=trials, fidelity=a.fidelity, storage=a.storage, study_name=name, jobs=a.jobs, seed=a.seed)
@@ -335,7 +344,12 @@ def fit_command(a: argparse.Namespace) -> int:
         paths = fit_plots(cases, fr.nominal, fr.fitted, st, rows, a.test, plots_dir, lab.machine.container.thread_pitch_mm)
         for p in paths:
             print(f"wrote plot: {p}")
+    else:
+        paths = []
     report["wall_time_s"] = fr.wall_s
     report_path.write_text(json.dumps(_clean(report), indent=2))
     print(f"wrote report: {report_path}")
+    from capper_tune.summary import fit_doc
+
+    share(st, fit_doc(_clean(report)), paths, trial=st.best_trial, artifacts=artifacts, report_path=report_path)
     return 0

@@ -18,11 +18,11 @@ import optuna
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from capper_tune.errors import InputError
 from capper_tune.io.campaign import Lab
 from capper_tune.paths import check_output, check_study_name
+from capper_tune.progress import progress_bar
 from capper_tune.studies import open_study, tag_trial
 from capper_tune.sweep import runs  # runs.run_chunk looked up per call: one place to wrap it
 from capper_tune.sweep.runners import _DaskRunner, _LocalRunner
@@ -234,7 +234,7 @@ def run_sweep(
                     _add_trials(study, spec, key, _read_part(parts / f"part-{b:05d}.parquet"), have)
                     timings["study_s"] += time.perf_counter() - ts
             todo = [b for b in range(nb) if b not in set(done)]
-            bar = tqdm(total=n * m, initial=reused, desc=f"sweep {spec.name}", unit="run", disable=not progress)
+            bar = progress_bar(total=n * m, initial=reused, desc=f"sweep {spec.name}", unit="run", enabled=progress)
 
             mats: dict[int, RunMatrix] = {}
 
@@ -335,7 +335,7 @@ def _ask_tell(spec: SweepSpec, twin: Twin, study: optuna.Study, key: str, parts:
     count = len(have)
     dists: dict[str, optuna.distributions.BaseDistribution] = {p.name: p.distribution() for p in spec.swept}
     simulated = 0
-    bar = tqdm(total=spec.recipes * m, initial=count * m, desc=f"sweep {spec.name}", unit="run", disable=not progress)
+    bar = progress_bar(total=spec.recipes * m, initial=count * m, desc=f"sweep {spec.name}", unit="run", enabled=progress)
 
     def items() -> Iterator[tuple[int, RunMatrix]]:
         b = nb

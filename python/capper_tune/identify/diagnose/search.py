@@ -13,11 +13,11 @@ from collections.abc import Mapping
 import numpy as np
 import optuna
 from cmaes import CMA
-from tqdm import tqdm
 
 from capper_tune.identify.cases import Case
 from capper_tune.identify.diagnose.scoring import BATCH, Model, diag_loss, diag_metrics
 from capper_tune.identify.fit import FIT_PARAMS
+from capper_tune.progress import advance_to, progress_bar
 from capper_tune.studies import open_study
 from capper_tune.twin.effects import EFFECTS
 from capper_tune.twin.sim import simulate_batch
@@ -158,7 +158,7 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
         return len([t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE])
 
     done = n_done()
-    bar = tqdm(total=trials, initial=done, desc=f"  {name or 'refit current model'}", unit="trial", disable=not progress, leave=False)
+    bar = progress_bar(total=trials, initial=done, desc=f"  {name or 'refit current model'}", unit="trial", enabled=progress, leave=False)
     warnings.filterwarnings("ignore", message="Heartbeat of storage")  # ask/tell: heartbeats need optimize()
 
     def evaluate(n: int) -> list[tuple[np.ndarray, float]]:
@@ -180,8 +180,7 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
             v = diag_loss(diag_metrics(ref, r))
             study.tell(t, v)
             vals.append((x, v))
-        bar.n = min(n_done(), trials)
-        bar.refresh()
+        advance_to(bar, min(n_done(), trials))
         return vals
 
     # Stage 1: the scan (enqueued above; a resumed study finishes what is left of it)
