@@ -17,6 +17,7 @@ import socket
 import sys
 from collections.abc import Callable
 from typing import Any
+from wsgiref.handlers import SimpleHandler
 from wsgiref.simple_server import ServerHandler, WSGIRequestHandler, WSGIServer, make_server
 
 __all__ = ["make_dashboard_server"]
@@ -28,6 +29,12 @@ class _Handler(ServerHandler):
         if exc is not None and not isinstance(exc, Exception):
             raise exc
         super().handle_error()
+
+    def close(self) -> None:
+        if self.status is None:  # interrupted before a response: nothing to log
+            SimpleHandler.close(self)
+        else:
+            super().close()
 
 
 class _RequestHandler(WSGIRequestHandler):

@@ -11,6 +11,7 @@ from pathlib import Path
 from capper_tune.errors import InputError
 from capper_tune.io.campaign import load_lab
 from capper_tune.paths import check_output, storage_url
+from capper_tune.publish import artifact_dir
 from capper_tune.sweep.plots import sweep_plots
 from capper_tune.sweep.report import _clean, sweep_report
 from capper_tune.sweep.run import run_sweep
@@ -42,6 +43,8 @@ def sweep_command(a: argparse.Namespace) -> int:
     report_p = check_output(a.report or outdir / "report.json", [lab.root, *inputs], "--report")
     plots_dir = Path(a.plots) if a.plots else outdir / "plots"
     check_output(plots_dir / "pareto.png", [lab.root, *inputs], "--plots")
+    artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
+    check_output(artifacts / "x", [lab.root, *inputs], "--artifacts")
     res = run_sweep(spec, lab, storage=a.storage, study_name=a.study, out=a.out or outdir / "runs.parquet",
                     jobs=a.jobs, scheduler=a.scheduler, inputs=inputs)
     tw = res.twin
@@ -72,6 +75,10 @@ def sweep_command(a: argparse.Namespace) -> int:
           f"(optuna-dashboard {storage_url(a.storage)}, or capper-tune dashboard)")
     report_p.write_text(json.dumps(_clean(rep), indent=2))
     print(f"wrote report: {report_p}")
-    for p in sweep_plots(res, plots_dir):
+    plots = sweep_plots(res, plots_dir)
+    for p in plots:
         print(f"wrote plot: {p}")
+    from capper_tune.sweep.notes import publish_sweep
+
+    publish_sweep(res.study, _clean(rep), plots, artifacts=artifacts, report_path=report_p)
     return 0

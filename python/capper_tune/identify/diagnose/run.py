@@ -38,6 +38,7 @@ from capper_tune.identify.metrics import METRICS, sim_comparison
 from capper_tune.identify.reference_check import reference_check, reference_check_text
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name
+from capper_tune.publish import artifact_dir
 from capper_tune.twin.effects import EFFECTS
 from capper_tune.twin.sim import simulate
 
@@ -84,13 +85,14 @@ def run_diagnose(
     accepted: list[str] = []
     all_cands: list[dict[str, Any]] = []
     rounds = []
+    made: list[Any] = []  # the candidate studies, in order, for their notes
     for rnd in range(1, max_effects + 1):
         pool = [n for n in names if n not in accepted]
         if not pool:
             break
         # The round's baseline: the current model refitted with the same budget, so that a
         # candidate's evidence is what its effect adds, not a luckier optimiser run.
-        null, _ = fit_candidate(ref, current, None, trials=trials, seed=seed, storage=storage, study_name=check_study_name(f"diagnose-test-{test}-r{rnd}-current"), progress=progress)
+        null, _ = fit_candidate(ref, current, None, trials=trials, seed=seed, storage=storage, study_name=check_study_name(f"diagnose-test-{test}-r{rnd}-current"), progress=progress, studies=made)
         hm, _ = _losses(held, null)
         null_held = heldout_loss(hm)
         if null_held < cur_held:
@@ -117,14 +119,14 @@ def run_diagnose(
             if name == "data_driven_term":
                 coeffs, eq = data_driven_coeffs(ref, ref_res, lab)
                 seeded = Model(dict(current.base), {**current.effects, "data_driven_term": {"coeffs": coeffs}})
-                cand, ref_loss = fit_candidate(ref, seeded, name, trials=max(trials // 2, 16), seed=seed, storage=storage, study_name=sname, progress=progress)
+                cand, ref_loss = fit_candidate(ref, seeded, name, trials=max(trials // 2, 16), seed=seed, storage=storage, study_name=sname, progress=progress, studies=made)
             else:
                 fixed = {}
                 if name == "angle_periodic_torque":
                     harm = analysis["periodic_strength_by_harmonic"]
                     fixed = {"harmonic_per_rev": float(max(harm, key=harm.get))}
                 guess = initial_guess(ref, ref_res, lab, name, fixed)
-                cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, guess=guess, progress=progress)
+                cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, guess=guess, progress=progress, studies=made)
             hm, _ = _losses(held, cand)
             h = heldout_loss(hm)
             b = _bic_of(cases, cand) - cur_bic  # relative to the current model for now
@@ -184,6 +186,7 @@ def run_diagnose(
         "wall_time_s": time.perf_counter() - t0,
         "_cases": cases,
         "_models": (base_model, current),
+        "_studies": made,
     }
 
 
@@ -282,9 +285,13 @@ def diagnose_command(a: argparse.Namespace) -> int:
         raise InputError("must be >= 0", key="--max-effects")
     rep = run_diagnose(lab, a.test, max_effects=a.max_effects, trials=a.trials or DEFAULT_TRIALS, seed=a.seed, storage=a.storage)
     _print_table(rep["tests"], rep["summary"])
-    for p in diagnose_plots(rep, lab, plots_dir):
+    plots = diagnose_plots(rep, lab, plots_dir)
+    for p in plots:
         print(f"wrote plot: {p}")
     out = {k: v for k, v in rep.items() if not k.startswith("_")}
     report_path.write_text(json.dumps(_clean(out), indent=2))
     print(f"wrote report: {report_path}")
+    from capper_tune.identify.diagnose.notes import publish_diagnose
+
+    publish_diagnose(_clean(out), rep["_studies"], plots, artifacts=artifact_dir(a.storage, getattr(a, "artifacts", None)), report_path=report_path)
     return 0

@@ -15,9 +15,10 @@ import optuna
 from cmaes import CMA
 
 from capper_tune.identify.cases import Case
-from capper_tune.identify.diagnose.scoring import BATCH, Model, diag_loss, diag_metrics
+from capper_tune.identify.diagnose.scoring import BATCH, DIAG_SCALES, Model, diag_loss, diag_metrics
 from capper_tune.identify.fit import FIT_PARAMS
 from capper_tune.progress import advance_to, progress_bar
+from capper_tune.publish import loss_metric_name, set_metric_names
 from capper_tune.studies import open_study
 from capper_tune.twin.effects import EFFECTS
 from capper_tune.twin.sim import simulate_batch
@@ -68,6 +69,8 @@ def _to_model(params: Mapping[str, float], template: Model, name: str, fixed: Ma
 
 #: the loss a failed run is told to CMA-ES (optuna records the trial as FAIL)
 FAILED_LOSS = 1e8
+#: every candidate study's metric name (optuna-dashboard shows it instead of "Objective 0")
+DIAG_METRIC = loss_metric_name("diagnose", DIAG_SCALES)
 
 
 def _to_unit(v: float, lo: float, hi: float, log: bool) -> float:
@@ -87,9 +90,10 @@ def _popsize(d: int) -> int:
     return n + (n % 2)
 
 
-def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, seed: int, storage: str | None, study_name: str, fixed: Mapping[str, float] | None = None, guess: Mapping[str, float] | None = None, progress: bool = True) -> tuple[Model, float]:
+def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, seed: int, storage: str | None, study_name: str, fixed: Mapping[str, float] | None = None, guess: Mapping[str, float] | None = None, progress: bool = True, studies: list[optuna.Study] | None = None) -> tuple[Model, float]:
     """Fit ``name`` together with the base (and already accepted) parameters on the reference
-    test; returns the best model and its reference loss."""
+    test; returns the best model and its reference loss (and appends the study to
+    ``studies`` when given)."""
     fixed = dict(fixed or {})
     if _pins_slowing(model, name):
         model = Model({**model.base, "slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm}, model.effects)
@@ -100,6 +104,11 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
     study_name = f"{study_name}-{hashlib.sha1(key.encode()).hexdigest()[:8]}"
     x0 = {k: x for k, _, _, _, x in sp}
     study = open_study(storage, study_name, optuna.samplers.RandomSampler(seed=seed))
+    set_metric_names(study, [DIAG_METRIC])
+    study.set_user_attr("kind", "diagnose")
+    study.set_user_attr("candidate", name or "current model refitted")
+    if studies is not None:
+        studies.append(study)
     own = [(k, lo, hi, log) for k, lo, hi, log, _ in sp if name and k.startswith(f"{name}.")]
     every = [(k, lo, hi, log) for k, lo, hi, log, _ in sp]
     n_own, n_all = (16 if own else 0), 32
@@ -178,6 +187,7 @@ def fit_candidate(ref: Case, model: Model, name: str | None, *, trials: int, see
                 vals.append((x, FAILED_LOSS))
                 continue
             v = diag_loss(diag_metrics(ref, r))
+            t.set_user_attr("log10_loss", math.log10(max(v, 1e-12)))  # a missing event costs 1e4
             study.tell(t, v)
             vals.append((x, v))
         advance_to(bar, min(n_done(), trials))

@@ -1,0 +1,212 @@
+"""What the engineer sees (issue 15): progress lines off a terminal, metric names and
+log10_loss on the studies, notes and artifacts that replace (not pile up), the summary
+documents, and a dashboard server that does not swallow Ctrl-C."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import threading
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import optuna
+import pytest
+import tqdm.std
+from capper_tune.cli import main
+from capper_tune.identify.fit import FIT_METRIC
+from capper_tune.progress import LOG_INTERVAL_S, advance_to, progress_bar
+from capper_tune.publish import artifact_dir, publish, trial_artifact_urls
+from capper_tune.summary import Doc
+
+# --- progress ---------------------------------------------------------------------------
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 1_000_000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_off_a_terminal_is_a_line_per_interval(monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(tqdm.std, "time", clock)
+    out = io.StringIO()
+    bar = progress_bar(total=200, desc="job", unit="trial", file=out)
+    for i in range(200):  # 200 updates over 100 s
+        clock.t += 0.5
+        advance_to(bar, i + 1)
+    bar.close()
+    text = out.getvalue()
+    assert "\r" not in text
+    lines = text.splitlines()
+    # the first line, one per 10 s (100 s / 10 s), the last line
+    assert 3 <= len(lines) <= 2 + int(100 / LOG_INTERVAL_S)
+    assert "0/200" in lines[0] and "200/200" in lines[-1]
+    assert all(line.startswith("job:") for line in lines)
+
+
+def test_progress_on_a_terminal_stays_live(monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(tqdm.std, "time", clock)
+    out = _Tty()
+    bar = progress_bar(total=50, desc="job", file=out)
+    for i in range(50):
+        clock.t += 0.5
+        advance_to(bar, i + 1)
+    bar.close()
+    text = out.getvalue()
+    assert text.count("\r") > 20  # redrawn in place, many times
+
+
+def test_progress_off_terminal_keeps_last_line_of_a_transient_bar():
+    out = io.StringIO()
+    for _ in progress_bar(range(5), desc="aligning", file=out, leave=False):
+        pass
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 2 and "5/5" in lines[-1]
+
+
+def test_redirected_fit_writes_few_progress_lines(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    url = f"sqlite:///{tmp_path}/s.db"
+    assert main(["fit", "--trials", "12", "--storage", url, "--no-validate"]) == 0
+    err = capsys.readouterr().err
+    bar = [line for line in err.splitlines() if line.startswith("fit fit-test-6:")]
+    assert "\r" not in err
+    assert 2 <= len(bar) <= 4, err
+    st = optuna.load_study(study_name="fit-test-6", storage=url)
+    assert st.metric_names == [FIT_METRIC]
+    assert FIT_METRIC.startswith("fit loss = (final_angle_error_deg/2)^2")
+    done = [t for t in st.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == 12
+    for t in done:
+        assert t.user_attrs["log10_loss"] == pytest.approx(math.log10(t.value), abs=1e-12)
+    # --no-validate writes no plots: a note, and a page without images
+    from optuna_dashboard._note import get_note
+
+    assert "| slowing_torque_Nm |" in get_note(st)
+    page = (tmp_path / "out" / "fit-test-6" / "report.html").read_text()
+    assert "<table>" in page and "data:image/png" not in page
+
+
+# --- notes and artifacts ----------------------------------------------------------------
+
+
+def _png(path: Path, colour: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.set_facecolor(colour)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def test_publish_replaces_its_artifacts(tmp_path):
+    url = f"sqlite:///{tmp_path}/studies/x.db"
+    (tmp_path / "studies").mkdir()
+    st = optuna.create_study(storage=url, study_name="s")
+    st.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=4)
+    art = artifact_dir(url)
+    assert art == tmp_path / "studies" / "artifacts"
+    plots = [_png(tmp_path / "a.png", "red"), _png(tmp_path / "b.png", "blue")]
+    first = publish(st, note="# one\n\n| a | b |\n|---|---|\n| 1 | 2 |", plots=plots, trial=st.trials[1], artifacts=art)
+    assert len(first) == 2 and all(u.startswith(f"/artifacts/{st._study_id}/{st.trials[1]._trial_id}/") for u in first)
+    second = publish(st, note="# two", plots=plots, trial=st.best_trial, artifacts=art)
+    assert trial_artifact_urls(st) == second and set(first).isdisjoint(second)
+    assert len(list(art.iterdir())) == 2  # the first upload's files are gone
+    sys_attrs = st._storage.get_study_system_attrs(st._study_id)
+    live = [json.loads(v) for k, v in sys_attrs.items() if k.startswith("dashboard:artifacts:") and json.loads(v)]
+    assert sorted(m["filename"] for m in live) == ["a.png", "b.png"]
+    assert all(m["mimetype"] == "image/png" for m in live)
+    from optuna_dashboard._note import get_note
+
+    assert get_note(st) == "# two"
+
+
+def test_artifact_dir_choices(tmp_path):
+    assert artifact_dir("sqlite:///studies/capper.db") == Path("studies/artifacts")
+    assert artifact_dir(str(tmp_path / "j" / "c.journal")) == tmp_path / "j" / "artifacts"
+    assert artifact_dir("postgresql://u@h/db") == Path("studies/artifacts")
+    assert artifact_dir("sqlite:///studies/capper.db", str(tmp_path / "elsewhere")) == tmp_path / "elsewhere"
+
+
+def test_doc_markdown_and_html_tables():
+    from capper_tune.report_html import render_html
+
+    d = Doc("t").h("values").table(["name", "value"], [["a|b", 1.23456789], ["n", None]]).p("**bold** `code`")
+    md = d.markdown()
+    assert "| a\\|b | 1.235 |" in md and "| n | - |" in md and md.startswith("# t\n")
+    page = render_html(d)
+    assert "<td>a|b</td><td>1.235</td>" in page and "<b>bold</b> <code>code</code>" in page
+
+
+def test_sweep_doc_names_the_robust_best_recipe():
+    from capper_tune.summary import sweep_doc
+
+    rec = {"recipe": 4, "trial": 4, "settings": {"head_speed_rpm": 390.0}, "objectives": {"cycle_time_s": 0.7},
+           "closure_torque_Nm": {"mean": 1.8, "std": 0.01}, "cycle_time_s": {"mean": 0.7, "std": 0.0},
+           "angle_past_engagement_deg": {"mean": 500.0, "std": 0.5}, "in_window_fraction": 1.0}
+    rep = {"spec": {"name": "s"}, "twin": {"test": 6, "source": "x"}, "counts": {"recipes": 8, "samples": 2, "runs": 16, "failed_runs": 0},
+           "objectives": {"cycle_time_s": "mean time"}, "robust_best": {"count": 1, "recipes": [rec]}, "pareto_front": {"recipes": [rec]}}
+    md = sweep_doc(rep).markdown()
+    assert "recipe 4 (trial 4)" in md and "| head_speed_rpm | 390 |" in md and "| closure torque [Nm] | 1.8 | 0.01 |" in md
+
+
+# --- the dashboard's server -------------------------------------------------------------
+
+
+def _serve_in_thread(server) -> dict[str, BaseException | None]:
+    got: dict[str, BaseException | None] = {"exc": None}
+
+    def run() -> None:
+        try:
+            server.serve_forever(poll_interval=0.05)
+        except BaseException as e:  # noqa: BLE001 - what leaves serve_forever is the point
+            got["exc"] = e
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    got["thread"] = th  # type: ignore[assignment]
+    return got
+
+
+def _interrupting_app(environ, start_response):
+    raise KeyboardInterrupt
+
+
+def test_dashboard_server_keeps_a_ctrl_c_raised_inside_a_request():
+    from wsgiref.simple_server import make_server
+
+    from capper_tune.serve import make_dashboard_server
+
+    # the standard library's server swallows it: a 500, and it keeps serving
+    std = make_server("127.0.0.1", 0, _interrupting_app)
+    got = _serve_in_thread(std)
+    with pytest.raises(urllib.error.HTTPError) as ei:
+        urllib.request.urlopen(f"http://127.0.0.1:{std.server_port}/", timeout=10)
+    assert ei.value.code == 500
+    assert got["thread"].is_alive() and got["exc"] is None  # type: ignore[union-attr]
+    std.shutdown()
+    std.server_close()
+    # ours lets it out of serve_forever, as a Ctrl-C between requests does
+    srv = make_dashboard_server(_interrupting_app, "127.0.0.1", 0)
+    got = _serve_in_thread(srv)
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"http://127.0.0.1:{srv.server_port}/", timeout=10)
+    got["thread"].join(timeout=10)  # type: ignore[union-attr]
+    srv.server_close()
+    assert isinstance(got["exc"], KeyboardInterrupt)
