@@ -210,3 +210,82 @@ def test_dashboard_server_keeps_a_ctrl_c_raised_inside_a_request():
     got["thread"].join(timeout=10)  # type: ignore[union-attr]
     srv.server_close()
     assert isinstance(got["exc"], KeyboardInterrupt)
+
+
+# --- killed workers -----------------------------------------------------------------------
+
+_ASK_THEN_DIE = """
+import os, sys, optuna
+from capper_tune.studies import open_study
+s = open_study(sys.argv[1], "s", optuna.samplers.RandomSampler(seed=0))
+s.enqueue_trial({"x": 0.25})
+s.ask()  # the queued trial, now RUNNING
+s.ask()  # a new trial: the sampler has run, the objective never will
+os._exit(9)
+"""
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "journal"])
+def test_worker_killed_between_sampler_and_objective_is_recovered(tmp_path, kind, capsys):
+    import subprocess
+    import sys
+
+    from capper_tune.studies import open_study
+
+    url = f"sqlite:///{tmp_path}/s.db" if kind == "sqlite" else str(tmp_path / "s.journal")
+    r = subprocess.run([sys.executable, "-c", _ASK_THEN_DIE, url], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 9, r.stderr
+    st = open_study(url, "s", optuna.samplers.RandomSampler(seed=0))
+    assert "recovered 2 interrupted trial(s)" in capsys.readouterr().out
+    states = [t.state for t in st.trials]
+    # both trials of the dead worker failed at once; the one with parameters is queued again
+    assert states[:2] == [optuna.trial.TrialState.FAIL] * 2
+    assert all(t.user_attrs.get("worker_pid") for t in st.trials[:2])
+
+
+_HOLD_LOCK_THEN_DIE = """
+import os, sys
+from capper_tune._journal_lock import JournalLock
+JournalLock(sys.argv[1]).acquire()
+os._exit(9)
+"""
+
+
+def test_journal_lock_of_a_killed_worker_is_broken_at_once(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from capper_tune._journal_lock import JournalLock
+
+    j = tmp_path / "c.journal"
+    j.touch()
+    r = subprocess.run([sys.executable, "-c", _HOLD_LOCK_THEN_DIE, str(j)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 9, r.stderr
+    assert (tmp_path / "c.journal.lock").is_symlink()  # left behind, as optuna's lock would be
+    t0 = time.monotonic()
+    lock = JournalLock(str(j))
+    assert lock.acquire()
+    assert time.monotonic() - t0 < 5  # optuna's symlink lock alone waits 30 s here
+    lock.release()
+    assert not (tmp_path / "c.journal.lock").exists() and not (tmp_path / "c.journal.lock.owner").exists()
+
+
+def test_journal_lock_still_waits_for_a_foreign_holder(tmp_path):
+    import os
+    import time
+
+    from capper_tune._journal_lock import JournalLock
+
+    j = tmp_path / "c.journal"
+    j.touch()
+    os.symlink(str(j), str(j) + ".lock")  # what plain optuna's lock makes, with no owner file
+    got: list[float] = []
+    t0 = time.monotonic()
+    th = threading.Thread(target=lambda: got.append(JournalLock(str(j)).acquire() and time.monotonic() - t0), daemon=True)
+    th.start()
+    time.sleep(1.5)
+    assert not got  # still waiting: a live foreign process may hold it
+    os.unlink(str(j) + ".lock")  # the foreign process releases
+    th.join(timeout=10)
+    assert got and got[0] >= 1.5

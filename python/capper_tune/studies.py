@@ -57,7 +57,10 @@ def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
     if url.endswith(".journal") and "://" not in url:
         from optuna.storages.journal import JournalFileBackend
 
-        return optuna.storages.JournalStorage(JournalFileBackend(str(Path(url).expanduser())))
+        from capper_tune._journal_lock import JournalLock
+
+        path = str(Path(url).expanduser())
+        return optuna.storages.JournalStorage(JournalFileBackend(path, lock_obj=JournalLock(path)))
     engine: dict[str, Any] = {}
     if url.startswith("sqlite"):
         engine = {"connect_args": {"timeout": 60}}
@@ -104,6 +107,40 @@ def tag_trial(trial: optuna.trial.Trial) -> None:
     trial.set_user_attr("worker_pid", os.getpid())
 
 
+def _tag_at_start(study: optuna.Study) -> None:
+    """Tag every trial this process starts in the storage write that starts it.
+
+    optuna creates a trial in ``study.ask()`` and runs the sampler before the objective
+    sees it, so a tag written by the objective leaves a window in which a killed worker
+    leaves a RUNNING trial that :func:`recover_stale_trials` cannot attribute (and, on a
+    journal, no heartbeat ever fails it). Here a new trial is created from a template
+    carrying the tags (one insert in an RDB, one journal line), and a queued trial is
+    tagged by the write right after the one that makes it RUNNING (it cannot be tagged
+    before: another worker may win it).
+    """
+    storage = study._storage
+    create, set_state = storage.create_new_trial, storage.set_trial_state_values
+
+    def create_new_trial(study_id: int, template_trial: optuna.trial.FrozenTrial | None = None) -> int:
+        if template_trial is None:
+            template_trial = optuna.trial.create_trial(state=TrialState.RUNNING, user_attrs=_tags())
+        return create(study_id, template_trial)
+
+    def set_trial_state_values(trial_id: int, state: TrialState, values: Any = None) -> bool:
+        ok = set_state(trial_id, state=state, values=values)
+        if ok and state == TrialState.RUNNING:
+            for k, v in _tags().items():
+                storage.set_trial_user_attr(trial_id, k, v)
+        return ok
+
+    storage.create_new_trial = create_new_trial  # type: ignore[method-assign]
+    storage.set_trial_state_values = set_trial_state_values  # type: ignore[method-assign]
+
+
+def _tags() -> dict[str, Any]:
+    return {"worker_host": _HOST, "worker_pid": os.getpid()}
+
+
 def recover_stale_trials(study: optuna.Study) -> int:
     """Fail RUNNING trials whose worker process (on this host) is gone and re-enqueue
     their parameters. Returns how many were recovered."""
@@ -133,6 +170,7 @@ def open_study(
     st = make_storage(storage)
     kw: dict[str, Any] = {"directions": direction} if isinstance(direction, list) else {"direction": direction}
     study = optuna.create_study(storage=st, study_name=name, sampler=sampler, load_if_exists=True, **kw)
+    _tag_at_start(study)
     n = recover_stale_trials(study)
     if n:
         print(f"recovered {n} interrupted trial(s) of a killed worker; they will be retried")

@@ -99,8 +99,9 @@ def _reference(doc: Doc, rc: Mapping[str, Any] | None) -> None:
           + " Most typical: " + ", ".join(f"{s} test {v['most_typical_test']}" for s, v in rc.get("series_stats", {}).items()) + ".")
 
 
-def _values_table(doc: Doc, values: Mapping[str, float], nominal: Mapping[str, float] | None, intervals: Mapping[str, Any] | None) -> None:
-    header = ["parameter", "fitted"] + (["nominal"] if nominal else []) + (["interval"] if intervals else [])
+def _values_table(doc: Doc, values: Mapping[str, float], nominal: Mapping[str, float] | None, intervals: Mapping[str, Any] | None,
+                  nominal_label: str = "nominal") -> None:
+    header = ["parameter", "fitted"] + ([nominal_label] if nominal else []) + (["interval"] if intervals else [])
     rows = []
     for k, v in values.items():
         r: list[Any] = [k, v]
@@ -152,7 +153,7 @@ def diagnose_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
                for c in rep.get("candidates", [])])
     fm = rep["final_model"]
     doc.h("final model")
-    _values_table(doc, fm["base"], rep.get("base_fit"), rep.get("intervals"))
+    _values_table(doc, fm["base"], rep.get("base_fit"), rep.get("intervals"), nominal_label="base fit (no effects)")
     for eff, ps in fm["effects"].items():
         doc.table([f"{eff} parameter", "value"], [[k, v] for k, v in ps.items() if not isinstance(v, dict | list)])
     if rep.get("summary"):
