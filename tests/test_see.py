@@ -144,6 +144,24 @@ def test_artifact_dir_choices(tmp_path):
     assert artifact_dir("sqlite:///studies/capper.db", str(tmp_path / "elsewhere")) == tmp_path / "elsewhere"
 
 
+def test_artifacts_flag_reaches_the_dashboard_and_is_refused_inside_the_data(tmp_path, capsys):
+    from capper_tune.cli import build_parser
+    from capper_tune.dashboard import dashboard_args
+    from capper_tune.io.campaign import load_lab
+
+    url = f"sqlite:///{tmp_path}/s.db"
+    optuna.create_study(storage=url, study_name="s")
+    a = build_parser().parse_args(["dashboard", "--storage", url, "--artifacts", str(tmp_path / "art")])
+    assert dashboard_args(a)["artifacts"] == tmp_path / "art"
+    assert dashboard_args(build_parser().parse_args(["dashboard", "--storage", url]))["artifacts"] == tmp_path / "artifacts"
+    inside = str(load_lab().root / "plots")
+    for cmd in (["fit", "--no-validate"], ["diagnose"], ["sweep"]):
+        assert main([*cmd, "--storage", url, "--artifacts", inside]) == 2
+        err = capsys.readouterr().err
+        assert "--artifacts" in err and "input data folder" in err
+        assert err.count("\n") == 1
+
+
 def test_doc_markdown_and_html_tables():
     from capper_tune.report_html import render_html
 

@@ -281,6 +281,8 @@ def diagnose_command(a: argparse.Namespace) -> int:
     report_path = check_output(a.report or f"out/diagnose-test-{a.test}/report.json", [lab.root], "--report")
     plots_dir = Path(a.plots or f"out/diagnose-test-{a.test}/plots")
     check_output(plots_dir / "x.png", [lab.root], "--plots")
+    artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
+    check_output(artifacts / "x", [lab.root], "--artifacts")
     if a.max_effects < 0:
         raise InputError("must be >= 0", key="--max-effects")
     rep = run_diagnose(lab, a.test, max_effects=a.max_effects, trials=a.trials or DEFAULT_TRIALS, seed=a.seed, storage=a.storage)
@@ -293,5 +295,5 @@ def diagnose_command(a: argparse.Namespace) -> int:
     print(f"wrote report: {report_path}")
     from capper_tune.identify.diagnose.notes import publish_diagnose
 
-    publish_diagnose(_clean(out), rep["_studies"], plots, artifacts=artifact_dir(a.storage, getattr(a, "artifacts", None)), report_path=report_path)
+    publish_diagnose(_clean(out), rep["_studies"], plots, artifacts=artifacts, report_path=report_path)
     return 0
