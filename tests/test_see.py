@@ -272,7 +272,6 @@ os._exit(9)
 def test_journal_lock_of_a_killed_worker_is_broken_at_once(tmp_path):
     import subprocess
     import sys
-    import time
 
     from capper_tune._journal_lock import JournalLock
 
@@ -281,10 +280,13 @@ def test_journal_lock_of_a_killed_worker_is_broken_at_once(tmp_path):
     r = subprocess.run([sys.executable, "-c", _HOLD_LOCK_THEN_DIE, str(j)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 9, r.stderr
     assert (tmp_path / "c.journal.lock").is_symlink()  # left behind, as optuna's lock would be
-    t0 = time.monotonic()
     lock = JournalLock(str(j))
-    assert lock.acquire()
-    assert time.monotonic() - t0 < 5  # optuna's symlink lock alone waits 30 s here
+    lock._link.grace_period = None  # optuna's rule (break after 30 s) off: only ours can free it
+    got: list[bool] = []
+    th = threading.Thread(target=lambda: got.append(lock.acquire()), daemon=True)
+    th.start()
+    th.join(timeout=60)  # a guard against a hang, not a measure of speed
+    assert got == [True]
     lock.release()
     assert not (tmp_path / "c.journal.lock").exists() and not (tmp_path / "c.journal.lock.owner").exists()
 
@@ -298,12 +300,11 @@ def test_journal_lock_still_waits_for_a_foreign_holder(tmp_path):
     j = tmp_path / "c.journal"
     j.touch()
     os.symlink(str(j), str(j) + ".lock")  # what plain optuna's lock makes, with no owner file
-    got: list[float] = []
-    t0 = time.monotonic()
-    th = threading.Thread(target=lambda: got.append(JournalLock(str(j)).acquire() and time.monotonic() - t0), daemon=True)
+    got: list[bool] = []
+    th = threading.Thread(target=lambda: got.append(JournalLock(str(j)).acquire()), daemon=True)
     th.start()
     time.sleep(1.5)
-    assert not got  # still waiting: a live foreign process may hold it
+    assert not got and th.is_alive()  # still waiting: a live foreign process may hold it
     os.unlink(str(j) + ".lock")  # the foreign process releases
-    th.join(timeout=10)
-    assert got and got[0] >= 1.5
+    th.join(timeout=60)
+    assert got == [True]
