@@ -172,8 +172,9 @@ def test_sweep_study_in_the_browser(stored, dashboard, tmp_path):
     assert "<th>recipe</th><th>trial</th><th>torque_error_Nm</th>" in note  # the front's table
     from capper_tune.sweep.notes import showcase_trial
 
-    t = showcase_trial(optuna.load_study(study_name="sweep-tiny", storage=url), rep)
-    assert t is not None
+    sst = optuna.load_study(study_name="sweep-tiny", storage=url)
+    t = showcase_trial(sst, rep)
+    assert t is not None and t.number in {b.number for b in sst.best_trials}  # a best trial of the front
     trial_dom = _render(f"{base}/dashboard/studies/{sid}/trials?numbers={t.number}", tmp_path / "p3")
     _check_artifacts(base, url, "sweep-tiny", trial_dom, {"pareto.png"})
 

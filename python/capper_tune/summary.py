@@ -120,8 +120,8 @@ def fit_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
     doc = Doc(f"fit on test {rep['reference_test']}")
     doc.p(f"Reference test: **{rep['reference_test']}**. Study `{st['name']}`: {st['trials']} trials, "
           f"{st.get('sampler', '')}, best loss {fmt(st.get('best_loss'))}. The loss is a sum of squared normalised errors on the "
-          "reference test; a run that misses an event (no closure) costs 1e4 per missing term, so the history plot is easier "
-          "to read with the user attribute `log10_loss` as its target.")
+          "reference test; a run that misses an event (no closure) costs 1e4 per missing term, so in the history plot choose "
+          "the user attribute `log10_loss` as the target, or switch on \"Log y scale\".")
     doc.h("fitted values")
     _values_table(doc, rep["fitted"], rep.get("nominal"), rep.get("intervals"))
     if rep.get("measured_settings"):

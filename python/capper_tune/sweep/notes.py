@@ -1,7 +1,13 @@
 """What ``capper-tune sweep`` leaves in its study and beside its report: the summary
 (:func:`capper_tune.summary.sweep_doc`, with the robust best recipe) as the study note and
 ``report.html``, and the plots attached to one trial of the front: the robust best
-recipe's, else the first recipe of the Pareto front.
+recipe's, else the first recipe of the Pareto front, else the first trial of optuna's
+front (a spec whose objectives leave out the torque error or the cycle time).
+
+With the default objectives the robust best recipe is on the front: every draw inside the
+torque window makes its torque error zero, and among such recipes it has the shortest
+cycle time, so no recipe beats it on both; a recipe not dominated on two objectives is not
+dominated on more.
 """
 
 from __future__ import annotations
@@ -19,16 +25,16 @@ __all__ = ["publish_sweep", "showcase_trial"]
 
 
 def showcase_trial(study: optuna.Study, rep: Mapping[str, Any]) -> optuna.trial.FrozenTrial | None:
-    """The trial the plots go to (see the module docstring), or None without one."""
-    rb = rep["robust_best"]
-    picks = [r["trial"] for r in rb.get("recipes", [])[:1]] + [r["trial"] for r in rep["pareto_front"]["recipes"][:1]]
-    numbers = [n for n in picks if n is not None]
-    if not numbers:
+    """The trial the plots go to: a best trial of the study's front (module docstring)."""
+    front = study.best_trials
+    if not front:
         return None
-    for t in study.get_trials(deepcopy=False):
-        if t.number == numbers[0]:
-            return t
-    return None
+    by_number = {t.number: t for t in front}
+    rb = rep["robust_best"]
+    for r in [*rb.get("recipes", [])[:1], *rep["pareto_front"]["recipes"][:1]]:
+        if r["trial"] in by_number:
+            return by_number[r["trial"]]
+    return min(front, key=lambda t: t.number)
 
 
 def publish_sweep(study: optuna.Study, rep: Mapping[str, Any], plots: Sequence[Path], *, artifacts: Path, report_path: Path) -> None:
