@@ -91,12 +91,13 @@ def test_redirected_fit_writes_few_progress_lines(tmp_path, monkeypatch, capsys)
     assert len(done) == 12
     for t in done:
         assert t.user_attrs["log10_loss"] == pytest.approx(math.log10(t.value), abs=1e-12)
-    # --no-validate writes no plots: a note, and a page without images
+    # --no-validate (a worker of a parallel study) writes a page without plots and leaves the
+    # note to the run with the validation: workers finishing together would interleave it
     from optuna_dashboard._note import get_note
 
-    assert "| slowing_torque_Nm |" in get_note(st)
+    assert get_note(st) == ""
     page = (tmp_path / "out" / "fit-test-6" / "report.html").read_text()
-    assert "<table>" in page and "data:image/png" not in page
+    assert "<td>slowing_torque_Nm</td>" in page and "data:image/png" not in page
 
 
 # --- notes and artifacts ----------------------------------------------------------------

@@ -351,5 +351,10 @@ def fit_command(a: argparse.Namespace) -> int:
     print(f"wrote report: {report_path}")
     from capper_tune.summary import fit_doc
 
-    share(st, fit_doc(_clean(report)), paths, trial=st.best_trial, artifacts=artifacts, report_path=report_path)
+    if a.no_validate:  # a worker of a parallel study: the run with the validation writes the note
+        from capper_tune.report_html import write_html
+
+        print(f"wrote page: {write_html(report_path.with_suffix('.html'), fit_doc(_clean(report)))}")
+    else:
+        share(st, fit_doc(_clean(report)), paths, trial=st.best_trial, artifacts=artifacts, report_path=report_path)
     return 0
