@@ -309,3 +309,59 @@ def test_journal_lock_still_waits_for_a_foreign_holder(tmp_path):
     os.unlink(str(j) + ".lock")  # the foreign process releases
     th.join(timeout=60)
     assert got == [True]
+
+
+# --- diagnose: metric names, notes on every candidate study, plots on the final one --------
+
+
+def test_candidate_study_is_named_and_logs_log10_loss(tmp_path):
+    import capper_tune as ct
+    from capper_tune.identify.cases import prepare_cases
+    from capper_tune.identify.diagnose.scoring import Model
+    from capper_tune.identify.diagnose.search import DIAG_METRIC, fit_candidate
+
+    ref = prepare_cases(ct.load_lab(), [6])[0]
+    made: list[optuna.Study] = []
+    url = f"sqlite:///{tmp_path}/s.db"
+    fit_candidate(ref, Model({"slowing_torque_Nm": 0.6, "alpha": 1.0, "engagement_offset_deg": 0.0}), "viscous_friction",
+                  trials=4, seed=0, storage=url, study_name="d-r1-viscous_friction", progress=False, studies=made)
+    assert len(made) == 1
+    st = optuna.load_study(study_name=made[0].study_name, storage=url)
+    assert st.metric_names == [DIAG_METRIC] and DIAG_METRIC.startswith("diagnose loss = (final_angle_error_deg/2)^2")
+    assert st.user_attrs["candidate"] == "viscous_friction"
+    done = [t for t in st.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) >= 4  # the scan runs in whole batches
+    assert all(t.user_attrs["log10_loss"] == pytest.approx(math.log10(t.value), abs=1e-12) for t in done)
+
+
+def test_publish_diagnose_notes_every_candidate_study(tmp_path, capsys):
+    from capper_tune.identify.diagnose.notes import publish_diagnose
+    from optuna_dashboard._note import get_note
+
+    url = f"sqlite:///{tmp_path}/s.db"
+    studies = []
+    for name, cand in (("diagnose-test-6-r1-current-aa", None), ("diagnose-test-6-r1-top_load_friction-bb", "top_load_friction"),
+                       ("diagnose-test-6-r1-viscous_friction-cc", "viscous_friction")):
+        st = optuna.create_study(storage=url, study_name=name)
+        st.set_user_attr("candidate", cand or "current model refitted")
+        st.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=3)
+        studies.append(st)
+    cands = [{"round": 1, "name": "top_load_friction", "accepted": True, "evidence": 0.6, "delta_bic": -4046.0, "heldout_loss": 33.7,
+              "ref_loss": 2.0, "params": {"preload_N": 76.0}},
+             {"round": 1, "name": "viscous_friction", "accepted": False, "evidence": -0.04, "delta_bic": 1463.0, "heldout_loss": 115.4,
+              "ref_loss": 70.0, "params": {"b_Nms_per_rad": 0.0044}}]
+    rep = {"reference_test": 6, "accepted": ["top_load_friction"], "thresholds": {"evidence": 0.25, "delta_bic": -10.0},
+           "candidates": cands, "final_model": {"base": {"alpha": 1.02}, "effects": {"top_load_friction": {"preload_N": 76.0}}},
+           "base_fit": {"alpha": 2.09}, "summary": {}, "reference_check": None}
+    (tmp_path / "out").mkdir()
+    plot = _png(tmp_path / "out" / "evidence.png", "green")
+    publish_diagnose(rep, studies, [plot], artifacts=tmp_path / "art", report_path=tmp_path / "out" / "report.json")
+    out = capsys.readouterr().out
+    assert f"wrote page: {tmp_path / 'out' / 'report.html'}" in out and "wrote study notes: 3 candidate studies" in out
+    final = studies[1]
+    assert trial_artifact_urls(final) and all(f"/{final.best_trial._trial_id}/" in u for u in trial_artifact_urls(final))
+    assert trial_artifact_urls(studies[0]) == [] and trial_artifact_urls(studies[2]) == []
+    assert "| 1 | top_load_friction | yes | 0.6 | -4046 |" in get_note(final)
+    assert get_note(studies[2]).startswith("**This study:** round 1, candidate `viscous_friction`: evidence -0.04, dBIC 1463, not accepted.")
+    assert get_note(studies[0]).startswith("**This study:** round 1, `current model refitted` (the round's baseline).")
+    assert (tmp_path / "out" / "report.html").read_text().count("data:image/png;base64,") == 1
