@@ -352,7 +352,9 @@ def test_publish_diagnose_notes_every_candidate_study(tmp_path, capsys):
               "ref_loss": 70.0, "params": {"b_Nms_per_rad": 0.0044}}]
     rep = {"reference_test": 6, "accepted": ["top_load_friction"], "thresholds": {"evidence": 0.25, "delta_bic": -10.0},
            "candidates": cands, "final_model": {"base": {"alpha": 1.02}, "effects": {"top_load_friction": {"preload_N": 76.0}}},
-           "base_fit": {"alpha": 2.09}, "summary": {}, "reference_check": None}
+           "base_fit": {"alpha": 2.09}, "summary": {}, "reference_check": None,
+           "tests": [{"test": 6, "series": "low", "before": {"final_angle_error_deg": -0.76, "closure_time_error_ms": -0.35, "torque_angle_rms_Nm": 0.076},
+                      "after": {"final_angle_error_deg": 0.5, "closure_time_error_ms": 1.25, "torque_angle_rms_Nm": 0.05}}]}
     (tmp_path / "out").mkdir()
     plot = _png(tmp_path / "out" / "evidence.png", "green")
     publish_diagnose(rep, studies, [plot], artifacts=tmp_path / "art", report_path=tmp_path / "out" / "report.json")
@@ -362,6 +364,7 @@ def test_publish_diagnose_notes_every_candidate_study(tmp_path, capsys):
     assert trial_artifact_urls(final) and all(f"/{final.best_trial._trial_id}/" in u for u in trial_artifact_urls(final))
     assert trial_artifact_urls(studies[0]) == [] and trial_artifact_urls(studies[2]) == []
     assert "| 1 | top_load_friction | yes | 0.6 | -4046 |" in get_note(final)
+    assert "| 6 | low | -0.76 | 0.5 | -0.35 | 1.25 | 0.076 | 0.05 |" in get_note(final)  # the per-test table
     assert get_note(studies[2]).startswith("**This study:** round 1, candidate `viscous_friction`: evidence -0.04, dBIC 1463, not accepted.")
     assert get_note(studies[0]).startswith("**This study:** round 1, `current model refitted` (the round's baseline).")
     assert (tmp_path / "out" / "report.html").read_text().count("data:image/png;base64,") == 1

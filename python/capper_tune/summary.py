@@ -88,6 +88,16 @@ def _before_after(doc: Doc, summary: Mapping[str, Mapping[str, Mapping[str, floa
     doc.h(title).table(header, rows)
 
 
+def _per_test(doc: Doc, tests: Sequence[Mapping[str, Any]] | None) -> None:
+    """simulation - measurement per test, before and after, for the three fitted metrics."""
+    if not tests:
+        return
+    keys = ["final_angle_error_deg", "closure_time_error_ms", "torque_angle_rms_Nm"]
+    doc.h("per test (simulation - measurement)")
+    doc.table(["test", "series"] + [f"{METRIC_LABELS[k]} {w}" for k in keys for w in ("before", "after")],
+              [[t["test"], t["series"]] + [t[w].get(k) for k in keys for w in ("before", "after")] for t in tests])
+
+
 def _reference(doc: Doc, rc: Mapping[str, Any] | None) -> None:
     if not rc:
         return
@@ -134,6 +144,7 @@ def fit_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
     if rep.get("summary"):
         _before_after(doc, rep["summary"], "before (nominal) / after (fitted), all tests")
         _reference(doc, rep.get("reference_check"))
+        _per_test(doc, rep.get("tests"))
     if plots_note:
         doc.p(plots_note)
     return doc
@@ -159,6 +170,7 @@ def diagnose_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
     if rep.get("summary"):
         _before_after(doc, rep["summary"], "before (base fit) / after (accepted effects), all tests")
     _reference(doc, rep.get("reference_check"))
+    _per_test(doc, rep.get("tests"))
     if plots_note:
         doc.p(plots_note)
     return doc
