@@ -39,7 +39,10 @@ base, without latency bias:
     more slowly after the onset, and the estimate comes late by about 0.75 ms: +1.35 deg
     at 300 rpm and +2.2 deg at 500 rpm on a synthetic campaign with that controller
     (scatter +-0.2 deg). The fits' engagement offset takes up the part at the reference
-    test's speed.
+    test's speed. When the slowing comes within half a revolution of contact (a drag
+    that trips the slowing torque right at engagement), the settling of the start
+    transient is judged on the samples before the slowing only, so the engagement is
+    found on the data at head speed that exists (:func:`_baseline_start`).
 
     A torque periodic in the wrap angle that acts from contact (an eccentric cap or head)
     swings the torque before the thread engages, and the detector would take its first
@@ -60,7 +63,11 @@ base, without latency bias:
 ``t_stop_s`` and ``final_wrap_angle_rad``
     The final wrap angle is the median of the settled tail; the head stops at the last
     time the wrap angle is below final - 0.5 deg (linearly interpolated), which relies on
-    the angle counter rather than on the noisy speed channel.
+    the angle counter rather than on the noisy speed channel. Both are taken while the
+    drive is on: when the head turns on after the drive has switched the spindle off
+    (seen on a machine whose head is driven by something other than its motor once the
+    drive lets go), the search ends at the switch-off and the motion after it is kept
+    as ``moved_after_switch_off_deg``.
 ``closure_torque_Nm``
     The median measured torque while stalled, between ``t_stop_s`` and the reference
     returning to 0 (or the end of the trace).
@@ -149,6 +156,10 @@ class Alignment:
         Measured reference level after slowing [rad/s].
     cam_fit_rms_m
         RMS difference between the cam reference and the shifted cam table [m].
+    moved_after_switch_off_deg
+        How far the head turned on after the drive switched the spindle off (0 when it
+        stayed within the stop tolerance); the stop and final angle are taken before the
+        switch-off [deg].
     """
 
     t_cam0_s: float
@@ -166,6 +177,7 @@ class Alignment:
     head_speed_rad_s: float = float("nan")
     closure_speed_rad_s: float = float("nan")
     cam_fit_rms_m: float = float("nan")
+    moved_after_switch_off_deg: float = 0.0
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
@@ -286,12 +298,9 @@ def _align(trace: Trace, row: TestRow, machine: Machine, cam: Cam, periodic: Map
 
     # engagement: torque against wrap angle, from the settled head speed to the slowing
     period_head = 2.0 * math.pi / head
-    sm_speed = _moving_average(speed, round(period_head / dt))
     i_ct = int(np.searchsorted(t, t_contact))
-    err = np.abs(sm_speed[i_head:i_ct] - head) > SETTLE_TOLERANCE * head
-    i_settle = i_head + (int(np.nonzero(err)[0][-1]) + 1 if err.any() else 0)
-    i_start = max(i_settle, int(np.searchsorted(t, t_contact - BASELINE_REVS * period_head)))
     i_end = int(np.searchsorted(t, t_slow))  # samples before the slowing
+    i_start = _baseline_start(t, speed, head, round(period_head / dt), i_head, i_ct, i_end, t_contact - BASELINE_REVS * period_head)
     if i_end - i_start < 20 or i_ct - i_start < 5:
         raise _fail(
             trace,
@@ -343,25 +352,18 @@ def _align(trace: Trace, row: TestRow, machine: Machine, cam: Cam, periodic: Map
 
     # stop and final angle
     i_s = int(np.searchsorted(t, t_slow))
-    post = wrap[i_s:]
-    final = float(np.max(post))
-    t_stop = float("nan")
-    for _ in range(3):
-        below = np.nonzero(post < final - STOP_TOLERANCE_RAD)[0]
-        if len(below) == 0:
-            raise _fail(trace, "the head does not turn after the slowing", "rot_angle_rad")
-        j = int(below[-1])
-        if j + 1 >= len(post):
-            raise _fail(trace, "the head is still turning at the end of the trace", "rot_angle_rad")
-        tail = post[j + 1 :]
-        new_final = float(np.median(tail))
-        level = new_final - STOP_TOLERANCE_RAD
-        k = i_s + j
-        frac = (level - wrap[k]) / (wrap[k + 1] - wrap[k]) if wrap[k + 1] != wrap[k] else 1.0
-        t_stop = float(t[k] + min(max(frac, 0.0), 1.0) * (t[k + 1] - t[k]))
-        if new_final == final:
-            break
-        final = new_final
+    final, t_stop = _stop(trace, t, wrap, i_s, len(t))
+    moved_after_off = 0.0
+    if abs(r[min(int(np.searchsorted(t, t_stop)), len(t) - 1)]) <= 1e-6 * head:
+        # the head turned on (by more than the stop tolerance) after the drive switched
+        # the spindle off: no longer driven, that is not the closure the twin makes (its
+        # drive holds the stalled head). The stop and the final angle are those before the
+        # switch-off, and the motion after it is recorded.
+        off = np.nonzero(np.abs(r[i_s:]) <= 1e-6 * head)[0]
+        i_sw = i_s + int(off[0])
+        final_all = final
+        final, t_stop = _stop(trace, t, wrap, i_s, i_sw)
+        moved_after_off = math.degrees(final_all - final)
 
     # closure torque: stalled, while the reference is still on
     i_stop = int(np.searchsorted(t, t_stop))
@@ -398,8 +400,59 @@ def _align(trace: Trace, row: TestRow, machine: Machine, cam: Cam, periodic: Map
         head_speed_rad_s=head,
         closure_speed_rad_s=closure,
         cam_fit_rms_m=cam_rms,
+        moved_after_switch_off_deg=moved_after_off,
     )
     return al, _rundown_harmonics(w_win, y_win, float(eng))
+
+
+def _stop(trace: Trace, t: np.ndarray, wrap: np.ndarray, i_s: int, i_lim: int) -> tuple[float, float]:
+    """Final wrap angle (median of the settled tail) and stop time (last time the wrap is
+    below final - STOP_TOLERANCE_RAD, interpolated), on the samples ``i_s:i_lim``."""
+    post = wrap[i_s:i_lim]
+    final = float(np.max(post))
+    t_stop = float("nan")
+    for _ in range(3):
+        below = np.nonzero(post < final - STOP_TOLERANCE_RAD)[0]
+        if len(below) == 0:
+            raise _fail(trace, "the head does not turn after the slowing", "rot_angle_rad")
+        j = int(below[-1])
+        if j + 1 >= len(post):
+            raise _fail(trace, "the head is still turning at the end of the trace", "rot_angle_rad")
+        tail = post[j + 1 :]
+        new_final = float(np.median(tail))
+        level = new_final - STOP_TOLERANCE_RAD
+        k = i_s + j
+        frac = (level - wrap[k]) / (wrap[k + 1] - wrap[k]) if wrap[k + 1] != wrap[k] else 1.0
+        t_stop = float(t[k] + min(max(frac, 0.0), 1.0) * (t[k + 1] - t[k]))
+        if new_final == final:
+            break
+        final = new_final
+    return final, t_stop
+
+
+def _baseline_start(t: np.ndarray, speed: np.ndarray, head: float, n_rev: int, i_head: int, i_ct: int, i_end: int, t_from: float) -> int:
+    """First sample of the engagement window: the start transient settled (the speed's
+    one-revolution moving average within SETTLE_TOLERANCE of the head speed), and no
+    earlier than ``t_from``.
+
+    The moving average is centred, so near contact it reaches half a revolution ahead.
+    When the slowing comes within that half revolution (a drag that trips the slowing
+    torque right at engagement), the head's drop to the closure speed would leak into it
+    and make the transient look unsettled up to contact. It is then taken again on the
+    samples before the slowing only (the data at head speed that exists).
+    """
+    i_from = int(np.searchsorted(t, t_from))
+    for sm in (_moving_average(speed, n_rev), None):
+        if sm is None:
+            if i_end >= len(speed) or i_end <= i_head:
+                break
+            sm = _moving_average(speed[:i_end], n_rev)
+        err = np.abs(sm[i_head:i_ct] - head) > SETTLE_TOLERANCE * head
+        i_settle = i_head + (int(np.nonzero(err)[0][-1]) + 1 if err.any() else 0)
+        i_start = max(i_settle, i_from)
+        if i_ct - i_start >= 5 and i_end - i_start >= 20:
+            break
+    return i_start
 
 
 def align_lab(lab: Lab) -> dict[int, Alignment | InputError]:

@@ -58,14 +58,27 @@ def _alignment(lab: Lab, test: int) -> Alignment:
     return al
 
 
-def prepare_cases(lab: Lab, tests: Iterable[int] | None = None, model: ModelSettings | None = None, progress: bool = False) -> list[Case]:
-    """Align each test and build its config with its own detected engagement angle."""
+def prepare_cases(lab: Lab, tests: Iterable[int] | None = None, model: ModelSettings | None = None, progress: bool = False,
+                  left_out: dict[int, str] | None = None) -> list[Case]:
+    """Align each test and build its config with its own detected engagement angle.
+
+    A test whose trace cannot be aligned raises its InputError, unless ``left_out`` is
+    given: the test is then left out and ``left_out[test]`` holds the reason (a valid trace
+    of a misbehaving machine is not bad input, and one such test does not refuse the
+    campaign).
+    """
     out = []
     tests = list(tests if tests is not None else lab.plan.tests)
     for n in tqdm(tests, desc="aligning tests", unit="test", disable=not progress, leave=False):
         row = lab.plan.row(n)
         tr = lab.trace(n)
-        al = _alignment(lab, n)
+        try:
+            al = _alignment(lab, n)
+        except InputError as e:
+            if left_out is None:
+                raise
+            left_out[n] = str(e)
+            continue
         cfg = config_for_test(lab, n, model=model).replace(engagement_angle_deg=math.degrees(al.engagement_angle_rad))
         out.append(Case(n, row.series, al, measured_comparison(tr, al), cfg))
     return out

@@ -321,13 +321,18 @@ def fit_command(a: argparse.Namespace) -> int:
         "switching_check": {"test": a.test, "averaged": m_avg, "switching": m_sw, "wall_time_s": sw.summary["wall_time_s"], "switching_freq_rot_hz": sw.summary["switching_freq_rot_hz"]},
     }
     if not a.no_validate:
-        cases = prepare_cases(lab, model=ref.config.model, progress=True)
+        left_out: dict[int, str] = {}
+        cases = prepare_cases(lab, model=ref.config.model, progress=True, left_out=left_out)
+        for n, why in left_out.items():
+            print(f"test {n} left out (cannot be aligned): {why}")
         rows, summary = validation(cases, fr.nominal, fr.fitted)
         _print_table(rows, summary)
         report["reference_check"] = reference_check(cases, a.test)
         print(reference_check_text(report["reference_check"]))
         report["tests"] = rows
         report["summary"] = summary
+        if left_out:
+            report["left_out"] = {str(n): why for n, why in left_out.items()}
         from capper_tune.twin.config import characteristic_for_lab
 
         ch = characteristic_for_lab(lab)

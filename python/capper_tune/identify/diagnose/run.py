@@ -67,7 +67,10 @@ def run_diagnose(
     t0 = time.perf_counter()
     fr = run_fit(lab, test, storage=storage, seed=seed, progress=progress, **({"trials": fit_trials} if fit_trials else {}))
     ref_model = fr.reference.config.model
-    cases = prepare_cases(lab, model=ref_model, progress=progress)
+    left_out: dict[int, str] = {}
+    cases = prepare_cases(lab, model=ref_model, progress=progress, left_out=left_out)
+    for n, why in left_out.items():
+        log(f"test {n} left out (cannot be aligned): {why}")
     ref = next(c for c in cases if c.test == test)
     held = [c for c in cases if c.test != test]
     ref_check = reference_check(cases, test)
@@ -181,6 +184,7 @@ def run_diagnose(
         "residual_analysis": {"before": analysis_before, "after": residual_analysis(cases, after_res, lab)},
         "tests": rows,
         "summary": {s: {"before": sb[s], "after": sa[s]} for s in sb},
+        **({"left_out": {str(n): why for n, why in left_out.items()}} if left_out else {}),
         "wall_time_s": time.perf_counter() - t0,
         "_cases": cases,
         "_models": (base_model, current),
