@@ -51,8 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--summary", metavar="FILE.json")
     s.add_argument("--plot", metavar="FILE.png")
 
-    f = sub.add_parser("fit", help="fit slowing torque and alpha to a reference test")
-    f.add_argument("--test", type=int, default=6)
+    f = sub.add_parser("fit", help="fit slowing torque and alpha to a reference test, or the whole campaign (--tests)")
+    f.add_argument("--test", type=int, default=None, help="the reference test (default 6)")
+    f.add_argument("--tests", metavar="SPEC", default=None, help="campaign fit on these tests: all, 1-20, 1-5,11-15")
+    f.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5)")
     _common(f)
     f.add_argument("--trials", type=int, default=None, help="total trials the study should reach")
     _fidelity(f)
@@ -103,6 +105,15 @@ def _dispatch(a: argparse.Namespace) -> int:
 
         return simulate_command(a)
     if a.command == "fit":
+        if a.tests is not None:
+            if a.test is not None:
+                raise InputError("give either --test N (one reference test) or --tests SPEC (the campaign), not both", key="--tests")
+            from capper_tune.identify.campaign import campaign_command
+
+            return campaign_command(a)
+        if a.folds is not None:
+            raise InputError("only with --tests SPEC", key="--folds")
+        a.test = 6 if a.test is None else a.test
         from capper_tune.identify.fit import fit_command
 
         return fit_command(a)
@@ -211,3 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def entry() -> None:
     """Console-script entry point."""
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -123,17 +123,23 @@ def simulate_batch(
     threads: int | None = None,
     outputs: bool = True,
     return_exceptions: bool = False,
+    end_after_stop_s: float = 0.0,
 ) -> list[SimResult | Exception]:
     """Simulate many configs in parallel in the core (rayon, GIL released).
 
     Results keep the input order and are bit-identical whatever ``threads`` is. A run
     that fails raises its core exception, or, with ``return_exceptions=True``, gives the
-    exception in its place.
+    exception in its place. ``end_after_stop_s`` > 0 (at least 0.03 s + 2 output steps)
+    ends each run that long after the head has settled for good, where the core can (its
+    rows up to then, and the spindle's summary, are those of the full run).
     """
     if not configs:
         return []
     fid = fidelity or configs[0].model.fidelity
     runs = [c.to_core(fid) for c in configs]
+    if end_after_stop_s > 0.0:
+        for r in runs:
+            r["params"]["end_after_stop_s"] = float(end_after_stop_s)
     raw = _core.simulate_batch(runs, fid, threads, outputs)
     out: list[SimResult | Exception] = []
     for c, r in zip(configs, raw, strict=True):

@@ -1,0 +1,676 @@
+"""The campaign fit, ``capper-tune fit --tests SPEC``: one twin for the whole campaign.
+
+Every machine parameter is shared by all the tests (the slowing torque and the
+engagement-detector offset); each cap sample i gets its own torque-load rate alpha_i,
+drawn from a population N(alpha_mean, alpha_sd) whose mean and spread are estimated.
+Both speed series may be mixed.
+
+**The likelihood.** A test's fit loss L_i (:func:`capper_tune.identify.cases.fit_loss`,
+the squared errors of final angle, closure time and torque-angle RMS over their scales
+2 deg, 5 ms, 0.05 Nm) is read as -2 log-likelihood: the scales are taken as the errors'
+standard deviations. The population adds (alpha_i - mean)^2 / sd^2 + log sd^2.
+
+**The search.** An optuna study over the shared parameters (a scrambled Sobol stage,
+then CMA-ES from its best point, as ``fit --test``). Each trial profiles every test's
+alpha_i with the shared parameters fixed, all tests in one batch of the core per round
+(:func:`capper_tune.twin.sim.simulate_batch`, ended early after the head stops; the
+loss's terms are those of the full run):
+
+1. around a centre (the posterior alpha_i of the best trial so far; on the first trial, a
+   geometric grid over the alpha bounds) the loss is evaluated at alpha (1 + k h),
+   k = -2..2, h = :data:`BRACKET`, and a parabola L_i ~ m_i + (alpha - a_i)^2 / s_i^2 is
+   fitted by least squares (robust to the small steps of the closure time); when its
+   minimum a_i lies outside the bracket, the bracket moves and the round repeats;
+2. (alpha_mean, alpha_sd) are the maximum of the marginal likelihood of the a_i
+   (a_i ~ N(mean, sd^2 + s_i^2), a random-effects estimate), with the tester curves'
+   spread of alpha as a weak prior on sd: a scaled inverse chi-square with
+   :data:`PRIOR_NU` pseudo-tests at the tester sd (a prior, not a constraint: with 20 tests
+   the data outweigh it 10 to 1);
+3. alpha_i is the posterior mode (a_i / s_i^2 + mean / sd^2) / (1 / s_i^2 + 1 / sd^2);
+4. the trial's value is the Laplace marginal -2 log-likelihood
+   sum_i [m_i + (a_i - mean)^2 / (sd^2 + s_i^2) + log(1 + sd^2 / s_i^2)] + the prior term.
+
+**Cross-validation.** K folds by test (tests ordered by series, then number, dealt round
+robin, so each fold holds both series). Each fold is fitted without its tests (settings
+read off its own tests, its own study). A held-out test is predicted from the fold's
+population, never from its own alpha: ``after`` is the run at alpha = alpha_mean, and the
+90 % interval of the final wrap angle and of the closure time is the range of the runs
+at the population's quantiles 5 %, 15 %, ..., 95 % (:data:`INTERVAL_PROBS`; exact for an
+output monotone in alpha). Parameter uncertainty is not drawn (the intervals cover the
+population only).
+
+**Intervals of the shared parameters (95 %)**: profile likelihood, read off the full
+fit's study: the range of each parameter over the trials whose value is within 3.84
+(chi-square, 1 dof) of the best, the other parameters (and every alpha) profiled out.
+A range that reaches within 2 % of a search bound is reported ``identifiable: false``.
+This is only as good as the study's cover of the region (Sobol stage plus CMA-ES), and
+the loss scales taken as standard deviations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import statistics
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import optuna
+from tqdm import tqdm
+
+from capper_tune.errors import InputError
+from capper_tune.identify.cases import (
+    LOSS_SCALES,
+    Case,
+    case_metrics,
+    fit_loss,
+    prepare_cases,
+    series_summary,
+)
+from capper_tune.identify.drive import measured_settings
+from capper_tune.identify.metrics import BIN_DEG, METRICS, torque_angle_curve
+from capper_tune.identify.testspec import parse_tests, spec_label
+from capper_tune.io.campaign import Lab, load_lab
+from capper_tune.paths import check_output, check_study_name
+from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
+from capper_tune.twin.sim import SimResult, simulate_batch
+
+__all__ = [
+    "DEFAULT_CAMPAIGN_TRIALS", "DEFAULT_FOLDS", "SHARED_PARAMS", "CampaignFit", "assign_folds",
+    "campaign_command", "fast_loss_metrics", "fit_campaign", "joint_value", "population_em",
+]
+
+#: the shared (machine) parameters and their search ranges: those of ``fit --test``
+SHARED_PARAMS: dict[str, tuple[float, float]] = {"slowing_torque_Nm": (0.2, 1.6), "engagement_offset_deg": (-30.0, 30.0)}
+#: bounds of each sample's alpha (those of ``fit --test``)
+ALPHA_BOUNDS = (0.4, 2.5)
+DEFAULT_CAMPAIGN_TRIALS = 40
+DEFAULT_FOLDS = 5
+#: pseudo-tests of the tester prior on alpha_sd (weak: 2 against a campaign's tests)
+PRIOR_NU = 2.0
+#: relative spacing of the alpha points around a sample's centre, and their number
+BRACKET = 0.02
+BRACKET_POINTS = 9
+#: most extensions of a sample's points per trial
+MAX_ROUNDS = 3
+#: probabilities of the population at which a held-out test is run for its 90 % interval
+INTERVAL_PROBS = (0.05, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95)
+#: chi-square (1 dof) 95 % quantile, for the profile-likelihood intervals
+CHI2_95 = 3.841
+#: a 95 % interval that comes this close to a search bound (fraction of the range) reaches it
+BOUND_MARGIN = 0.02
+_LOSS_KEYS = tuple(LOSS_SCALES)
+
+
+# --------------------------------------------------------------------------------------
+# the population
+# --------------------------------------------------------------------------------------
+
+
+def _local_min(x: np.ndarray, j: np.ndarray) -> tuple[float, float, float]:
+    """Minimum of a curve sampled at ``x`` (ascending): the parabola through the lowest
+    point and its two neighbours when it curves up and all three are regular
+    (< 1e3), else the lowest point. Returns (argmin, min, curvature c2 of j ~ c2 (x - x0)^2,
+    0 when there is none)."""
+    k = int(np.argmin(j))
+    if 0 < k < len(x) - 1 and max(j[k - 1 : k + 2]) < 1e3:
+        c2, c1, c0 = np.polyfit(x[k - 1 : k + 2], j[k - 1 : k + 2], 2)
+        if c2 > 0:
+            x0 = float(np.clip(-c1 / (2 * c2), x[k - 1], x[k + 1]))
+            return x0, float(np.polyval([c2, c1, c0], x0)), float(c2)
+    return float(x[k]), float(j[k]), 0.0
+
+
+def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], prior_sd: float, prior_nu: float = PRIOR_NU,
+                  iterations: int = 60) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The population N(mean, sd^2) and each sample's alpha from per-test loss curves.
+
+    ``losses[i]`` is test i's loss (-2 log-likelihood) at the alphas ``grids[i]``. EM
+    with a Laplace E step: alpha_i = argmin_alpha L_i(alpha) + (alpha - mean)^2 / sd^2 (on
+    the points, refined by a local parabola) with posterior variance v_i = 1 / c2 of that
+    parabola (sd^2 where the curve has none); M step: mean = mean of alpha_i, sd^2 =
+    (prior_nu prior_sd^2 + sum (alpha_i - mean)^2 + v_i) / (prior_nu + n), a scaled
+    inverse chi-square prior with ``prior_nu`` pseudo-observations at ``prior_sd``.
+
+    Returns (mean, sd, alpha, v, loss at alpha).
+    """
+    n = len(grids)
+    if n == 0:
+        raise ValueError("no tests")
+    xs = [np.asarray(g, dtype=np.float64) for g in grids]
+    ls = [np.asarray(v, dtype=np.float64) for v in losses]
+    alpha = np.array([float(x[int(np.argmin(y))]) for x, y in zip(xs, ls, strict=True)])
+    mean = float(np.mean(alpha))
+    var = max(float(np.var(alpha)), (prior_sd * prior_sd) if prior_sd > 0 else 1e-6)
+    v = np.full(n, var)
+    lmin = np.zeros(n)
+    for _ in range(iterations):
+        for i, (x, y) in enumerate(zip(xs, ls, strict=True)):
+            a_i, _, c2 = _local_min(x, y + (x - mean) ** 2 / var)
+            alpha[i] = a_i
+            v[i] = 1.0 / c2 if c2 > 0 else var
+            lmin[i] = float(np.interp(a_i, x, y))
+        new_mean = float(np.mean(alpha))
+        ss = float(np.sum((alpha - new_mean) ** 2 + v))
+        new_var = (prior_nu * prior_sd**2 + ss) / (prior_nu + n) if prior_nu > 0 else ss / n
+        new_var = max(new_var, 1e-12)
+        done = abs(new_mean - mean) < 1e-7 and abs(math.sqrt(new_var) - math.sqrt(var)) < 1e-7
+        mean, var = new_mean, new_var
+        if done:
+            break
+    return mean, math.sqrt(var), alpha, v, lmin
+
+
+def joint_value(lmin: np.ndarray, alpha: np.ndarray, mean: float, sd: float, prior_sd: float, prior_nu: float = PRIOR_NU) -> float:
+    """-2 log of the joint posterior at the EM point: sum_i L_i(alpha_i) +
+    (alpha_i - mean)^2 / sd^2 + log sd^2, plus the prior on sd^2."""
+    var = sd * sd
+    tot = float(np.sum(lmin + (alpha - mean) ** 2 / var) + len(alpha) * math.log(var))
+    if prior_nu > 0 and prior_sd > 0:
+        tot += (prior_nu + 2.0) * math.log(var) + prior_nu * prior_sd**2 / var
+    return tot
+
+
+# --------------------------------------------------------------------------------------
+# the loss of one run, fast
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Measured:
+    """What the loss needs of a measured test, computed once."""
+
+    final_deg: float
+    closure_ms: float
+    bins: np.ndarray  # the measured torque-angle curve's bins
+    curve: np.ndarray  # its mean torque per bin
+
+
+def _measured(case: Case) -> _Measured:
+    cm, em = case.measured
+    cb = torque_angle_curve(cm, em)
+    return _Measured(em.final_wrap_deg, em.closure_time_ms, cb.index.to_numpy(dtype=np.int64), cb.to_numpy(dtype=np.float64))
+
+
+def fast_loss_metrics(meas: _Measured, res: SimResult) -> dict[str, float]:
+    """The three loss metrics of :func:`capper_tune.identify.metrics.compare` (final angle,
+    closure time, torque-angle RMS) with numpy only; equal to theirs (``tests``)."""
+    s = res.summary
+    t = res.si("time_s")
+    head = res.si("head_angle_rad")
+    wrap_deg = (head - np.interp(s["t_contact_s"], t, head)) * (180.0 / math.pi)
+    t_stop = s["t_stop_s"]
+    t_end = t_stop if math.isfinite(t_stop) else t[-1]
+    msk = (t >= s["t_contact_s"]) & (t <= t_end) & (wrap_deg >= 0)
+    b = np.floor(wrap_deg[msk] / BIN_DEG).astype(np.int64)
+    tq = res.si("rot_torque_Nm")[msk]
+    tq_rms = float("nan")
+    if len(b):
+        cnt = np.bincount(b)
+        sums = np.bincount(b, weights=tq)
+        have = np.nonzero(cnt)[0]
+        common = np.intersect1d(have, meas.bins, assume_unique=True)
+        if len(common):
+            sim_c = sums[common] / cnt[common]
+            meas_c = meas.curve[np.searchsorted(meas.bins, common)]
+            tq_rms = float(np.sqrt(np.mean((sim_c - meas_c) ** 2)))
+    closure = (t_stop - s["t_slowing_s"]) * 1e3
+    return {
+        "final_angle_error_deg": s["final_wrap_angle_deg"] - meas.final_deg,
+        "closure_time_error_ms": closure - meas.closure_ms,
+        "torque_angle_rms_Nm": tq_rms,
+    }
+
+
+# --------------------------------------------------------------------------------------
+# profiling the samples' alphas for given shared parameters
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Profile:
+    """The samples' alphas and the population for given shared parameters."""
+
+    mean: float
+    sd: float
+    alpha: np.ndarray
+    alpha_var: np.ndarray
+    loss: np.ndarray  # each test's fit loss at its alpha
+    value: float
+    runs: int
+
+
+@dataclass
+class CampaignFit:
+    """The campaign fit on a set of cases; call :meth:`profile` for shared parameters."""
+
+    cases: list[Case]
+    prior_cv: float
+    fidelity: str = "averaged"
+    threads: int | None = None
+    center: np.ndarray | None = None
+    best_value: float = math.inf
+    meas: list[_Measured] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.meas = [_measured(c) for c in self.cases]
+
+    def losses(self, shared: Mapping[str, float], points: Sequence[Sequence[float]]) -> list[list[float]]:
+        """The fit loss of each test at each of its alphas (one batch of the core)."""
+        cfgs, owner = [], []
+        for i, (c, al) in enumerate(zip(self.cases, points, strict=True)):
+            for a in al:
+                cfgs.append(c.config.replace(**shared, alpha=float(a)))
+                owner.append(i)
+        end = 0.03 + 2.0 * self.cases[0].config.model.out_dt_s + 1e-3 if cfgs else 0.0
+        res = simulate_batch(cfgs, self.fidelity, threads=self.threads, return_exceptions=True, end_after_stop_s=end)
+        out: list[list[float]] = [[] for _ in self.cases]
+        for i, r in zip(owner, res, strict=True):
+            if isinstance(r, Exception):
+                out[i].append(3e4)
+            else:
+                out[i].append(fit_loss(fast_loss_metrics(self.meas[i], r)))
+        return out
+
+    def profile(self, shared: Mapping[str, float]) -> Profile:
+        n = len(self.cases)
+        lo_b, hi_b = ALPHA_BOUNDS
+        runs = 0
+        if self.center is None:
+            coarse = np.geomspace(lo_b, hi_b, 9)
+            ls = self.losses(shared, [coarse] * n)
+            runs += 9 * n
+            center = np.array([coarse[int(np.argmin(v))] for v in ls])
+        else:
+            center = np.clip(self.center.copy(), lo_b, hi_b)
+        k = np.arange(-(BRACKET_POINTS // 2), BRACKET_POINTS // 2 + 1, dtype=np.float64)
+        pts = [np.unique(np.clip(c * (1.0 + BRACKET * k), lo_b, hi_b)) for c in center]
+        vals = [np.asarray(v) for v in self.losses(shared, pts)]
+        runs += sum(len(x) for x in pts)
+        prior_abs = self.prior_cv * float(np.median(center))  # the tester's relative spread at this level
+        for _ in range(MAX_ROUNDS):
+            mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
+            # a sample whose alpha sits at the edge of its points: extend them that way
+            ext = []
+            for i, (x, a_i) in enumerate(zip(pts, alpha, strict=True)):
+                step = BRACKET * center[i]
+                if a_i <= x[0] + 1e-12 and x[0] > lo_b:
+                    ext.append((i, np.clip(x[0] - step * np.arange(1, 4), lo_b, hi_b)))
+                elif a_i >= x[-1] - 1e-12 and x[-1] < hi_b:
+                    ext.append((i, np.clip(x[-1] + step * np.arange(1, 4), lo_b, hi_b)))
+            if not ext:
+                break
+            more: list[Sequence[float]] = [[] for _ in range(n)]
+            for i, e in ext:
+                more[i] = np.setdiff1d(np.unique(e), pts[i])
+            got = self.losses(shared, more)
+            runs += sum(len(x) for x in more)
+            for i, _e in ext:
+                x = np.concatenate([pts[i], more[i]])
+                y = np.concatenate([vals[i], got[i]])
+                o = np.argsort(x)
+                pts[i], vals[i] = x[o], y[o]
+        mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
+        value = joint_value(lmin, alpha, mean, sd, prior_abs)
+        if value < self.best_value:
+            self.best_value = value
+            self.center = alpha.copy()
+        return Profile(mean, sd, alpha, var, lmin, value, runs)
+
+
+def _expand(n: int, todo: Sequence[int], pts: Sequence[np.ndarray]) -> list[Sequence[float]]:
+    """Per test the points to run: ``pts[j]`` for test ``todo[j]``, none for the others."""
+    out: list[Sequence[float]] = [[] for _ in range(n)]
+    for j, i in enumerate(todo):
+        out[i] = pts[j]
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# settings, folds, the study
+# --------------------------------------------------------------------------------------
+
+
+def campaign_settings(lab: Lab, cases: Sequence[Case]) -> dict[str, float]:
+    """The model settings read off the traces (:func:`capper_tune.identify.drive.measured_settings`),
+    over a set of tests: the median of each, and the speed sensor's error (amplitude,
+    harmonic, phase together) of the test with the median amplitude."""
+    per = []
+    for c in cases:
+        row = lab.plan.row(c.test)
+        per.append(measured_settings(lab.trace(c.test), c.alignment, lab.machine, row.current_limit_rot_A))
+    out: dict[str, float] = {}
+    dist = [p for p in per if "speed_dist_amp_rpm" in p]
+    if dist:
+        dist.sort(key=lambda p: p["speed_dist_amp_rpm"])
+        pick = dist[(len(dist) - 1) // 2]
+        out.update({k: pick[k] for k in ("speed_dist_amp_rpm", "speed_dist_per_rev", "speed_dist_phase_rad")})
+    for k in ("rot_ref_ramp_rpm_per_s", "stall_release_s", "rot_kp", "rot_ki"):
+        v = [p[k] for p in per if k in p]
+        if v:
+            out[k] = float(statistics.median(v))
+    return out
+
+
+def assign_folds(cases: Sequence[Case], k: int) -> dict[int, int]:
+    """Test -> fold (0..k-1): the tests ordered by series, then number, dealt round robin
+    (each fold holds both series when they have at least k tests)."""
+    if k < 2:
+        raise InputError(f"must be >= 2, got {k}", key="--folds")
+    if k > len(cases):
+        raise InputError(f"{k} folds for {len(cases)} tests: at most one fold per test", key="--folds")
+    order = sorted(cases, key=lambda c: (c.series, c.test))
+    return {c.test: j % k for j, c in enumerate(order)}
+
+
+def _with_settings(cases: Sequence[Case], settings: Mapping[str, float]) -> list[Case]:
+    return [dataclasses.replace(c, config=c.config.replace(**settings)) for c in cases]
+
+
+def _samplers(seed: int) -> tuple[optuna.samplers.BaseSampler, Any]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sobol = optuna.samplers.QMCSampler(qmc_type="sobol", scramble=True, seed=seed, warn_independent_sampling=False)
+
+    def cma(x0: Mapping[str, float]) -> optuna.samplers.BaseSampler:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return optuna.samplers.CmaEsSampler(x0=dict(x0), sigma0=0.1, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
+
+    return sobol, cma
+
+
+@dataclass
+class FitOutcome:
+    shared: dict[str, float]
+    profile: Profile
+    study: optuna.Study
+    settings: dict[str, float]
+    cases: list[Case]
+    trials: list[tuple[dict[str, float], float]]
+
+
+def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: float, storage: str | None, study_name: str,
+                 seed: int = 0, fidelity: str = "averaged", progress: bool = True, desc: str = "") -> FitOutcome:
+    """Fit the shared parameters and the population on ``cases`` (see the module docstring)."""
+    settings = campaign_settings(lab, cases)
+    cs = _with_settings(cases, settings)
+    cf = CampaignFit(cs, prior_cv, fidelity)
+    sobol, cma = _samplers(seed)
+    study = open_study(storage, check_study_name(study_name), sobol)
+    study.set_user_attr("kind", "fit-tests")
+    study.set_user_attr("tests", [c.test for c in cases])
+    study.set_user_attr("measured_settings", settings)
+
+    def objective(trial: optuna.Trial) -> float:
+        tag_trial(trial)
+        sh = {k: trial.suggest_float(k, lo, hi) for k, (lo, hi) in SHARED_PARAMS.items()}
+        p = cf.profile(sh)
+        trial.set_user_attr("alpha_mean", p.mean)
+        trial.set_user_attr("alpha_sd", p.sd)
+        trial.set_user_attr("runs", p.runs)
+        return p.value
+
+    done = count_trials(study)
+    if done < trials:
+        bar = tqdm(total=trials, initial=done, desc=desc or f"fit {study_name}", unit="trial", disable=not progress, leave=False)
+        try:
+            n_explore = min(12, max(trials // 3, 1))
+            if done < n_explore:
+                study.optimize(objective, n_trials=n_explore - done, callbacks=[TrialCounter(n_explore, bar)])
+            done = count_trials(study)
+            if done < trials:
+                study.sampler = cma({k: float(study.best_trial.params[k]) for k in SHARED_PARAMS})
+                study.optimize(objective, n_trials=trials - done, callbacks=[TrialCounter(trials, bar)])
+        finally:
+            bar.close()
+    best = study.best_trial
+    shared = {k: float(best.params[k]) for k in SHARED_PARAMS}
+    prof = cf.profile(shared)  # the best point's alphas (the bracket centred on them)
+    hist = [({k: float(t.params[k]) for k in SHARED_PARAMS}, float(t.value)) for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
+    return FitOutcome(shared, prof, study, settings, cs, hist)
+
+
+def profile_intervals(trials: Sequence[tuple[Mapping[str, float], float]], best: Mapping[str, float]) -> dict[str, dict[str, Any]]:
+    """95 % profile-likelihood intervals of the shared parameters from a study's trials
+    (see the module docstring)."""
+    vmin = min(v for _, v in trials)
+    ok = [p for p, v in trials if v <= vmin + CHI2_95]
+    out = {}
+    for k, (lo, hi) in SHARED_PARAMS.items():
+        xs = [p[k] for p in ok]
+        l95, h95 = min(xs), max(xs)
+        margin = BOUND_MARGIN * (hi - lo)
+        out[f"base.{k}"] = {"value": best[k], "lo95": l95, "hi95": h95, "identifiable": bool(l95 > lo + margin and h95 < hi - margin),
+                            "method": "profile likelihood over the study's trials", "trials_within": len(ok)}
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# predictions and the command
+# --------------------------------------------------------------------------------------
+
+
+def _full_runs(cases: Sequence[Case], changes: Sequence[Mapping[str, Any]], fidelity: str) -> list[SimResult | Exception]:
+    cfgs = [c.config.replace(**ch) for c, ch in zip(cases, changes, strict=True)]
+    return simulate_batch(cfgs, fidelity, return_exceptions=True)
+
+
+def _metrics(case: Case, r: SimResult | Exception) -> dict[str, float]:
+    return dict.fromkeys(METRICS, float("nan")) if isinstance(r, Exception) else case_metrics(case, r)
+
+
+def predict_heldout(cases: Sequence[Case], shared: Mapping[str, float], mean: float, sd: float, fidelity: str) -> list[dict[str, Any]]:
+    """Per held-out case: metrics at alpha = mean, and the 90 % intervals of the final wrap
+    angle and closure time over the population's quantiles :data:`INTERVAL_PROBS`."""
+    from scipy.stats import norm
+
+    qs = [float(np.clip(mean + sd * norm.ppf(p), *ALPHA_BOUNDS)) for p in INTERVAL_PROBS]
+    changes = []
+    for _c in cases:
+        changes.append({**shared, "alpha": float(mean)})
+        changes += [{**shared, "alpha": q} for q in qs]
+    rep = [c for c in cases for _ in range(1 + len(qs))]
+    res = _full_runs(rep, changes, fidelity)
+    out = []
+    w = 1 + len(qs)
+    for j, c in enumerate(cases):
+        chunk = res[j * w : (j + 1) * w]
+        after = _metrics(c, chunk[0])
+        fa = [r.summary["final_wrap_angle_deg"] for r in chunk[1:] if not isinstance(r, Exception)]
+        ct = [r.summary["closure_time_ms"] for r in chunk[1:] if not isinstance(r, Exception)]
+        iv = {
+            "final_wrap_angle_deg": [float(np.nanmin(fa)), float(np.nanmax(fa))] if fa else [None, None],
+            "closure_time_ms": [float(np.nanmin(ct)), float(np.nanmax(ct))] if ct and np.isfinite(ct).any() else [None, None],
+        }
+        out.append({"after": after, "interval90": iv, "alpha_quantiles": qs})
+    return out
+
+
+def _inside(v: float, iv: Sequence[float | None]) -> bool | None:
+    if iv[0] is None or iv[1] is None or not math.isfinite(v):
+        return None
+    return bool(iv[0] <= v <= iv[1])
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, folds: int = DEFAULT_FOLDS, storage: str | None = None,
+                 study: str | None = None, seed: int = 0, fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
+    """The whole campaign fit: full fit, K-fold predictions, intervals; returns the report."""
+    from capper_tune.twin.config import characteristic_for_lab
+
+    t0 = time.perf_counter()
+    tests = parse_tests(spec, lab.plan.tests)
+    if trials < 2:
+        raise InputError("must be >= 2", key="--trials")
+    name = check_study_name(study or f"fit-tests-{spec_label(spec)}")
+    left_out: dict[int, str] = {}
+    cases = prepare_cases(lab, tests, progress=progress, left_out=left_out)
+    for n, why in left_out.items():
+        log(f"test {n} left out (cannot be aligned): {why}")
+    if len(cases) < 3:
+        raise InputError(f"{len(cases)} alignable tests; the campaign fit needs at least 3", key="--tests")
+    fold_of = assign_folds(cases, folds)
+    ch = characteristic_for_lab(lab)
+    alphas = np.array(list(ch.alphas.values()), dtype=np.float64)
+    # the tester curves' relative spread of alpha (a weak prior on the population's sd)
+    prior_cv = float(ch.alpha_std / np.mean(alphas)) if len(alphas) > 1 else 0.03
+    log(f"campaign fit of {len(cases)} tests ({', '.join(sorted({c.series for c in cases}))}), {folds} folds, {trials} trials per fit; "
+        f"tester alpha spread {100 * prior_cv:.1f} % as the prior on alpha_sd")
+
+    # the full fit
+    full = fit_campaign(lab, cases, trials=trials, prior_cv=prior_cv, storage=storage, study_name=name, seed=seed, fidelity=fidelity,
+                        progress=progress, desc="fit all tests")
+    pf = full.profile
+    log("fitted (all tests): " + ", ".join(f"{k} = {v:.4f}" for k, v in full.shared.items())
+        + f", alpha_mean = {pf.mean:.4f}, alpha_sd = {pf.sd:.4f} (value {pf.value:.4g})")
+
+    # cross-validation
+    fold_fit: dict[int, FitOutcome] = {}
+    pred: dict[int, dict[str, Any]] = {}
+    for k in range(folds):
+        train = [c for c in cases if fold_of[c.test] != k]
+        held = [c for c in cases if fold_of[c.test] == k]
+        fo = fit_campaign(lab, train, trials=trials, prior_cv=prior_cv, storage=storage, study_name=f"{name}-fold{k + 1}of{folds}", seed=seed,
+                          fidelity=fidelity, progress=progress, desc=f"fold {k + 1}/{folds}")
+        fold_fit[k] = fo
+        held_s = _with_settings(held, fo.settings)
+        for c, p in zip(held, predict_heldout(held_s, fo.shared, fo.profile.mean, fo.profile.sd, fidelity), strict=True):
+            pred[c.test] = p
+        log(f"fold {k + 1}/{folds}: held out {[c.test for c in held]}; " + ", ".join(f"{kk} = {v:.4f}" for kk, v in fo.shared.items())
+            + f", alpha_mean = {fo.profile.mean:.4f}, alpha_sd = {fo.profile.sd:.4f}")
+
+    # before (nominal) and in-sample (own alpha) on all tests, with the full fit's settings
+    cs = full.cases
+    nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
+    own = [{**full.shared, "alpha": float(a)} for a in pf.alpha]
+    res = _full_runs(cs + cs, nominal + own, fidelity)
+    before = [_metrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)]
+    fitted = [_metrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)]
+
+    rows = []
+    for i, c in enumerate(cs):
+        p = pred[c.test]
+        _, em = c.measured
+        meas = {"final_wrap_angle_deg": em.final_wrap_deg, "closure_time_ms": em.closure_time_ms}
+        rows.append({
+            "test": c.test, "series": c.series, "fold": fold_of[c.test] + 1,
+            "engagement_angle_deg": math.degrees(c.alignment.engagement_angle_rad),
+            "before": before[i], "after": p["after"], "fitted": fitted[i],
+            "measured": meas, "interval90": p["interval90"],
+            "inside90": {k: _inside(meas[k], p["interval90"][k]) for k in meas},
+            "alpha": float(pf.alpha[i]),
+        })  # fmt: skip
+    sb, sa, sf = series_summary(rows, "before"), series_summary(rows, "after"), series_summary(rows, "fitted")
+    summary = {s: {"before": sb[s], "after": sa[s], "fitted": sf[s]} for s in sb}
+    cover: dict[str, Any] = {}
+    for key in ("final_wrap_angle_deg", "closure_time_ms"):
+        ins = [r["inside90"][key] for r in rows if r["inside90"][key] is not None]
+        widths = [r["interval90"][key][1] - r["interval90"][key][0] for r in rows if r["interval90"][key][0] is not None]
+        cover[key] = {"coverage": float(np.mean(ins)) if ins else None, "n": len(ins), "mean_width": float(np.mean(widths)) if widths else None}
+
+    def typical(ms: Sequence[Mapping[str, float]]) -> float:
+        return float(np.expm1(np.mean([np.log1p(min(fit_loss(m), 1e8)) for m in ms])))
+
+    unc = profile_intervals(full.trials, full.shared)
+    se_mean = float(math.sqrt((pf.sd**2 + float(np.mean(pf.alpha_var))) / len(pf.alpha)))
+    unc["population.alpha_mean"] = {"value": pf.mean, "lo95": pf.mean - 1.96 * se_mean, "hi95": pf.mean + 1.96 * se_mean, "identifiable": True,
+                                    "method": "normal: sqrt((alpha_sd^2 + mean posterior variance) / n)"}
+    report: dict[str, Any] = {
+        "tests_spec": spec,
+        "tests_fitted": [c.test for c in cs],
+        "accepted": [],
+        "final_model": {
+            "base": dict(full.shared),
+            "effects": {},
+            "population": {"alpha_mean": pf.mean, "alpha_sd": pf.sd},
+            "samples": {str(c.test): {"alpha": float(a), "alpha_sd_posterior": float(math.sqrt(v))}
+                        for c, a, v in zip(cs, pf.alpha, pf.alpha_var, strict=True)},
+        },
+        "uncertainty": unc,
+        "tests": rows,
+        "summary": summary,
+        "interval_coverage": cover,
+        "cv": {
+            "folds": folds,
+            "assignment": {str(t): f + 1 for t, f in fold_of.items()},
+            "heldout_loss_before": typical(before),
+            "heldout_loss_after": typical([pred[c.test]["after"] for c in cs]),
+            "heldout_loss_note": "typical fit loss over the tests, geometric mean of (1 + L) minus 1; after: each test predicted by the fold that did not see it, at alpha_mean",
+            "per_fold": [{"fold": k + 1, "held_out": [c.test for c in cases if fold_of[c.test] == k], **fo.shared,
+                          "alpha_mean": fo.profile.mean, "alpha_sd": fo.profile.sd} for k, fo in fold_fit.items()],
+        },
+        "prior": {"alpha_sd_relative_tester": prior_cv, "pseudo_tests": PRIOR_NU},
+        "measured_settings": full.settings,
+        "study": {"storage": storage or "sqlite:///studies/capper.db", "name": name, "trials_per_fit": trials, "seed": seed,
+                  "sampler": "QMCSampler(sobol) then CmaEsSampler; alpha_i profiled per trial"},
+        "method": {"intervals_shared": "profile likelihood over the study's trials (chi-square 1 dof, 3.84)",
+                   "interval90": "range over the population's quantiles " + ", ".join(f"{p:g}" for p in INTERVAL_PROBS) + " (parameter uncertainty not drawn)"},
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    if left_out:
+        report["left_out"] = {str(n): why for n, why in left_out.items()}
+    return report
+
+
+def _print_table(rep: Mapping[str, Any]) -> None:
+    print(" test series fold  alpha   angle[deg] before  after(cv)  meas   interval90        closure[ms] before after(cv)  meas    interval90     tq-ang after")
+    for r in rep["tests"]:
+        fa, ct = r["interval90"]["final_wrap_angle_deg"], r["interval90"]["closure_time_ms"]
+
+        def iv(x: Sequence[Any]) -> str:
+            return f"[{x[0]:7.1f},{x[1]:7.1f}]" if x[0] is not None else "[   n/a  ]"
+
+        print(f" {r['test']:4d} {r['series']:>6s} {r['fold']:4d} {r['alpha']:6.3f}   {r['before']['final_angle_error_deg']:+9.2f} {r['after']['final_angle_error_deg']:+9.2f} "
+              f"{r['measured']['final_wrap_angle_deg']:7.1f} {iv(fa)}{'*' if r['inside90']['final_wrap_angle_deg'] else ' '}  "
+              f"{r['before']['closure_time_error_ms']:+9.2f} {r['after']['closure_time_error_ms']:+9.2f} {r['measured']['closure_time_ms']:7.1f} {iv(ct)}"
+              f"{'*' if r['inside90']['closure_time_ms'] else ' '} {r['after']['torque_angle_rms_Nm']:8.3f}")
+    print(" (* measured value inside the 90 % interval)")
+    print(" mean |.|            angle before / after(cv) / fitted      closure before / after(cv) / fitted      tq-ang before / after(cv) / fitted")
+    for s, v in rep["summary"].items():
+        print(f"   {s:>5s}        " + "      ".join(" / ".join(f"{v[w][m]:.3f}" for w in ("before", "after", "fitted")) for m in _LOSS_KEYS))
+    for k, c in rep["interval_coverage"].items():
+        if c["coverage"] is not None:
+            print(f" 90 % interval of {k}: coverage {100 * c['coverage']:.0f} % of {c['n']} tests, mean width {c['mean_width']:.2f}")
+
+
+def campaign_command(a: argparse.Namespace) -> int:
+    """``capper-tune fit --tests SPEC``."""
+    lab = load_lab(a.data)
+    label = spec_label(a.tests)
+    name = check_study_name(a.study or f"fit-tests-{label}")
+    report_path = check_output(a.report or f"out/fit-tests-{label}/report.json", [lab.root], "--report")
+    trials = a.trials if a.trials is not None else DEFAULT_CAMPAIGN_TRIALS
+    folds = a.folds if a.folds is not None else DEFAULT_FOLDS
+    rep = run_campaign(lab, a.tests, trials=trials, folds=folds, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity)
+    _print_table(rep)
+    fm = rep["final_model"]
+    print("final model: " + ", ".join(f"{k} = {v:.4f}" for k, v in fm["base"].items())
+          + f", alpha_mean = {fm['population']['alpha_mean']:.4f}, alpha_sd = {fm['population']['alpha_sd']:.4f}")
+    for k, u in rep["uncertainty"].items():
+        print(f"  {k}: {u['value']:.4f}, 95 % [{u['lo95']:.4f}, {u['hi95']:.4f}]" + ("" if u["identifiable"] else "  not identifiable (reaches its search bound)"))
+    print(f"cv: {rep['cv']['folds']} folds, typical held-out loss before {rep['cv']['heldout_loss_before']:.4g}, after {rep['cv']['heldout_loss_after']:.4g}")
+    print(f"studies '{name}' and '{name}-fold*of{folds}' in {a.storage or 'sqlite:///studies/capper.db'}")
+    report_path.parent.mkdir(parents=True, exist_ok=True)
+    report_path.write_text(json.dumps(_clean(rep), indent=2))
+    print(f"wrote report: {report_path} ({rep['wall_time_s']:.0f} s)")
+    return 0
