@@ -10,8 +10,9 @@ the squared errors of final angle, closure time and torque-angle RMS over their 
 2 deg, 5 ms, 0.05 Nm) is read as -2 log-likelihood: the scales are taken as the errors'
 standard deviations. The population adds (alpha_i - mean)^2 / sd^2 + log sd^2.
 
-**The search.** An optuna study over the shared parameters (a scrambled Sobol stage,
-then CMA-ES from its best point, as ``fit --test``). Each trial profiles every test's
+**The search.** An optuna study over the shared parameters: a scrambled Sobol stage,
+then Nelder-Mead (scipy) from its best point, each of its evaluations a trial of the
+study (on two smooth parameters it converges in far fewer trials than CMA-ES). Each trial profiles every test's
 alpha_i with the shared parameters fixed, all tests in one batch of the core per round
 (:func:`capper_tune.twin.sim.simulate_batch`, ended early after the head stops; the
 loss's terms are those of the full run):
@@ -90,13 +91,17 @@ __all__ = [
 SHARED_PARAMS: dict[str, tuple[float, float]] = {"slowing_torque_Nm": (0.2, 1.6), "engagement_offset_deg": (-30.0, 30.0)}
 #: bounds of each sample's alpha (those of ``fit --test``)
 ALPHA_BOUNDS = (0.4, 2.5)
-DEFAULT_CAMPAIGN_TRIALS = 40
+DEFAULT_CAMPAIGN_TRIALS = 30
+#: trials of the first (Sobol) stage; then Nelder-Mead from the best point, steps of
+#: NM_STEP of each range
+EXPLORE_TRIALS = 12
+NM_STEP = 0.08
 DEFAULT_FOLDS = 5
 #: pseudo-tests of the tester prior on alpha_sd (weak: 2 against a campaign's tests)
 PRIOR_NU = 2.0
 #: relative spacing of the alpha points around a sample's centre, and their number
 BRACKET = 0.02
-BRACKET_POINTS = 9
+BRACKET_POINTS = 7
 #: most extensions of a sample's points per trial
 MAX_ROUNDS = 3
 #: probabilities of the population at which a held-out test is run for its 90 % interval
@@ -373,17 +378,10 @@ def _with_settings(cases: Sequence[Case], settings: Mapping[str, float]) -> list
     return [dataclasses.replace(c, config=c.config.replace(**settings)) for c in cases]
 
 
-def _samplers(seed: int) -> tuple[optuna.samplers.BaseSampler, Any]:
+def _sobol(seed: int) -> optuna.samplers.BaseSampler:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sobol = optuna.samplers.QMCSampler(qmc_type="sobol", scramble=True, seed=seed, warn_independent_sampling=False)
-
-    def cma(x0: Mapping[str, float]) -> optuna.samplers.BaseSampler:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return optuna.samplers.CmaEsSampler(x0=dict(x0), sigma0=0.1, seed=seed, n_startup_trials=0, warn_independent_sampling=False)
-
-    return sobol, cma
+        return optuna.samplers.QMCSampler(qmc_type="sobol", scramble=True, seed=seed, warn_independent_sampling=False)
 
 
 @dataclass
@@ -402,8 +400,7 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     settings = campaign_settings(lab, cases)
     cs = _with_settings(cases, settings)
     cf = CampaignFit(cs, prior_cv, fidelity)
-    sobol, cma = _samplers(seed)
-    study = open_study(storage, check_study_name(study_name), sobol)
+    study = open_study(storage, check_study_name(study_name), _sobol(seed))
     study.set_user_attr("kind", "fit-tests")
     study.set_user_attr("tests", [c.test for c in cases])
     study.set_user_attr("measured_settings", settings)
@@ -421,13 +418,11 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     if done < trials:
         bar = tqdm(total=trials, initial=done, desc=desc or f"fit {study_name}", unit="trial", disable=not progress, leave=False)
         try:
-            n_explore = min(12, max(trials // 3, 1))
+            n_explore = min(EXPLORE_TRIALS, max(trials // 3, 1))
             if done < n_explore:
                 study.optimize(objective, n_trials=n_explore - done, callbacks=[TrialCounter(n_explore, bar)])
-            done = count_trials(study)
-            if done < trials:
-                study.sampler = cma({k: float(study.best_trial.params[k]) for k in SHARED_PARAMS})
-                study.optimize(objective, n_trials=trials - done, callbacks=[TrialCounter(trials, bar)])
+            if count_trials(study) < trials:
+                _nelder_mead(study, objective, trials, bar)
         finally:
             bar.close()
     best = study.best_trial
@@ -435,6 +430,36 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     prof = cf.profile(shared)  # the best point's alphas (the bracket centred on them)
     hist = [({k: float(t.params[k]) for k in SHARED_PARAMS}, float(t.value)) for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
     return FitOutcome(shared, prof, study, settings, cs, hist)
+
+
+def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any) -> None:
+    """The second stage: Nelder-Mead (scipy, bounded, on the box scaled to [0, 1]) from the
+    best trial, each evaluation an enqueued trial of the study, until it holds ``trials``."""
+    from scipy.optimize import minimize
+
+    names = list(SHARED_PARAMS)
+    lo = np.array([SHARED_PARAMS[k][0] for k in names])
+    span = np.array([SHARED_PARAMS[k][1] for k in names]) - lo
+    x0 = (np.array([study.best_trial.params[k] for k in names]) - lo) / span
+    budget = trials - count_trials(study)
+
+    def f(u: np.ndarray) -> float:
+        if count_trials(study) >= trials:
+            raise _Budget
+        study.enqueue_trial({k: float(v) for k, v in zip(names, lo + span * np.clip(u, 0.0, 1.0), strict=True)}, skip_if_exists=False)
+        study.optimize(objective, n_trials=1, callbacks=[TrialCounter(trials, bar)])
+        return float(study.trials[-1].value) if study.trials[-1].value is not None else math.inf
+
+    simplex = np.array([x0] + [np.clip(x0 + NM_STEP * e, 0.0, 1.0) if x0 @ e + NM_STEP <= 1.0 else np.clip(x0 - NM_STEP * e, 0.0, 1.0) for e in np.eye(len(names))])
+    try:
+        minimize(f, x0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * len(names),
+                 options={"initial_simplex": simplex, "maxfev": budget, "xatol": 1e-3, "fatol": 1e-3})
+    except _Budget:
+        pass
+
+
+class _Budget(Exception):
+    """The study holds its trials."""
 
 
 def profile_intervals(trials: Sequence[tuple[Mapping[str, float], float]], best: Mapping[str, float]) -> dict[str, dict[str, Any]]:
@@ -622,7 +647,7 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
         "prior": {"alpha_sd_relative_tester": prior_cv, "pseudo_tests": PRIOR_NU},
         "measured_settings": full.settings,
         "study": {"storage": storage or "sqlite:///studies/capper.db", "name": name, "trials_per_fit": trials, "seed": seed,
-                  "sampler": "QMCSampler(sobol) then CmaEsSampler; alpha_i profiled per trial"},
+                  "sampler": "QMCSampler(sobol), then Nelder-Mead from the best trial; alpha_i profiled per trial"},
         "method": {"intervals_shared": "profile likelihood over the study's trials (chi-square 1 dof, 3.84)",
                    "interval90": "range over the population's quantiles " + ", ".join(f"{p:g}" for p in INTERVAL_PROBS) + " (parameter uncertainty not drawn)"},
         "wall_time_s": time.perf_counter() - t0,
