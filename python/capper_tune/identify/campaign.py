@@ -548,6 +548,8 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
     if trials < 2:
         raise InputError("must be >= 2", key="--trials")
     name = check_study_name(study or f"fit-tests-{spec_label(spec)}")
+    if folds < 2 or folds > len(tests):
+        raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
     left_out: dict[int, str] = {}
     cases = prepare_cases(lab, tests, progress=progress, left_out=left_out)
     for n, why in left_out.items():
