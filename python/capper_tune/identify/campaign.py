@@ -12,24 +12,26 @@ standard deviations. The population adds (alpha_i - mean)^2 / sd^2 + log sd^2.
 
 **The search.** An optuna study over the shared parameters: a scrambled Sobol stage,
 then Nelder-Mead (scipy) from its best point, each of its evaluations a trial of the
-study (on two smooth parameters it converges in far fewer trials than CMA-ES). Each trial profiles every test's
+study. Each trial profiles every test's
 alpha_i with the shared parameters fixed, all tests in one batch of the core per round
 (:func:`capper_tune.twin.sim.simulate_batch`, ended early after the head stops; the
 loss's terms are those of the full run):
 
-1. around a centre (the posterior alpha_i of the best trial so far; on the first trial, a
-   geometric grid over the alpha bounds) the loss is evaluated at alpha (1 + k h),
-   k = -2..2, h = :data:`BRACKET`, and a parabola L_i ~ m_i + (alpha - a_i)^2 / s_i^2 is
-   fitted by least squares (robust to the small steps of the closure time); when its
-   minimum a_i lies outside the bracket, the bracket moves and the round repeats;
-2. (alpha_mean, alpha_sd) are the maximum of the marginal likelihood of the a_i
-   (a_i ~ N(mean, sd^2 + s_i^2), a random-effects estimate), with the tester curves'
-   spread of alpha as a weak prior on sd: a scaled inverse chi-square with
-   :data:`PRIOR_NU` pseudo-tests at the tester sd (a prior, not a constraint: with 20 tests
-   the data outweigh it 10 to 1);
-3. alpha_i is the posterior mode (a_i / s_i^2 + mean / sd^2) / (1 / s_i^2 + 1 / sd^2);
-4. the trial's value is the Laplace marginal -2 log-likelihood
-   sum_i [m_i + (a_i - mean)^2 / (sd^2 + s_i^2) + log(1 + sd^2 / s_i^2)] + the prior term.
+1. each test's loss is evaluated on a coarse geometric grid of alpha over its bounds
+   (:data:`COARSE_POINTS`; the loss in alpha can have several basins: the head seating
+   during the slowing ramp or after it), then on a fine grid spanning half a coarse step
+   either side of the coarse minimum (:data:`BRACKET_POINTS`); both grids depend on the
+   shared parameters only, so a trial's value does not depend on the trials before it;
+2. (alpha_mean, alpha_sd) and each alpha_i by EM over those loss curves
+   (:func:`population_em`): alpha_i minimises L_i(alpha) + (alpha - mean)^2 / sd^2 (the
+   1-D profile of each test, refined by a local parabola, which also gives its posterior
+   variance v_i), mean is the mean of the alpha_i and sd^2 the mean of
+   (alpha_i - mean)^2 + v_i. The tester curves' relative spread of alpha enters as a weak
+   prior on sd: a scaled inverse chi-square with :data:`PRIOR_NU` pseudo-tests (a prior,
+   not a constraint: with 20 tests the data outweigh it 10 to 1). Where alpha_i lands
+   off the fine grid (drawn by the population) fine points are added around it;
+3. the trial's value is -2 log of the joint posterior at the EM point,
+   sum_i [L_i(alpha_i) + (alpha_i - mean)^2 / sd^2 + log sd^2] + the prior term.
 
 **Cross-validation.** K folds by test (tests ordered by series, then number, dealt round
 robin, so each fold holds both series). Each fold is fitted without its tests (settings
@@ -44,7 +46,7 @@ population only).
 fit's study: the range of each parameter over the trials whose value is within 3.84
 (chi-square, 1 dof) of the best, the other parameters (and every alpha) profiled out.
 A range that reaches within 2 % of a search bound is reported ``identifiable: false``.
-This is only as good as the study's cover of the region (Sobol stage plus CMA-ES), and
+This is only as good as the study's cover of the region (Sobol stage plus Nelder-Mead), and
 the loss scales taken as standard deviations.
 """
 
@@ -99,8 +101,9 @@ NM_STEP = 0.08
 DEFAULT_FOLDS = 5
 #: pseudo-tests of the tester prior on alpha_sd (weak: 2 against a campaign's tests)
 PRIOR_NU = 2.0
-#: relative spacing of the alpha points around a sample's centre, and their number
-BRACKET = 0.02
+#: points of the coarse alpha grid over ALPHA_BOUNDS (geometric), and of the fine grid
+#: around each test's coarse minimum (half a coarse step either side)
+COARSE_POINTS = 10
 BRACKET_POINTS = 7
 #: most extensions of a sample's points per trial
 MAX_ROUNDS = 3
@@ -259,8 +262,6 @@ class CampaignFit:
     prior_cv: float
     fidelity: str = "averaged"
     threads: int | None = None
-    center: np.ndarray | None = None
-    best_value: float = math.inf
     meas: list[_Measured] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -286,29 +287,38 @@ class CampaignFit:
     def profile(self, shared: Mapping[str, float]) -> Profile:
         n = len(self.cases)
         lo_b, hi_b = ALPHA_BOUNDS
-        runs = 0
-        if self.center is None:
-            coarse = np.geomspace(lo_b, hi_b, 9)
-            ls = self.losses(shared, [coarse] * n)
-            runs += 9 * n
-            center = np.array([coarse[int(np.argmin(v))] for v in ls])
-        else:
-            center = np.clip(self.center.copy(), lo_b, hi_b)
-        k = np.arange(-(BRACKET_POINTS // 2), BRACKET_POINTS // 2 + 1, dtype=np.float64)
-        pts = [np.unique(np.clip(c * (1.0 + BRACKET * k), lo_b, hi_b)) for c in center]
-        vals = [np.asarray(v) for v in self.losses(shared, pts)]
-        runs += sum(len(x) for x in pts)
+        # a coarse grid over the bounds finds each test's basin (the loss in alpha can have
+        # several: the head seating during the slowing or after it), then a fine grid
+        # spans half a coarse step either side of the coarse minimum; both depend on the
+        # shared parameters only, so a trial's value does not depend on the trials before
+        coarse = np.geomspace(lo_b, hi_b, COARSE_POINTS)
+        vals0 = [np.asarray(v) for v in self.losses(shared, [coarse] * n)]
+        runs = COARSE_POINTS * n
+        center = np.array([coarse[int(np.argmin(v))] for v in vals0])
+        ratio = (hi_b / lo_b) ** (1.0 / (COARSE_POINTS - 1))
+        half = 0.5 * (ratio - 1.0)
+        k = np.linspace(-half, half, BRACKET_POINTS)
+        fine = [np.setdiff1d(np.unique(np.clip(c * (1.0 + k), lo_b, hi_b)), coarse) for c in center]
+        vals1 = self.losses(shared, fine)
+        runs += sum(len(x) for x in fine)
+        pts, vals = [], []
+        for i in range(n):
+            x = np.concatenate([coarse, fine[i]])
+            y = np.concatenate([vals0[i], vals1[i]])
+            o = np.argsort(x)
+            pts.append(x[o])
+            vals.append(y[o])
         prior_abs = self.prior_cv * float(np.median(center))  # the tester's relative spread at this level
         for _ in range(MAX_ROUNDS):
             mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
-            # a sample whose alpha sits at the edge of its points: extend them that way
+            # a sample whose alpha sits where its points are sparse (off the fine grid,
+            # drawn there by the population): add fine points around it
             ext = []
             for i, (x, a_i) in enumerate(zip(pts, alpha, strict=True)):
-                step = BRACKET * center[i]
-                if a_i <= x[0] + 1e-12 and x[0] > lo_b:
-                    ext.append((i, np.clip(x[0] - step * np.arange(1, 4), lo_b, hi_b)))
-                elif a_i >= x[-1] - 1e-12 and x[-1] < hi_b:
-                    ext.append((i, np.clip(x[-1] + step * np.arange(1, 4), lo_b, hi_b)))
+                j = int(np.clip(np.searchsorted(x, a_i), 1, len(x) - 1))
+                fine_step = 2.0 * half * a_i / (BRACKET_POINTS - 1)
+                if x[j] - x[j - 1] > 1.5 * fine_step:
+                    ext.append((i, np.clip(a_i + fine_step * np.arange(-2, 3), lo_b, hi_b)))
             if not ext:
                 break
             more: list[Sequence[float]] = [[] for _ in range(n)]
@@ -323,18 +333,7 @@ class CampaignFit:
                 pts[i], vals[i] = x[o], y[o]
         mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
         value = joint_value(lmin, alpha, mean, sd, prior_abs)
-        if value < self.best_value:
-            self.best_value = value
-            self.center = alpha.copy()
         return Profile(mean, sd, alpha, var, lmin, value, runs)
-
-
-def _expand(n: int, todo: Sequence[int], pts: Sequence[np.ndarray]) -> list[Sequence[float]]:
-    """Per test the points to run: ``pts[j]`` for test ``todo[j]``, none for the others."""
-    out: list[Sequence[float]] = [[] for _ in range(n)]
-    for j, i in enumerate(todo):
-        out[i] = pts[j]
-    return out
 
 
 # --------------------------------------------------------------------------------------
