@@ -44,7 +44,9 @@ population only).
 
 **Intervals of the shared parameters (95 %)**: profile likelihood, read off the full
 fit's study: the range of each parameter over the trials whose value is within 3.84
-(chi-square, 1 dof) of the best, the other parameters (and every alpha) profiled out.
+(chi-square, 1 dof) of the best, the other parameters (and every alpha) profiled out,
+times the loss's dispersion (:func:`dispersion`: its sum over the residual degrees of
+freedom, when above 1; the loss's scales are tolerances, not measured error sds).
 A range that reaches within 2 % of a search bound is reported ``identifiable: false``.
 This is only as good as the study's cover of the region (Sobol stage plus Nelder-Mead), and
 the loss scales taken as standard deviations.
@@ -461,18 +463,29 @@ class _Budget(Exception):
     """The study holds its trials."""
 
 
-def profile_intervals(trials: Sequence[tuple[Mapping[str, float], float]], best: Mapping[str, float]) -> dict[str, dict[str, Any]]:
-    """95 % profile-likelihood intervals of the shared parameters from a study's trials
-    (see the module docstring)."""
+def dispersion(losses: Sequence[float], n_shared: int = len(SHARED_PARAMS)) -> float:
+    """The loss's overdispersion: its sum at the fit over the residual degrees of freedom
+    (3 loss terms per test, less one alpha per test and the shared parameters), at least
+    1. A loss whose scales were the errors' standard deviations would give 1; a larger
+    value widens the intervals by that factor (a quasi-likelihood)."""
+    n = len(losses)
+    dof = max(3 * n - n - n_shared, 1)
+    return max(1.0, float(np.sum(losses)) / dof)
+
+
+def profile_intervals(trials: Sequence[tuple[Mapping[str, float], float]], best: Mapping[str, float], kappa: float = 1.0) -> dict[str, dict[str, Any]]:
+    """95 % profile-likelihood intervals of the shared parameters from a study's trials:
+    the range of each over the trials within CHI2_95 x ``kappa`` (:func:`dispersion`) of
+    the best value (see the module docstring)."""
     vmin = min(v for _, v in trials)
-    ok = [p for p, v in trials if v <= vmin + CHI2_95]
+    ok = [p for p, v in trials if v <= vmin + CHI2_95 * kappa]
     out = {}
     for k, (lo, hi) in SHARED_PARAMS.items():
         xs = [p[k] for p in ok]
         l95, h95 = min(xs), max(xs)
         margin = BOUND_MARGIN * (hi - lo)
         out[f"base.{k}"] = {"value": best[k], "lo95": l95, "hi95": h95, "identifiable": bool(l95 > lo + margin and h95 < hi - margin),
-                            "method": "profile likelihood over the study's trials", "trials_within": len(ok)}
+                            "method": f"profile likelihood over the study's trials, threshold 3.84 x dispersion {kappa:.3g}", "trials_within": len(ok)}
     return out
 
 
@@ -617,8 +630,9 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
     def typical(ms: Sequence[Mapping[str, float]]) -> float:
         return float(np.expm1(np.mean([np.log1p(min(fit_loss(m), 1e8)) for m in ms])))
 
-    unc = profile_intervals(full.trials, full.shared)
-    se_mean = float(math.sqrt((pf.sd**2 + float(np.mean(pf.alpha_var))) / len(pf.alpha)))
+    kappa = dispersion(pf.loss)
+    unc = profile_intervals(full.trials, full.shared, kappa)
+    se_mean = float(math.sqrt(kappa * (pf.sd**2 + float(np.mean(pf.alpha_var))) / len(pf.alpha)))
     unc["population.alpha_mean"] = {"value": pf.mean, "lo95": pf.mean - 1.96 * se_mean, "hi95": pf.mean + 1.96 * se_mean, "identifiable": True,
                                     "method": "normal: sqrt((alpha_sd^2 + mean posterior variance) / n)"}
     report: dict[str, Any] = {
@@ -649,7 +663,7 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
         "measured_settings": full.settings,
         "study": {"storage": storage or "sqlite:///studies/capper.db", "name": name, "trials_per_fit": trials, "seed": seed,
                   "sampler": "QMCSampler(sobol), then Nelder-Mead from the best trial; alpha_i profiled per trial"},
-        "method": {"intervals_shared": "profile likelihood over the study's trials (chi-square 1 dof, 3.84)",
+        "method": {"intervals_shared": f"profile likelihood over the study's trials (chi-square 1 dof, 3.84, times the dispersion {kappa:.3g})",
                    "interval90": "range over the population's quantiles " + ", ".join(f"{p:g}" for p in INTERVAL_PROBS) + " (parameter uncertainty not drawn)"},
         "wall_time_s": time.perf_counter() - t0,
     }
