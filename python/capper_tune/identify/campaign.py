@@ -93,8 +93,10 @@ __all__ = [
 
 #: the shared (machine) parameters and their search ranges: those of ``fit --test``
 SHARED_PARAMS: dict[str, tuple[float, float]] = {"slowing_torque_Nm": (0.2, 1.6), "engagement_offset_deg": (-30.0, 30.0)}
-#: bounds of each sample's alpha (those of ``fit --test``)
-ALPHA_BOUNDS = (0.4, 2.5)
+#: bounds of each sample's alpha: wider than ``fit --test``'s (0.4, 2.5), since a sample's
+#: alpha also takes up what the model lacks (on the lab, with ``fit --test``'s bounds,
+#: every low-series sample ended at 2.5); a sample at a bound is flagged in the report
+ALPHA_BOUNDS = (0.3, 4.0)
 DEFAULT_CAMPAIGN_TRIALS = 30
 #: trials of the first (Sobol) stage; then Nelder-Mead from the best point, steps of
 #: NM_STEP of each range
@@ -105,7 +107,7 @@ DEFAULT_FOLDS = 5
 PRIOR_NU = 2.0
 #: points of the coarse alpha grid over ALPHA_BOUNDS (geometric), and of the fine grid
 #: around each test's coarse minimum (half a coarse step either side)
-COARSE_POINTS = 10
+COARSE_POINTS = 12
 BRACKET_POINTS = 7
 #: most extensions of a sample's points per trial
 MAX_ROUNDS = 3
@@ -643,7 +645,8 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
             "base": dict(full.shared),
             "effects": {},
             "population": {"alpha_mean": pf.mean, "alpha_sd": pf.sd},
-            "samples": {str(c.test): {"alpha": float(a), "alpha_sd_posterior": float(math.sqrt(v))}
+            "samples": {str(c.test): {"alpha": float(a), "alpha_sd_posterior": float(math.sqrt(v)),
+                                      "at_bound": bool(a <= ALPHA_BOUNDS[0] * 1.001 or a >= ALPHA_BOUNDS[1] * 0.999)}
                         for c, a, v in zip(cs, pf.alpha, pf.alpha_var, strict=True)},
         },
         "uncertainty": unc,
