@@ -280,3 +280,24 @@ def test_campaign_fit_tracks_planted_alphas(tmp_path: Path, monkeypatch: pytest.
         u = rep["uncertainty"][k]
         assert u["lo95"] <= u["value"] <= u["hi95"] and isinstance(u["identifiable"], bool)
     assert set(rep["cv"]) >= {"folds", "heldout_loss_before", "heldout_loss_after"}
+
+
+@pytest.mark.slow
+def test_unalignable_test_is_left_out_with_its_reason(lab_copy: Path) -> None:
+    """A trace cut off before the slowing (its reference never slows down) cannot be
+    aligned: with ``left_out`` the campaign keeps its other tests and names the reason;
+    without it, the InputError names the trace file, as before."""
+    from capper_tune.identify.cases import prepare_cases
+
+    p = lab_copy / "runs" / "test_05.csv"
+    lines = p.read_text(encoding="utf-8").splitlines(keepends=True)
+    head = [ln for ln in lines if ln.startswith("#")]
+    body = [ln for ln in lines if not ln.startswith("#")]
+    p.write_text("".join(head + body[: len(body) * 2 // 5]), encoding="utf-8")
+    left: dict[int, str] = {}
+    cases = prepare_cases(load_lab(lab_copy), [4, 5, 6], left_out=left)
+    assert [c.test for c in cases] == [4, 6]
+    assert list(left) == [5] and "test_05.csv" in left[5]
+    with pytest.raises(InputError) as e:
+        prepare_cases(load_lab(lab_copy), [5])
+    assert "test_05.csv" in str(e.value)

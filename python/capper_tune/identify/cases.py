@@ -71,8 +71,8 @@ def prepare_cases(lab: Lab, tests: Iterable[int] | None = None, model: ModelSett
     tests = list(tests if tests is not None else lab.plan.tests)
     for n in tqdm(tests, desc="aligning tests", unit="test", disable=not progress, leave=False):
         row = lab.plan.row(n)
-        tr = lab.trace(n)
         try:
+            tr = lab.trace(n)
             al = _alignment(lab, n)
         except InputError as e:
             if left_out is None:
