@@ -24,6 +24,7 @@ import pytest
 from capper_tune.cli import main
 from capper_tune.errors import InputError
 from capper_tune.identify import campaign as camp
+from capper_tune.identify import campaign_run as camp_run
 from capper_tune.identify.align import align_lab, align_trace
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import load_lab
@@ -242,7 +243,7 @@ def test_campaign_fit_tracks_planted_alphas(tmp_path: Path, monkeypatch: pytest.
 
     fits: list[list[int]] = []
     preds: list[tuple[list[int], float]] = []
-    orig_fit, orig_pred = camp.fit_campaign, camp.predict_heldout
+    orig_fit, orig_pred = camp_run.fit_campaign, camp_run.predict_heldout
 
     def spy_fit(lab_, cs, **kw):  # type: ignore[no-untyped-def]
         fits.append([c.test for c in cs])
@@ -252,9 +253,9 @@ def test_campaign_fit_tracks_planted_alphas(tmp_path: Path, monkeypatch: pytest.
         preds.append(([c.test for c in cs], mean))
         return orig_pred(cs, shared, mean, sd, fidelity)
 
-    monkeypatch.setattr(camp, "fit_campaign", spy_fit)
-    monkeypatch.setattr(camp, "predict_heldout", spy_pred)
-    rep = camp.run_campaign(lab, "all", trials=14, folds=2, storage=str(tmp_path / "s.journal"), progress=False, log=lambda *_: None)
+    monkeypatch.setattr(camp_run, "fit_campaign", spy_fit)
+    monkeypatch.setattr(camp_run, "predict_heldout", spy_pred)
+    rep = camp_run.run_campaign(lab, "all", trials=14, folds=2, storage=str(tmp_path / "s.journal"), progress=False, log=lambda *_: None)
 
     got = np.array([rep["final_model"]["samples"][str(n)]["alpha"] for n in range(1, 7)])
     want = np.array([truth["tests"][str(n)]["alpha"] for n in range(1, 7)])

@@ -108,7 +108,7 @@ def _dispatch(a: argparse.Namespace) -> int:
         if a.tests is not None:
             if a.test is not None:
                 raise InputError("give either --test N (one reference test) or --tests SPEC (the campaign), not both", key="--tests")
-            from capper_tune.identify.campaign import campaign_command
+            from capper_tune.identify.campaign_run import campaign_command
 
             return campaign_command(a)
         if a.folds is not None:
