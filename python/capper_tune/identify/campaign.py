@@ -1,0 +1,484 @@
+"""The campaign fit, ``capper-tune fit --tests SPEC``: one twin for the whole campaign
+(the fit itself; the cross-validated predictions, the report and the command are in
+:mod:`capper_tune.identify.campaign_run`).
+
+Every machine parameter is shared by all the tests (the slowing torque and the
+engagement-detector offset); each cap sample i gets its own torque-load rate alpha_i,
+drawn from a population N(alpha_mean, alpha_sd) whose mean and spread are estimated.
+Both speed series may be mixed.
+
+**The likelihood.** A test's fit loss L_i (:func:`capper_tune.identify.cases.fit_loss`,
+the squared errors of final angle, closure time and torque-angle RMS over their scales
+2 deg, 5 ms, 0.05 Nm) is read as -2 log-likelihood: the scales are taken as the errors'
+standard deviations. The population adds (alpha_i - mean)^2 / sd^2 + log sd^2.
+
+**The search.** An optuna study over the shared parameters: a scrambled Sobol stage,
+then Nelder-Mead (scipy) from its best point, each of its evaluations a trial of the
+study. Each trial profiles every test's
+alpha_i with the shared parameters fixed, all tests in one batch of the core per round
+(:func:`capper_tune.twin.sim.simulate_batch`, ended early after the head stops; the
+loss's terms are those of the full run):
+
+1. each test's loss is evaluated on a coarse geometric grid of alpha over its bounds
+   (:data:`COARSE_POINTS`; the loss in alpha can have several basins: the head seating
+   during the slowing ramp or after it), then on a fine grid spanning half a coarse step
+   either side of the coarse minimum (:data:`BRACKET_POINTS`); both grids depend on the
+   shared parameters only, so a trial's value does not depend on the trials before it;
+2. (alpha_mean, alpha_sd) and each alpha_i by EM over those loss curves
+   (:func:`population_em`): alpha_i minimises L_i(alpha) + (alpha - mean)^2 / sd^2 (the
+   1-D profile of each test, refined by a local parabola, which also gives its posterior
+   variance v_i), mean is the mean of the alpha_i and sd^2 the mean of
+   (alpha_i - mean)^2 + v_i. The tester curves' relative spread of alpha enters as a weak
+   prior on sd: a scaled inverse chi-square with :data:`PRIOR_NU` pseudo-tests (a prior,
+   not a constraint: with 20 tests the data outweigh it 10 to 1). Where alpha_i lands
+   off the fine grid (drawn by the population) fine points are added around it;
+3. the trial's value is -2 log of the joint posterior at the EM point,
+   sum_i [L_i(alpha_i) + (alpha_i - mean)^2 / sd^2 + log sd^2] + the prior term.
+
+**Cross-validation.** K folds by test (tests ordered by series, then number, dealt round
+robin, so each fold holds both series). Each fold is fitted without its tests (settings
+read off its own tests, its own study). A held-out test is predicted from the fold's
+population, never from its own alpha: ``after`` is the run at alpha = alpha_mean, and the
+90 % interval of the final wrap angle and of the closure time is the range of the runs
+at the population's quantiles 5 %, 15 %, ..., 95 % (:data:`INTERVAL_PROBS`; exact for an
+output monotone in alpha). Parameter uncertainty is not drawn (the intervals cover the
+population only).
+
+**Intervals of the shared parameters (95 %)**: profile likelihood, read off the full
+fit's study: the range of each parameter over the trials whose value is within 3.84
+(chi-square, 1 dof) of the best, the other parameters (and every alpha) profiled out,
+times the loss's dispersion (:func:`dispersion`: its sum over the residual degrees of
+freedom, when above 1; the loss's scales are tolerances, not measured error sds).
+A range that reaches within 2 % of a search bound is reported ``identifiable: false``.
+This is only as good as the study's cover of the region (Sobol stage plus Nelder-Mead), and
+the loss scales taken as standard deviations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import statistics
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import optuna
+from tqdm import tqdm
+
+from capper_tune.errors import InputError
+from capper_tune.identify.cases import (
+    Case,
+    fit_loss,
+)
+from capper_tune.identify.drive import measured_settings
+from capper_tune.identify.metrics import BIN_DEG, torque_angle_curve
+from capper_tune.io.campaign import Lab
+from capper_tune.paths import check_study_name
+from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
+from capper_tune.twin.sim import SimResult, simulate_batch
+
+__all__ = [
+    "ALPHA_BOUNDS", "DEFAULT_CAMPAIGN_TRIALS", "DEFAULT_FOLDS", "SHARED_PARAMS", "CampaignFit", "FitOutcome",
+    "assign_folds", "dispersion", "fast_loss_metrics", "fit_campaign", "joint_value", "population_em", "profile_intervals",
+]
+
+#: the shared (machine) parameters and their search ranges: those of ``fit --test``
+SHARED_PARAMS: dict[str, tuple[float, float]] = {"slowing_torque_Nm": (0.2, 1.6), "engagement_offset_deg": (-30.0, 30.0)}
+#: bounds of each sample's alpha: wider than ``fit --test``'s (0.4, 2.5), since a sample's
+#: alpha also takes up what the model lacks (on the lab, with ``fit --test``'s bounds,
+#: every low-series sample ended at 2.5); a sample at a bound is flagged in the report
+ALPHA_BOUNDS = (0.3, 4.0)
+DEFAULT_CAMPAIGN_TRIALS = 30
+#: trials of the first (Sobol) stage; then Nelder-Mead from the best point, steps of
+#: NM_STEP of each range
+EXPLORE_TRIALS = 12
+NM_STEP = 0.08
+DEFAULT_FOLDS = 5
+#: pseudo-tests of the tester prior on alpha_sd (weak: 2 against a campaign's tests)
+PRIOR_NU = 2.0
+#: points of the coarse alpha grid over ALPHA_BOUNDS (geometric), and of the fine grid
+#: around each test's coarse minimum (half a coarse step either side)
+COARSE_POINTS = 12
+BRACKET_POINTS = 7
+#: most extensions of a sample's points per trial
+MAX_ROUNDS = 3
+#: probabilities of the population at which a held-out test is run for its 90 % interval
+INTERVAL_PROBS = (0.05, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95)
+#: chi-square (1 dof) 95 % quantile, for the profile-likelihood intervals
+CHI2_95 = 3.841
+#: a 95 % interval that comes this close to a search bound (fraction of the range) reaches it
+BOUND_MARGIN = 0.02
+
+
+# --------------------------------------------------------------------------------------
+# the population
+# --------------------------------------------------------------------------------------
+
+
+def _local_min(x: np.ndarray, j: np.ndarray) -> tuple[float, float, float]:
+    """Minimum of a curve sampled at ``x`` (ascending): the parabola through the lowest
+    point and its two neighbours when it curves up and all three are regular
+    (< 1e3), else the lowest point. Returns (argmin, min, curvature c2 of j ~ c2 (x - x0)^2,
+    0 when there is none)."""
+    k = int(np.argmin(j))
+    if 0 < k < len(x) - 1 and max(j[k - 1 : k + 2]) < 1e3:
+        c2, c1, c0 = np.polyfit(x[k - 1 : k + 2], j[k - 1 : k + 2], 2)
+        if c2 > 0:
+            x0 = float(np.clip(-c1 / (2 * c2), x[k - 1], x[k + 1]))
+            return x0, float(np.polyval([c2, c1, c0], x0)), float(c2)
+    return float(x[k]), float(j[k]), 0.0
+
+
+def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], prior_sd: float, prior_nu: float = PRIOR_NU,
+                  iterations: int = 60) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The population N(mean, sd^2) and each sample's alpha from per-test loss curves.
+
+    ``losses[i]`` is test i's loss (-2 log-likelihood) at the alphas ``grids[i]``. EM
+    with a Laplace E step: alpha_i = argmin_alpha L_i(alpha) + (alpha - mean)^2 / sd^2 (on
+    the points, refined by a local parabola) with posterior variance v_i = 1 / c2 of that
+    parabola (sd^2 where the curve has none); M step: mean = mean of alpha_i, sd^2 =
+    (prior_nu prior_sd^2 + sum (alpha_i - mean)^2 + v_i) / (prior_nu + n), a scaled
+    inverse chi-square prior with ``prior_nu`` pseudo-observations at ``prior_sd``.
+
+    Returns (mean, sd, alpha, v, loss at alpha).
+    """
+    n = len(grids)
+    if n == 0:
+        raise ValueError("no tests")
+    xs = [np.asarray(g, dtype=np.float64) for g in grids]
+    ls = [np.asarray(v, dtype=np.float64) for v in losses]
+    alpha = np.array([float(x[int(np.argmin(y))]) for x, y in zip(xs, ls, strict=True)])
+    mean = float(np.mean(alpha))
+    var = max(float(np.var(alpha)), (prior_sd * prior_sd) if prior_sd > 0 else 1e-6)
+    v = np.full(n, var)
+    lmin = np.zeros(n)
+    for _ in range(iterations):
+        for i, (x, y) in enumerate(zip(xs, ls, strict=True)):
+            a_i, _, c2 = _local_min(x, y + (x - mean) ** 2 / var)
+            alpha[i] = a_i
+            v[i] = 1.0 / c2 if c2 > 0 else var
+            lmin[i] = float(np.interp(a_i, x, y))
+        new_mean = float(np.mean(alpha))
+        ss = float(np.sum((alpha - new_mean) ** 2 + v))
+        new_var = (prior_nu * prior_sd**2 + ss) / (prior_nu + n) if prior_nu > 0 else ss / n
+        new_var = max(new_var, 1e-12)
+        done = abs(new_mean - mean) < 1e-7 and abs(math.sqrt(new_var) - math.sqrt(var)) < 1e-7
+        mean, var = new_mean, new_var
+        if done:
+            break
+    return mean, math.sqrt(var), alpha, v, lmin
+
+
+def joint_value(lmin: np.ndarray, alpha: np.ndarray, mean: float, sd: float, prior_sd: float, prior_nu: float = PRIOR_NU) -> float:
+    """-2 log of the joint posterior at the EM point: sum_i L_i(alpha_i) +
+    (alpha_i - mean)^2 / sd^2 + log sd^2, plus the prior on sd^2."""
+    var = sd * sd
+    tot = float(np.sum(lmin + (alpha - mean) ** 2 / var) + len(alpha) * math.log(var))
+    if prior_nu > 0 and prior_sd > 0:
+        tot += (prior_nu + 2.0) * math.log(var) + prior_nu * prior_sd**2 / var
+    return tot
+
+
+# --------------------------------------------------------------------------------------
+# the loss of one run, fast
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Measured:
+    """What the loss needs of a measured test, computed once."""
+
+    final_deg: float
+    closure_ms: float
+    bins: np.ndarray  # the measured torque-angle curve's bins
+    curve: np.ndarray  # its mean torque per bin
+
+
+def _measured(case: Case) -> _Measured:
+    cm, em = case.measured
+    cb = torque_angle_curve(cm, em)
+    return _Measured(em.final_wrap_deg, em.closure_time_ms, cb.index.to_numpy(dtype=np.int64), cb.to_numpy(dtype=np.float64))
+
+
+def fast_loss_metrics(meas: _Measured, res: SimResult) -> dict[str, float]:
+    """The three loss metrics of :func:`capper_tune.identify.metrics.compare` (final angle,
+    closure time, torque-angle RMS) with numpy only; equal to theirs (``tests``)."""
+    s = res.summary
+    t = res.si("time_s")
+    head = res.si("head_angle_rad")
+    wrap_deg = (head - np.interp(s["t_contact_s"], t, head)) * (180.0 / math.pi)
+    t_stop = s["t_stop_s"]
+    t_end = t_stop if math.isfinite(t_stop) else t[-1]
+    msk = (t >= s["t_contact_s"]) & (t <= t_end) & (wrap_deg >= 0)
+    b = np.floor(wrap_deg[msk] / BIN_DEG).astype(np.int64)
+    tq = res.si("rot_torque_Nm")[msk]
+    tq_rms = float("nan")
+    if len(b):
+        cnt = np.bincount(b)
+        sums = np.bincount(b, weights=tq)
+        have = np.nonzero(cnt)[0]
+        common = np.intersect1d(have, meas.bins, assume_unique=True)
+        if len(common):
+            sim_c = sums[common] / cnt[common]
+            meas_c = meas.curve[np.searchsorted(meas.bins, common)]
+            tq_rms = float(np.sqrt(np.mean((sim_c - meas_c) ** 2)))
+    closure = (t_stop - s["t_slowing_s"]) * 1e3
+    return {
+        "final_angle_error_deg": s["final_wrap_angle_deg"] - meas.final_deg,
+        "closure_time_error_ms": closure - meas.closure_ms,
+        "torque_angle_rms_Nm": tq_rms,
+    }
+
+
+# --------------------------------------------------------------------------------------
+# profiling the samples' alphas for given shared parameters
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Profile:
+    """The samples' alphas and the population for given shared parameters."""
+
+    mean: float
+    sd: float
+    alpha: np.ndarray
+    alpha_var: np.ndarray
+    loss: np.ndarray  # each test's fit loss at its alpha
+    value: float
+    runs: int
+
+
+@dataclass
+class CampaignFit:
+    """The campaign fit on a set of cases; call :meth:`profile` for shared parameters."""
+
+    cases: list[Case]
+    prior_cv: float
+    fidelity: str = "averaged"
+    threads: int | None = None
+    meas: list[_Measured] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.meas = [_measured(c) for c in self.cases]
+
+    def losses(self, shared: Mapping[str, float], points: Sequence[Sequence[float]]) -> list[list[float]]:
+        """The fit loss of each test at each of its alphas (one batch of the core)."""
+        cfgs, owner = [], []
+        for i, (c, al) in enumerate(zip(self.cases, points, strict=True)):
+            for a in al:
+                cfgs.append(c.config.replace(**shared, alpha=float(a)))
+                owner.append(i)
+        end = 0.03 + 2.0 * self.cases[0].config.model.out_dt_s + 1e-3 if cfgs else 0.0
+        res = simulate_batch(cfgs, self.fidelity, threads=self.threads, return_exceptions=True, end_after_stop_s=end)
+        out: list[list[float]] = [[] for _ in self.cases]
+        for i, r in zip(owner, res, strict=True):
+            if isinstance(r, Exception):
+                out[i].append(3e4)
+            else:
+                out[i].append(fit_loss(fast_loss_metrics(self.meas[i], r)))
+        return out
+
+    def profile(self, shared: Mapping[str, float]) -> Profile:
+        n = len(self.cases)
+        lo_b, hi_b = ALPHA_BOUNDS
+        # a coarse grid over the bounds finds each test's basin (the loss in alpha can have
+        # several: the head seating during the slowing or after it), then a fine grid
+        # spans half a coarse step either side of the coarse minimum; both depend on the
+        # shared parameters only, so a trial's value does not depend on the trials before
+        coarse = np.geomspace(lo_b, hi_b, COARSE_POINTS)
+        vals0 = [np.asarray(v) for v in self.losses(shared, [coarse] * n)]
+        runs = COARSE_POINTS * n
+        center = np.array([coarse[int(np.argmin(v))] for v in vals0])
+        ratio = (hi_b / lo_b) ** (1.0 / (COARSE_POINTS - 1))
+        half = 0.5 * (ratio - 1.0)
+        k = np.linspace(-half, half, BRACKET_POINTS)
+        fine = [np.setdiff1d(np.unique(np.clip(c * (1.0 + k), lo_b, hi_b)), coarse) for c in center]
+        vals1 = self.losses(shared, fine)
+        runs += sum(len(x) for x in fine)
+        pts, vals = [], []
+        for i in range(n):
+            x = np.concatenate([coarse, fine[i]])
+            y = np.concatenate([vals0[i], vals1[i]])
+            o = np.argsort(x)
+            pts.append(x[o])
+            vals.append(y[o])
+        prior_abs = self.prior_cv * float(np.median(center))  # the tester's relative spread at this level
+        for _ in range(MAX_ROUNDS):
+            mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
+            # a sample whose alpha sits where its points are sparse (off the fine grid,
+            # drawn there by the population): add fine points around it
+            ext = []
+            for i, (x, a_i) in enumerate(zip(pts, alpha, strict=True)):
+                j = int(np.clip(np.searchsorted(x, a_i), 1, len(x) - 1))
+                fine_step = 2.0 * half * a_i / (BRACKET_POINTS - 1)
+                if x[j] - x[j - 1] > 1.5 * fine_step:
+                    ext.append((i, np.clip(a_i + fine_step * np.arange(-2, 3), lo_b, hi_b)))
+            if not ext:
+                break
+            more: list[Sequence[float]] = [[] for _ in range(n)]
+            for i, e in ext:
+                more[i] = np.setdiff1d(np.unique(e), pts[i])
+            got = self.losses(shared, more)
+            runs += sum(len(x) for x in more)
+            for i, _e in ext:
+                x = np.concatenate([pts[i], more[i]])
+                y = np.concatenate([vals[i], got[i]])
+                o = np.argsort(x)
+                pts[i], vals[i] = x[o], y[o]
+        mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
+        value = joint_value(lmin, alpha, mean, sd, prior_abs)
+        return Profile(mean, sd, alpha, var, lmin, value, runs)
+
+
+# --------------------------------------------------------------------------------------
+# settings, folds, the study
+# --------------------------------------------------------------------------------------
+
+
+def campaign_settings(lab: Lab, cases: Sequence[Case]) -> dict[str, float]:
+    """The model settings read off the traces (:func:`capper_tune.identify.drive.measured_settings`),
+    over a set of tests: the median of each, and the speed sensor's error (amplitude,
+    harmonic, phase together) of the test with the median amplitude."""
+    per = []
+    for c in cases:
+        row = lab.plan.row(c.test)
+        per.append(measured_settings(lab.trace(c.test), c.alignment, lab.machine, row.current_limit_rot_A))
+    out: dict[str, float] = {}
+    dist = [p for p in per if "speed_dist_amp_rpm" in p]
+    if dist:
+        dist.sort(key=lambda p: p["speed_dist_amp_rpm"])
+        pick = dist[(len(dist) - 1) // 2]
+        out.update({k: pick[k] for k in ("speed_dist_amp_rpm", "speed_dist_per_rev", "speed_dist_phase_rad")})
+    for k in ("rot_ref_ramp_rpm_per_s", "stall_release_s", "rot_kp", "rot_ki"):
+        v = [p[k] for p in per if k in p]
+        if v:
+            out[k] = float(statistics.median(v))
+    return out
+
+
+def assign_folds(cases: Sequence[Case], k: int) -> dict[int, int]:
+    """Test -> fold (0..k-1): the tests ordered by series, then number, dealt round robin
+    (each fold holds both series when they have at least k tests)."""
+    if k < 2:
+        raise InputError(f"must be >= 2, got {k}", key="--folds")
+    if k > len(cases):
+        raise InputError(f"{k} folds for {len(cases)} tests: at most one fold per test", key="--folds")
+    order = sorted(cases, key=lambda c: (c.series, c.test))
+    return {c.test: j % k for j, c in enumerate(order)}
+
+
+def _with_settings(cases: Sequence[Case], settings: Mapping[str, float]) -> list[Case]:
+    return [dataclasses.replace(c, config=c.config.replace(**settings)) for c in cases]
+
+
+def _sobol(seed: int) -> optuna.samplers.BaseSampler:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return optuna.samplers.QMCSampler(qmc_type="sobol", scramble=True, seed=seed, warn_independent_sampling=False)
+
+
+@dataclass
+class FitOutcome:
+    shared: dict[str, float]
+    profile: Profile
+    study: optuna.Study
+    settings: dict[str, float]
+    cases: list[Case]
+    trials: list[tuple[dict[str, float], float]]
+
+
+def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: float, storage: str | None, study_name: str,
+                 seed: int = 0, fidelity: str = "averaged", progress: bool = True, desc: str = "") -> FitOutcome:
+    """Fit the shared parameters and the population on ``cases`` (see the module docstring)."""
+    settings = campaign_settings(lab, cases)
+    cs = _with_settings(cases, settings)
+    cf = CampaignFit(cs, prior_cv, fidelity)
+    study = open_study(storage, check_study_name(study_name), _sobol(seed))
+    study.set_user_attr("kind", "fit-tests")
+    study.set_user_attr("tests", [c.test for c in cases])
+    study.set_user_attr("measured_settings", settings)
+
+    def objective(trial: optuna.Trial) -> float:
+        tag_trial(trial)
+        sh = {k: trial.suggest_float(k, lo, hi) for k, (lo, hi) in SHARED_PARAMS.items()}
+        p = cf.profile(sh)
+        trial.set_user_attr("alpha_mean", p.mean)
+        trial.set_user_attr("alpha_sd", p.sd)
+        trial.set_user_attr("runs", p.runs)
+        return p.value
+
+    done = count_trials(study)
+    if done < trials:
+        bar = tqdm(total=trials, initial=done, desc=desc or f"fit {study_name}", unit="trial", disable=not progress, leave=False)
+        try:
+            n_explore = min(EXPLORE_TRIALS, max(trials // 3, 1))
+            if done < n_explore:
+                study.optimize(objective, n_trials=n_explore - done, callbacks=[TrialCounter(n_explore, bar)])
+            if count_trials(study) < trials:
+                _nelder_mead(study, objective, trials, bar)
+        finally:
+            bar.close()
+    best = study.best_trial
+    shared = {k: float(best.params[k]) for k in SHARED_PARAMS}
+    prof = cf.profile(shared)  # the best point's alphas (the bracket centred on them)
+    hist = [({k: float(t.params[k]) for k in SHARED_PARAMS}, float(t.value)) for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
+    return FitOutcome(shared, prof, study, settings, cs, hist)
+
+
+def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any) -> None:
+    """The second stage: Nelder-Mead (scipy, bounded, on the box scaled to [0, 1]) from the
+    best trial, each evaluation an enqueued trial of the study, until it holds ``trials``."""
+    from scipy.optimize import minimize
+
+    names = list(SHARED_PARAMS)
+    lo = np.array([SHARED_PARAMS[k][0] for k in names])
+    span = np.array([SHARED_PARAMS[k][1] for k in names]) - lo
+    x0 = (np.array([study.best_trial.params[k] for k in names]) - lo) / span
+    budget = trials - count_trials(study)
+
+    def f(u: np.ndarray) -> float:
+        if count_trials(study) >= trials:
+            raise _Budget
+        study.enqueue_trial({k: float(v) for k, v in zip(names, lo + span * np.clip(u, 0.0, 1.0), strict=True)}, skip_if_exists=False)
+        study.optimize(objective, n_trials=1, callbacks=[TrialCounter(trials, bar)])
+        return float(study.trials[-1].value) if study.trials[-1].value is not None else math.inf
+
+    simplex = np.array([x0] + [np.clip(x0 + NM_STEP * e, 0.0, 1.0) if x0 @ e + NM_STEP <= 1.0 else np.clip(x0 - NM_STEP * e, 0.0, 1.0) for e in np.eye(len(names))])
+    try:
+        minimize(f, x0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * len(names),
+                 options={"initial_simplex": simplex, "maxfev": budget, "xatol": 1e-3, "fatol": 1e-3})
+    except _Budget:
+        pass
+
+
+class _Budget(Exception):
+    """The study holds its trials."""
+
+
+def dispersion(losses: Sequence[float], n_shared: int = len(SHARED_PARAMS)) -> float:
+    """The loss's overdispersion: its sum at the fit over the residual degrees of freedom
+    (3 loss terms per test, less one alpha per test and the shared parameters), at least
+    1. A loss whose scales were the errors' standard deviations would give 1; a larger
+    value widens the intervals by that factor (a quasi-likelihood)."""
+    n = len(losses)
+    dof = max(3 * n - n - n_shared, 1)
+    return max(1.0, float(np.sum(losses)) / dof)
+
+
+def profile_intervals(trials: Sequence[tuple[Mapping[str, float], float]], best: Mapping[str, float], kappa: float = 1.0) -> dict[str, dict[str, Any]]:
+    """95 % profile-likelihood intervals of the shared parameters from a study's trials:
+    the range of each over the trials within CHI2_95 x ``kappa`` (:func:`dispersion`) of
+    the best value (see the module docstring)."""
+    vmin = min(v for _, v in trials)
+    ok = [p for p, v in trials if v <= vmin + CHI2_95 * kappa]
+    out = {}
+    for k, (lo, hi) in SHARED_PARAMS.items():
+        xs = [p[k] for p in ok]
+        l95, h95 = min(xs), max(xs)
+        margin = BOUND_MARGIN * (hi - lo)
+        out[f"base.{k}"] = {"value": best[k], "lo95": l95, "hi95": h95, "identifiable": bool(l95 > lo + margin and h95 < hi - margin),
+                            "method": f"profile likelihood over the study's trials, threshold 3.84 x dispersion {kappa:.3g}", "trials_within": len(ok)}
+    return out
