@@ -17,7 +17,13 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-from capper_tune.identify.metrics import METRICS, Events, compare, sim_comparison, torque_angle_curve
+from capper_tune.identify.metrics import (
+    METRICS,
+    Events,
+    compare,
+    sim_comparison,
+    torque_angle_curve,
+)
 
 DT = 1e-3
 TM = np.arange(1001) * DT  # measured grid, 0..1 s
