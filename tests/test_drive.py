@@ -203,7 +203,7 @@ def test_measured_settings_of_a_synthetic_campaign(campaign, test):
     # the drive's PI. The synthetic log holds i_q* as its mean over the preceding 1 ms (as a
     # drive logs it) against the instantaneous speed error, a lag the estimator does not
     # model: measured on these traces (seed 1, low-series tests and a 2x K_p variant, and the
-    # high series) K_p reads 5.4-7.8 % low and K_i -0.7 to +3.2 %. Tolerances: K_p 10 %,
+    # high series) K_p reads 5.4-8.3 % low and K_i -0.7 to +3.2 %. Tolerances: K_p 10 %,
     # K_i 5 % (the measured bias plus a margin).
     assert s["rot_kp"] == pytest.approx(planted["rot_kp"], rel=0.10)
     assert s["rot_kp"] < planted["rot_kp"]  # the lag's bias has this sign
@@ -216,6 +216,6 @@ def test_measured_settings_of_a_synthetic_campaign(campaign, test):
     assert math.remainder(s["speed_dist_phase_rad"], 2 * math.pi) == pytest.approx(0.0, abs=0.1)
     # the stall timer: held for SWITCH_OFF_DELAY_S. The detected stop is the last time the wrap
     # is 0.5 deg short of its final value, which precedes the hold the timer starts from, so
-    # the release reads long: measured +5.0 to +5.7 ms on tests 1-3. Bound: [0, +8 ms].
+    # the release reads long: measured +4.7 to +6.2 ms on four traces. Bound: [0, +8 ms].
     assert switch_off <= s["stall_release_s"] <= switch_off + 0.008
     assert s["rot_ref_ramp_rpm_per_s"] == pytest.approx(truth["model_settings"]["rot_ref_ramp_rpm_per_s"], rel=1e-3)
