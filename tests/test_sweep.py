@@ -248,9 +248,11 @@ def test_small_sweep_parquet_study_report(tmp_path, lab, storage, twin, monkeypa
         t = by_recipe[r]
         assert t.params["head_speed_rpm"] == pytest.approx(g["head_speed_rpm"].iloc[0])
         ok = g[g["stalled"]]
-        if len(ok):
-            assert t.user_attrs["closure_torque_Nm"]["mean"] == pytest.approx(ok["closure_torque_Nm"].mean())
-            assert t.user_attrs["cycle_time_s"]["max"] == pytest.approx(ok["cycle_time_s"].max())
+        # seeded: every recipe of this spec has a draw that stops (so the statistics below
+        # are always compared; the failure penalties are checked in test_sweep_stats.py)
+        assert len(ok) >= 1, r
+        assert t.user_attrs["closure_torque_Nm"]["mean"] == pytest.approx(ok["closure_torque_Nm"].mean())
+        assert t.user_attrs["cycle_time_s"]["max"] == pytest.approx(ok["cycle_time_s"].max())
         assert t.user_attrs["in_window_fraction"] == pytest.approx(g["in_window"].mean())
         assert t.user_attrs["failed_runs"] == int((~g["stalled"]).sum())
         lo, hi = spec.torque_window_Nm
@@ -271,10 +273,20 @@ def test_small_sweep_parquet_study_report(tmp_path, lab, storage, twin, monkeypa
             & ((rec["obj_cycle_time_s"] < e["objectives"]["cycle_time_s"]) | (rec["obj_torque_error_Nm"] < e["objectives"]["torque_error_Nm"]))
         assert not dom.any()
     rb = rep["robust_best"]
-    if rb["count"]:
-        assert all(r["in_window_fraction"] == 1.0 for r in rb["recipes"])
-        cyc = [r["objectives"]["cycle_time_s"] for r in rb["recipes"]]
-        assert cyc == sorted(cyc)
+    # seeded: this spec has robust recipes (every draw inside the window), so the list is checked
+    robust = rec[(rec["in_window_fraction"] >= 1.0) & (rec["failed_runs"] == 0)]
+    assert rb["count"] == len(robust) >= 1
+    assert all(r["in_window_fraction"] == 1.0 and r["failed_runs"] == 0 for r in rb["recipes"])
+    cyc = [r["objectives"]["cycle_time_s"] for r in rb["recipes"]]
+    assert cyc == sorted(cyc)
+    assert rb["recipes"][0]["objectives"]["cycle_time_s"] == pytest.approx(robust["obj_cycle_time_s"].min())
+    # the fronts equal brute force: a member iff no recipe (robust recipe) dominates it
+    for col, sub, flag in (("obj_torque_error_Nm", rec, "pareto"), ("obj_angle_spread_deg", robust, "robust_pareto")):
+        x, y = sub["obj_cycle_time_s"].to_numpy(), sub[col].to_numpy()
+        want = [not any(x[j] <= x[i] and y[j] <= y[i] and (x[j] < x[i] or y[j] < y[i] or j < i) for j in range(len(x)) if j != i)
+                for i in range(len(x))]
+        assert sub[flag].tolist() == want, flag
+    assert not rec.loc[~rec.index.isin(robust.index), "robust_pareto"].any()
     paths = sw.sweep_plots(res, tmp_path / "plots")
     assert [p.name for p in paths] == ["pareto.png", "effects.png"] and all(p.stat().st_size > 10_000 for p in paths)
 
