@@ -1,0 +1,122 @@
+"""identify.diagnose: the start points traced from the residuals (``initial_guess``) and the
+information criterion (``bic``), on cases with a known answer.
+
+``initial_guess`` gets a "measurement" that is a noise-free run of the bundled test 6
+with a planted effect, and the current model's run without it; it must return the planted
+coefficient and the run's alpha. ``bic`` gets residual vectors of known size and sum of
+squares.
+"""
+
+from __future__ import annotations
+
+import math
+
+import capper_tune as ct
+import numpy as np
+import pytest
+from capper_tune.identify.cases import Case
+from capper_tune.identify.diagnose import scoring
+from capper_tune.identify.diagnose.residuals import initial_guess
+from capper_tune.identify.metrics import sim_comparison
+
+
+@pytest.fixture(scope="module")
+def lab():
+    return ct.load_lab()
+
+
+@pytest.fixture(scope="module")
+def base(lab):
+    cfg = ct.config_for_test(lab, 6)
+    return cfg, ct.simulate(cfg, fidelity="averaged")
+
+
+def _case(cfg, planted: dict) -> Case:
+    meas = ct.simulate(cfg.replace(effects=planted), fidelity="averaged")
+    assert meas.summary["stalled"]
+    return Case(test=6, series="low", alignment=None, measured=sim_comparison(meas), config=cfg)  # type: ignore[arg-type]
+
+
+# The regression neglects the inertia torque J domega/dt on the steady stretches and reads
+# the sensor's speed (with its disturbance) for omega. Measured errors on these runs:
+# b +0.4 %, T_c +0.6 %, periodic amplitude +1.4 % and phase -0.045 rad (the inertia torque
+# of a periodic load is in quadrature with it), alpha -0.7 to -0.8 % in every case (also
+# with nothing planted: a bias of the regression itself, e.g. the slowing window).
+# Tolerances: 5 % on the coefficients, 0.1 rad on the phase, 1.5 % on alpha.
+ALPHA_REL = 0.015
+@pytest.mark.parametrize(
+    ("name", "planted", "key", "rel"),
+    [
+        ("viscous_friction", {"b_Nms_per_rad": 0.006}, "b_Nms_per_rad", 0.05),
+        ("coulomb_friction", {"torque_Nm": 0.12}, "torque_Nm", 0.05),
+    ],
+)
+def test_initial_guess_recovers_a_planted_linear_term(lab, base, name, planted, key, rel):
+    cfg, res = base
+    g = initial_guess(_case(cfg, {name: planted}), res, lab, name, {})
+    assert g is not None
+    assert set(g) == {f"{name}.{key}", "base.alpha"}
+    assert g[f"{name}.{key}"] == pytest.approx(planted[key], rel=rel)
+    assert g["base.alpha"] == pytest.approx(cfg.cap.alpha, rel=ALPHA_REL)
+
+
+def test_initial_guess_recovers_a_periodic_torque(lab, base):
+    cfg, res = base
+    planted = {"amplitude_Nm": 0.05, "harmonic_per_rev": 2.0, "phase_rad": 0.8}
+    g = initial_guess(_case(cfg, {"angle_periodic_torque": planted}), res, lab, "angle_periodic_torque", {"harmonic_per_rev": 2.0})
+    assert g is not None
+    assert g["angle_periodic_torque.amplitude_Nm"] == pytest.approx(0.05, rel=0.05)
+    assert math.remainder(g["angle_periodic_torque.phase_rad"] - 0.8, 2 * math.pi) == pytest.approx(0.0, abs=0.1)
+    assert g["base.alpha"] == pytest.approx(cfg.cap.alpha, rel=ALPHA_REL)
+
+
+def test_initial_guess_without_the_effect_finds_none_of_it(lab, base):
+    """No planted effect: the measurement is the model's own run, so the traced coefficient
+    is ~0 (measured 1.1e-5, at most 5 % of the planted 0.006) and alpha is the run's."""
+    cfg, res = base
+    case = Case(test=6, series="low", alignment=None, measured=sim_comparison(res), config=cfg)  # type: ignore[arg-type]
+    g = initial_guess(case, res, lab, "viscous_friction", {})
+    assert g is not None
+    assert g["viscous_friction.b_Nms_per_rad"] <= 0.05 * 0.006
+    assert g["base.alpha"] == pytest.approx(cfg.cap.alpha, rel=ALPHA_REL)
+    assert initial_guess(case, res, lab, "inertia_scale", {}) is None  # no linear signature
+
+
+# --- the BIC ----------------------------------------------------------------------------
+
+
+def test_bic_of_known_residuals(monkeypatch):
+    vecs = {"a": np.full(30, 0.5), "b": np.full(20, 1.0)}
+    monkeypatch.setattr(scoring, "residual_vector", lambda c, r: vecs[c])
+    # n = 50, RSS = 30 x 0.25 + 20 x 1 = 27.5: 50 ln(27.5 / 50) + 3 ln 50
+    assert scoring.bic(["a", "b"], [object(), object()], 3) == pytest.approx(50 * math.log(0.55) + 3 * math.log(50), rel=1e-12)
+    # one more parameter at the same fit costs ln n
+    d = scoring.bic(["a", "b"], [object(), object()], 4) - scoring.bic(["a", "b"], [object(), object()], 3)
+    assert d == pytest.approx(math.log(50), rel=1e-12)
+    # halving every residual lowers the BIC by n ln 4
+    vecs["a"], vecs["b"] = vecs["a"] / 2, vecs["b"] / 2
+    assert scoring.bic(["a", "b"], [object(), object()], 3) == pytest.approx(50 * math.log(0.55 / 4) + 3 * math.log(50), rel=1e-12)
+
+
+def test_bic_counts_a_failed_run_as_50_residuals_of_100(monkeypatch):
+    monkeypatch.setattr(scoring, "residual_vector", lambda c, r: np.full(10, 2.0))
+    got = scoring.bic(["a", "b"], [object(), RuntimeError("diverged")], 2)
+    n, rss = 60, 10 * 4.0 + 50 * 100.0**2
+    assert got == pytest.approx(n * math.log(rss / n) + 2 * math.log(n), rel=1e-12)
+
+
+def test_bic_of_a_perfect_fit_is_floored(monkeypatch):
+    monkeypatch.setattr(scoring, "residual_vector", lambda c, r: np.zeros(40))
+    assert scoring.bic(["a"], [object()], 1) == pytest.approx(40 * math.log(1e-12) + math.log(40), rel=1e-12)
+
+
+def test_residual_vector_of_a_run_against_itself_is_zero_and_moves_with_the_final_angle(lab, base):
+    cfg, res = base
+    cm, em = sim_comparison(res)
+    case = Case(test=6, series="low", alignment=None, measured=(cm, em), config=cfg)  # type: ignore[arg-type]
+    v = scoring.residual_vector(case, res)
+    assert len(v) > 20 and np.all(v == 0.0)
+    # the final-angle residual is in units of 2 deg: a 3 deg difference reads 1.5
+    em2 = type(em)(em.t_rot_start_s, em.t_contact_s, em.t_slowing_s, em.t_stop_s, em.final_wrap_deg - 3.0)
+    v2 = scoring.residual_vector(Case(test=6, series="low", alignment=None, measured=(cm, em2), config=cfg), res)  # type: ignore[arg-type]
+    assert 1.5 in v2.tolist()
