@@ -192,3 +192,85 @@ def test_a_run_against_itself_and_against_its_shifted_copy(sim6):
     # the simulated wrap is the head angle since contact: 0 at the contact instant
     assert np.interp(ev.t_contact_s, cf["t_s"], cf["wrap_deg"]) == pytest.approx(0.0, abs=1e-9)
     assert cf["wrap_deg"].iloc[-1] == pytest.approx(ev.final_wrap_deg, abs=0.5)  # within the stop criterion (0.5 deg)
+
+
+def test_windows_are_closed_intervals_on_exact_sample_times():
+    """Events that fall exactly on samples: contact and stop are inside every window (the
+    metrics are defined on [contact, stop] and [rotation start, stop]), and the contact
+    sample with wrap exactly 0 is in the first bin."""
+    em = Events(t_rot_start_s=TM[100], t_contact_s=TM[200], t_slowing_s=TM[500], t_stop_s=TM[700], final_wrap_deg=30.0)
+    es = Events(TM[100], TM[200], TM[500], TM[700], 30.0)
+    inside = (TM >= TM[200]) & (TM <= TM[700])
+    # heights: sim - meas = 1 at the two edge samples, 0 between, 9 outside
+    d = np.where(inside, 0.0, 9.0)
+    d[[200, 700]] = 1.0
+    dts = np.interp(TS, TM, d)
+    r = compare((_frame(TS, height_mm=dts, speed_rpm=np.interp(TS, TM, np.where((TM >= TM[100]) & (TM <= TM[700]), 0.0, 9.0) + (np.arange(1001) == 100) + (np.arange(1001) == 700))), es),
+                (_frame(TM), em))
+    assert r["vertical_position_rms_mm"] == pytest.approx(math.sqrt(2.0 / 501.0), rel=ROUND_OFF)
+    assert r["speed_rms_rpm"] == pytest.approx(math.sqrt(2.0 / 601.0), rel=ROUND_OFF)
+    # torque-angle: wrap 0 exactly at the contact sample, 0.1 deg per sample after it; the
+    # measured torque is 1 in bin 0 except 2 at the contact sample (wrap 0.0) and at wrap
+    # 0.5 deg (sample 205), so bin 0 (samples 200-249) has the mean 1 + 2/50
+    w = np.where(TM >= TM[200], (np.arange(1001) - 200) * 0.1, -1.0)
+    tq = np.ones_like(TM)
+    tq[[200, 205]] = 2.0
+    c = torque_angle_curve(_frame(TM, wrap_deg=w, torque_Nm=tq), em)
+    assert c[0] == pytest.approx(1.0 + 2.0 / 50.0, rel=ROUND_OFF)
+    # the stop sample (wrap 50.0 exactly: bin 10) is in the curve, alone in its bin
+    assert c.index[-1] == 10 and c[10] == 1.0
+
+
+def test_torque_curve_and_speed_window_of_a_run_that_never_stops_reach_its_last_sample():
+    ts = TS[TS <= 0.9]  # the simulation ends at 0.9 s, the measurement at 1 s
+    es = Events(ES.t_rot_start_s, ES.t_contact_s, ES.t_slowing_s, math.inf, ES.final_wrap_deg)
+    # the last simulated sample alone reaches bin 20 (wrap 100 deg)
+    w = np.where(ts >= ES.t_contact_s, np.minimum((ts - ES.t_contact_s) * 100.0, 95.0), -1.0)
+    w[-1] = 100.0
+    c = torque_angle_curve(_frame(ts, wrap_deg=w, torque_Nm=np.ones_like(ts)), es)
+    assert c.index[-1] == 20
+    # speed: window rotation start .. 0.9 s; the measured sample at 0.9 s reads 4 rpm less
+    meas_speed = np.where(np.isclose(TM, 0.9, atol=1e-12), -4.0, 0.0)
+    sim_speed = np.where(ts < EM.t_rot_start_s, 50.0, 0.0)
+    n = _count(TM, EM.t_rot_start_s, ts[-1])
+    r = compare((_frame(ts, speed_rpm=sim_speed), es), (_frame(TM, speed_rpm=meas_speed), EM))
+    assert r["speed_rms_rpm"] == pytest.approx(math.sqrt(16.0 / n), rel=ROUND_OFF)
+
+
+def test_measured_comparison_units_and_time_base():
+    """A trace in SI: the comparison frame is on the simulation's time axis (t - t_cam0), the
+    wrap is the counter minus its value at contact, in deg; speed in rpm, height in mm."""
+    from capper_tune.identify.align import Alignment
+    from capper_tune.identify.metrics import measured_comparison
+    from capper_tune.io.trace import FRAME_COLUMNS, Trace
+
+    t = np.arange(500) * 1e-3
+    f = pd.DataFrame({c: np.zeros_like(t) for c in FRAME_COLUMNS})
+    f["time_s"] = t
+    f["rot_angle_rad"] = 2.0 + 3.0 * t
+    f["rot_speed_rad_s"] = np.full_like(t, 2 * math.pi)  # 60 rpm
+    f["height_m"] = 0.1 - 0.01 * t
+    f["rot_torque_Nm"] = 0.5 + t
+    tr = Trace(path=None, test=None, meta={}, frame=f, channels={})
+    al = Alignment(t_cam0_s=0.1, t_rot_start_s=0.15, t_contact_s=0.2, angle_offset_rad=2.3, engagement_angle_rad=0.2,
+                   t_engage_s=0.25, t_slowing_s=0.3, slowing_torque_measured_Nm=0.6, t_stop_s=0.4, final_wrap_angle_rad=math.pi,
+                   closure_time_s=0.1, closure_torque_Nm=1.8)
+    cf, ev = measured_comparison(tr, al)
+    np.testing.assert_allclose(cf["t_s"], t - 0.1, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(cf["wrap_deg"], np.degrees(3.0 * t - 0.3), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(cf["speed_rpm"], 60.0, rtol=1e-12)
+    np.testing.assert_allclose(cf["height_mm"], 100.0 - 10.0 * t, rtol=1e-12)
+    np.testing.assert_array_equal(cf["torque_Nm"], f["rot_torque_Nm"])
+    assert ev == Events(pytest.approx(0.05), pytest.approx(0.1), pytest.approx(0.2), pytest.approx(0.3), pytest.approx(180.0))
+
+
+def test_sim_comparison_units_match_the_result_frame(sim6):
+    cf, ev = sim_comparison(sim6)
+    fr = sim6.frame
+    np.testing.assert_allclose(cf["speed_rpm"], fr["head_speed_meas_rpm"], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(cf["height_mm"], fr["head_height_mm"], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(cf["torque_Nm"], fr["rot_torque_Nm"], rtol=1e-12, atol=1e-12)
+    # events: rotation start from the recipe (cam angle / cam speed), the rest from the summary
+    rc = sim6.config.recipe
+    assert ev.t_rot_start_s == pytest.approx(rc.rotation_start_cam_deg / rc.cam_speed_deg_s, rel=1e-12)
+    assert ev.closure_time_ms == pytest.approx(sim6.summary["closure_time_ms"], rel=1e-9)
