@@ -27,22 +27,50 @@ CASES = {
 }
 
 
+#: margins the acceptance rule (evidence >= 0.25, dBIC <= -10) does not imply, each from a
+#: measured spread (seed 3 unless stated; runs of 5-15 min each on the shared 2-core machine):
+#: the planted effect's evidence beats the runner-up's by EVIDENCE_MARGIN (measured margins:
+#: viscous 0.29 over Coulomb); the effect's parameters within PARAM_REL of the planted
+#: values (viscous measured -1.1 %); the reference sample's alpha within ALPHA_REL of its TRUE
+#: alpha (truth.json, per test; measured +0.45 % viscous, +1.2 % null) -- the issue's 3 %;
+#: the slowing torque within SLOW_ABS of the true one (the fit test's 0.02 Nm).
+EVIDENCE_MARGIN = 0.15
+PARAM_REL = 0.30
+ALPHA_REL = 0.03
+SLOW_ABS = 0.02
+REF = 3  # the reference test
+
+
+def _diagnose(tmp_path, effect, params, seed=3):
+    d = tmp_path / "lab"
+    truth = generate_campaign(d, effect=effect, effect_params=params, seed=seed, n_low=5, n_high=5, model_overrides=LIKE_LAB)
+    rep = run_diagnose(
+        load_lab(d), REF, max_effects=1, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False,
+        log=lambda *a: None,
+    )
+    return truth, rep
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_diagnose_finds_nothing_on_the_null_campaign(tmp_path, seed):
+    """No planted effect, three seeds: nothing is accepted, and the base fit's alpha is the
+    reference sample's true alpha."""
+    truth, rep = _diagnose(tmp_path, None, {}, seed)
+    assert rep["accepted"] == []
+    assert rep["message"] == "no missing effect found"
+    best = max(rep["candidates"], key=lambda c: c["evidence"])
+    assert best["accepted"] is False
+    alpha_true = truth["tests"][str(REF)]["alpha"]
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
+    assert rep["final_model"]["base"]["slowing_torque_Nm"] == pytest.approx(truth["slowing_torque_true_Nm"], abs=SLOW_ABS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", [c for c in CASES if c != "null"])
 def test_diagnose_names_the_planted_effect(tmp_path, case):
     effect, params = CASES[case]
-    d = tmp_path / "lab"
-    generate_campaign(d, effect=effect, effect_params=params, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
-    lab = load_lab(d)
-    rep = run_diagnose(
-        lab, 3, max_effects=1, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
-    )
-    if effect is None:
-        assert rep["accepted"] == []
-        assert rep["message"] == "no missing effect found"
-        best = max(rep["candidates"], key=lambda c: c["evidence"])
-        assert best["accepted"] is False
-        return
+    truth, rep = _diagnose(tmp_path, effect, params)
     assert rep["accepted"] == [effect]
     acc = next(c for c in rep["candidates"] if c["accepted"])
     assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
@@ -68,7 +96,16 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
         fitted = {"delay_s": fitted["delay_s"] + fitted["filter_s"]}
     for k, v in params.items():
         assert np.isfinite(fitted[k])
-        assert 0.2 * v <= fitted[k] <= 5.0 * v, (k, fitted[k], v)
+        assert abs(fitted[k] / v - 1.0) <= PARAM_REL, (k, fitted[k], v)
+    # the planted effect wins by a margin, not by the rule alone
+    runner_up = max(c["evidence"] for c in rep["candidates"] if c["name"] != effect)
+    assert acc["evidence"] - runner_up >= EVIDENCE_MARGIN, (acc["evidence"], runner_up)
+    # with the effect added, the base parameters return to the truth: alpha to the reference
+    # sample's own (not the nominal) alpha, the slowing torque to the true one
+    alpha_true = truth["tests"][str(REF)]["alpha"]
+    assert acc["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
+    assert acc["base"]["slowing_torque_Nm"] == pytest.approx(truth["slowing_torque_true_Nm"], abs=SLOW_ABS)
 
 
 @pytest.mark.slow
@@ -76,7 +113,7 @@ def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
     """A top load and a 6 ms slowing latency together: the first round names the top load
     (the larger drop), the second the latency, and alpha returns to the planted value."""
     d = tmp_path / "lab"
-    generate_campaign(d, effect="top_load_friction", effect_params={"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0},
+    truth = generate_campaign(d, effect="top_load_friction", effect_params={"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0},
                       also={"slowing_latency": {"delay_s": 0.006}}, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
     rep = run_diagnose(
         load_lab(d), 3, max_effects=2, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
@@ -87,7 +124,8 @@ def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
         assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
     lat = rep["final_model"]["effects"]["slowing_latency"]
     assert 0.5 * 0.006 <= lat["delay_s"] + lat["filter_s"] <= 2.0 * 0.006, lat
-    assert rep["final_model"]["base"]["alpha"] == pytest.approx(1.15, rel=0.05)
+    # the reference sample's TRUE alpha (truth.json), not the nominal 1.15
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(truth["tests"][str(REF)]["alpha"], rel=ALPHA_REL)
     s = rep["summary"]["all"]
     assert s["after"]["torque_angle_rms_Nm"] < 0.6 * s["before"]["torque_angle_rms_Nm"]
     assert s["after"]["closure_time_error_ms"] < 0.5 * s["before"]["closure_time_error_ms"]

@@ -252,3 +252,33 @@ def test_report_closest_fallback_when_no_recipe_is_robust():
     # the NaN statistics of recipe 3 (no run returned) are JSON nulls, not NaN
     r3 = rb["closest"][3]
     assert r3["closure_torque_Nm"]["mean"] is None and r3["objectives"]["torque_error_Nm"] == pytest.approx(1.7, rel=EPS)
+
+
+def test_angle_spread_of_two_draws_is_half_their_difference():
+    two = {r: (c, d[:2]) for r, (c, d) in RECIPES.items()}
+    s = recipe_stats(_frame(two), _spec(samples=2)).set_index("recipe")["obj_angle_spread_deg"]
+    assert s[0] == pytest.approx(1.0, rel=EPS)  # 100, 102: population sd 1 (ddof 1 would give sqrt 2)
+    assert s[4] == pytest.approx(5.0, rel=EPS)  # 100, 110
+    assert s[2] == 360.0  # one of two stopped
+
+
+def test_report_top_cut_source_and_bookkeeping():
+    many = {r: (180.0 + r, RECIPES[0][1]) for r in range(12)}  # 12 robust recipes, cycle times equal
+    f, spec = _frame(many), _spec()
+    rec = recipe_stats(f, spec)
+    rep = sweep_report(_result(_with_fronts(rec, [0], [0]), f, spec))
+    assert rep["robust_best"]["count"] == 12
+    assert [r["recipe"] for r in rep["robust_best"]["recipes"]] == list(range(10))  # the default top 10, stable order
+    assert rep["spec_file"] == "(bundled default)"  # a spec built in code has no file
+    assert rep["draws"]["common_random_numbers"] is True  # every recipe saw the same draws
+    assert rep["study"] == {"name": "s", "trials": 12, "directions": ["torque_error_Nm", "cycle_time_s", "angle_spread_deg"]}
+
+
+def test_report_of_an_empty_sweep():
+    f = _frame().iloc[:0]
+    spec = _spec()
+    rec = recipe_stats(_frame(), spec).iloc[:0]
+    rep = sweep_report(_result(_with_fronts(rec, [], []), f, spec))
+    assert rep["counts"]["runs"] == 0 and rep["counts"]["errored_runs"] == 0 and rep["counts"]["failed_runs"] == 0
+    assert rep["robust_best"]["count"] == 0 and rep["robust_best"]["closest"] == []
+    assert rep["pareto_front"]["recipes"] == []
