@@ -6,15 +6,18 @@
 For each mutable point of the modules' source (arithmetic and comparison operators, boolean
 operators, unary minus and ``not``, number and boolean constants, ``min``/``max`` and
 ``np.minimum``/``np.maximum`` swaps), one mutant is made: the mutated module source is
-compiled and the code objects of its functions are swapped into the loaded functions
-(``__code__``, so names the tests imported see the mutant too), changed module-level
+compiled and the code objects and defaults of its functions are swapped into the loaded
+functions (``__code__``, ``__defaults__``, so names the tests imported see the mutant too), changed module-level
 constants are set; then the tests run in-process (``pytest -x``). A mutant is killed when
 a test fails or errors (or it times out), and survives when they all pass. Docstrings,
 annotations, ``__all__`` and error messages (strings) are not mutated.
 
-mutmut 3 was tried first: it runs the tests from a copy of the source tree in ``mutants/``
-and needs the compiled extension and the data files there too, which this layout (a maturin
-extension inside the package) does not give without build changes.
+mutmut 3.10 was tried first (``[tool.mutmut]`` in a scratch copy's pyproject, the package and
+the tests in ``also_copy``): it generates the mutants but then stops with "could not find any
+test case for any mutant", because it names the mutated module after its path
+(``python.capper_tune...``; it strips only a ``src/`` prefix), so the trampolines never match
+the ``capper_tune`` the tests import. This layout (``python/`` as the source root, for
+maturin) would need moving the package.
 """
 
 from __future__ import annotations
@@ -161,7 +164,7 @@ def run(modules: list[str], tests: list[str], timeout: int) -> dict:
         src = Path(mod.__file__).read_text()
         tree = ast.parse(src)
         orig_funcs = _functions(vars(mod), modname)
-        orig_code = {k: f.__code__ for k, f in orig_funcs.items()}
+        orig_code = {k: (f.__code__, f.__defaults__, f.__kwdefaults__) for k, f in orig_funcs.items()}
         orig_vals = {k: v for k, v in vars(mod).items() if not k.startswith("__")}
         for index, kind, desc in mutation_points(tree):
             mt = mutate(tree, index, kind)
@@ -175,10 +178,11 @@ def run(modules: list[str], tests: list[str], timeout: int) -> dict:
             changed = []
             for k, f in orig_funcs.items():
                 nf = new_funcs.get(k)
-                if nf is not None and nf.__code__.co_code + repr(nf.__code__.co_consts).encode() != \
-                        f.__code__.co_code + repr(f.__code__.co_consts).encode():
+                # code objects compare by value (bytecode, constants, names, nested code)
+                if nf is not None and (nf.__code__ != f.__code__ or repr(nf.__defaults__) != repr(f.__defaults__)
+                                       or repr(nf.__kwdefaults__) != repr(f.__kwdefaults__)):
                     if nf.__code__.co_freevars == f.__code__.co_freevars:
-                        f.__code__ = nf.__code__
+                        f.__code__, f.__defaults__, f.__kwdefaults__ = nf.__code__, nf.__defaults__, nf.__kwdefaults__
                         changed.append(k)
             consts = []
             for k, v in ns.items():
@@ -204,7 +208,8 @@ def run(modules: list[str], tests: list[str], timeout: int) -> dict:
             finally:
                 signal.alarm(0)
                 for k in changed:
-                    orig_funcs[k].__code__ = orig_code[k]
+                    fn = orig_funcs[k]
+                    fn.__code__, fn.__defaults__, fn.__kwdefaults__ = orig_code[k]
                 for k in consts:
                     setattr(mod, k, orig_vals[k])
             results.append({"module": modname, "mutant": desc, "status": status, "by": by, "in": changed + consts})
