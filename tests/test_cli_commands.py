@@ -32,13 +32,36 @@ SUMMARY_PRINTED = ("final_wrap_angle_deg", "closure_time_ms", "closure_torque_Nm
                    "cycle_time_s", "peak_rot_torque_Nm", "peak_vert_torque_Nm", "max_vert_error_capping_mm")
 
 
-def _cli(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+def _env() -> dict[str, str]:
     env = dict(os.environ)
     src = str(Path(ct.__file__).resolve().parents[1])  # the checkout under test
     env["PYTHONPATH"] = os.pathsep.join([src, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
     env["MPLBACKEND"] = "Agg"
-    return subprocess.run([sys.executable, "-m", "capper_tune.cli", *args], cwd=cwd, env=env, capture_output=True,
+    return env
+
+
+def _cli(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "capper_tune.cli", *args], cwd=cwd, env=_env(), capture_output=True,
                           text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path]]:
+    """The three simulate commands, started at once (their start-up dominates; both cores)."""
+    cmds: dict[str, list[str]] = {
+        "csv": ["simulate", "--test", "6", "--out", "o/trace.csv", "--summary", "o/summary.json", "--plot", "o/plot.png"],
+        "switching": ["simulate", "--test", "6", "--fidelity", "switching", "--out", "t.parquet", "--summary", "s.json"],
+        "weak": ["simulate", "--config", "weak.toml", "--summary", "s.json"],
+    }
+    dirs = {k: tmp_path_factory.mktemp(k) for k in cmds}
+    _config(dirs["weak"] / "weak.toml", "alpha = 0.05")
+    procs = {k: subprocess.Popen([sys.executable, "-m", "capper_tune.cli", *a], cwd=dirs[k], env=_env(), stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True) for k, a in cmds.items()}
+    out = {}
+    for k, p in procs.items():
+        so, se = p.communicate(timeout=600)
+        out[k] = (subprocess.CompletedProcess(p.args, p.returncode, so, se), dirs[k])
+    return out
 
 
 def _strict_json(text: str) -> dict:
@@ -68,8 +91,8 @@ def test_python_m_cli_runs_the_cli(tmp_path):
     assert "usage:" in r.stdout and "simulate" in r.stdout and "diagnose" in r.stdout
 
 
-def test_simulate_writes_csv_summary_and_png(tmp_path, lab):
-    r = _cli("simulate", "--test", "6", "--out", "o/trace.csv", "--summary", "o/summary.json", "--plot", "o/plot.png", cwd=tmp_path)
+def test_simulate_writes_csv_summary_and_png(runs, lab):
+    r, tmp_path = runs["csv"]
     assert r.returncode == 0, r.stderr
     assert r.stderr == ""
     for what, p in (("trace", "o/trace.csv"), ("summary", "o/summary.json"), ("plot", "o/plot.png")):
@@ -108,8 +131,8 @@ def test_simulate_writes_csv_summary_and_png(tmp_path, lab):
         assert (np.abs(rgb - c).max(axis=2) < 0.05).sum() > 2000, c  # six/three panels draw in it
 
 
-def test_simulate_parquet_and_switching(tmp_path, lab):
-    r = _cli("simulate", "--test", "6", "--fidelity", "switching", "--out", "t.parquet", "--summary", "s.json", cwd=tmp_path)
+def test_simulate_parquet_and_switching(runs, lab):
+    r, tmp_path = runs["switching"]
     assert r.returncode == 0, r.stderr
     assert "[switching]" in r.stdout and "wrote trace: t.parquet" in r.stdout
     want = ct.simulate(ct.config_for_test(lab, 6), fidelity="switching")
@@ -135,11 +158,11 @@ def _config(path: Path, extra_cap: str) -> Path:
     return path
 
 
-def test_simulate_summary_of_a_run_that_never_stops_has_nulls(tmp_path):
+def test_simulate_summary_of_a_run_that_never_stops_has_nulls(runs):
     """alpha 0.05: the thread's torque never reaches the stall, so the stop and everything
     timed from it are NaN in the API and null in the JSON."""
-    cfg = _config(tmp_path / "weak.toml", "alpha = 0.05")
-    r = _cli("simulate", "--config", str(cfg), "--summary", "s.json", cwd=tmp_path)
+    r, tmp_path = runs["weak"]
+    cfg = tmp_path / "weak.toml"
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "s.json").read_text()
     assert "NaN" not in text
