@@ -41,7 +41,7 @@ def _case(cfg, planted: dict) -> Case:
 # the sensor's speed (with its disturbance) for omega. Measured errors on these runs:
 # b +0.4 %, T_c +0.6 %, periodic amplitude +1.4 % and phase -0.045 rad (the inertia torque
 # of a periodic load is in quadrature with it), alpha -0.7 to -0.8 % in every case (also
-# with nothing planted: a bias of the regression itself, e.g. the slowing window).
+# with nothing planted: a bias of the regression itself), -1.1 % with a top load.
 # Tolerances: 5 % on the coefficients, 0.1 rad on the phase, 1.5 % on alpha.
 ALPHA_REL = 0.015
 @pytest.mark.parametrize(
@@ -67,6 +67,21 @@ def test_initial_guess_recovers_a_periodic_torque(lab, base):
     assert g is not None
     assert g["angle_periodic_torque.amplitude_Nm"] == pytest.approx(0.05, rel=0.05)
     assert math.remainder(g["angle_periodic_torque.phase_rad"] - 0.8, 2 * math.pi) == pytest.approx(0.0, abs=0.1)
+    assert g["base.alpha"] == pytest.approx(cfg.cap.alpha, rel=ALPHA_REL)
+
+
+def test_initial_guess_recovers_a_planted_top_load(lab, base):
+    """The top load's force is read off the vertical torque (F loads the screw with s F), then
+    mu_r off the spindle torque. Measured: F0 and k within 0.01 %, mu_r -0.3 %, alpha -1.1 %.
+    Tolerances: 1 % on F0 and k (noise-free; the screw's own inertia term is neglected), 5 %
+    on mu_r, ALPHA_REL on alpha."""
+    cfg, res = base
+    planted = {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}
+    g = initial_guess(_case(cfg, {"top_load_friction": planted}), res, lab, "top_load_friction", {})
+    assert g is not None
+    assert g["top_load_friction.preload_N"] == pytest.approx(60.0, rel=0.01)
+    assert g["top_load_friction.stiffness_N_per_m"] == pytest.approx(3.0e4, rel=0.01)
+    assert g["top_load_friction.mu_r_m"] == pytest.approx(2.0e-3, rel=0.05)
     assert g["base.alpha"] == pytest.approx(cfg.cap.alpha, rel=ALPHA_REL)
 
 
