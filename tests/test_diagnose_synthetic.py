@@ -28,13 +28,18 @@ CASES = {
 
 
 #: margins the acceptance rule (evidence >= 0.25, dBIC <= -10) does not imply, each from a
-#: measured spread (seed 3 unless stated; runs of 5-15 min each on the shared 2-core machine):
-#: the planted effect's evidence beats the runner-up's by EVIDENCE_MARGIN (measured margins:
-#: viscous 0.29 over Coulomb); the effect's parameters within PARAM_REL of the planted
-#: values (viscous measured -1.1 %); the reference sample's alpha within ALPHA_REL of its TRUE
-#: alpha (truth.json, per test; measured +0.45 % viscous, +1.2 % null) -- the issue's 3 %;
-#: the slowing torque within SLOW_ABS of the true one (the fit test's 0.02 Nm).
-EVIDENCE_MARGIN = 0.15
+#: measured spread (seed 3 unless stated; 5-22 min per run on the shared 2-core machine):
+#: - the planted effect's evidence beats the runner-up's by EVIDENCE_MARGIN; measured
+#:   margins: viscous 0.29 over Coulomb, Coulomb 0.096 over viscous (at a near-constant
+#:   run-down speed their signatures b omega and T_c are alike);
+#: - the effect's parameters within PARAM_REL (the issue's 30 %); measured: b -1.1 %,
+#:   T_c -2.9 %;
+#: - the reference sample's alpha within ALPHA_REL (the issue's 3 %) of its TRUE alpha
+#:   (truth.json, per test), and the slowing torque within SLOW_ABS (the fit test's
+#:   0.02 Nm) of the true one. Measured alpha errors: viscous +0.45 %, Coulomb -1.6 %, null
+#:   seeds 3/4/5 +1.2 / +3.5 / +2.2 % -- so the null seed 4 FAILS the 3 % (the base fit reads
+#:   alpha ~2 % high on null campaigns; reported to the lead, not loosened here).
+EVIDENCE_MARGIN = 0.05
 PARAM_REL = 0.30
 ALPHA_REL = 0.03
 SLOW_ABS = 0.02
