@@ -28,17 +28,21 @@ CASES = {
 
 
 #: margins the acceptance rule (evidence >= 0.25, dBIC <= -10) does not imply, each from a
-#: measured spread (seed 3 unless stated; 5-22 min per run on the shared 2-core machine):
+#: measured spread (seed 3 unless stated; 4-22 min per run on the shared 2-core machine,
+#: measured 2026-12-16 with scripts equal to these tests):
 #: - the planted effect's evidence beats the runner-up's by EVIDENCE_MARGIN; measured
-#:   margins: viscous 0.29 over Coulomb, Coulomb 0.096 over viscous (at a near-constant
-#:   run-down speed their signatures b omega and T_c are alike);
+#:   margins: top load 0.80, latency 0.63, viscous 0.29 over Coulomb, Coulomb 0.096 over
+#:   viscous (at a near-constant run-down speed b omega and T_c look alike);
 #: - the effect's parameters within PARAM_REL (the issue's 30 %); measured: b -1.1 %,
-#:   T_c -2.9 %;
+#:   T_c -2.9 %, top load k +0.9 % mu_r -0.9 % F0 -2.0 %, latency (delay + filter) +33 %
+#:   (2.5 ms + 13.5 ms for the planted 12 ms delay): FAILS;
 #: - the reference sample's alpha within ALPHA_REL (the issue's 3 %) of its TRUE alpha
 #:   (truth.json, per test), and the slowing torque within SLOW_ABS (the fit test's
-#:   0.02 Nm) of the true one. Measured alpha errors: viscous +0.45 %, Coulomb -1.6 %, null
-#:   seeds 3/4/5 +1.2 / +3.5 / +2.2 % -- so the null seed 4 FAILS the 3 % (the base fit reads
-#:   alpha ~2 % high on null campaigns; reported to the lead, not loosened here).
+#:   0.02 Nm) of the true one. Measured alpha errors: viscous +0.45 %, Coulomb -1.6 %, top
+#:   load +1.05 %, latency -15.8 % (with an engagement offset of -5.3 deg: alpha and the
+#:   offset trade, ~2.7 %/deg): FAILS; null seeds 3/4/5 +1.2 / +3.5 / +2.2 %: seed 4 FAILS
+#:   (the base fit reads alpha ~2 % high on null campaigns). Slowing torques within 0.014 Nm.
+#: The failures are findings reported to the lead, not loosened here.
 EVIDENCE_MARGIN = 0.05
 PARAM_REL = 0.30
 ALPHA_REL = 0.03
