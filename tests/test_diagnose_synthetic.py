@@ -120,7 +120,8 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
 @pytest.mark.slow
 def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
     """A top load and a 6 ms slowing latency together: the first round names the top load
-    (the larger drop), the second the latency, and alpha returns to the planted value."""
+    (the larger drop), the second the latency, both of the planted size, and alpha returns
+    to the reference sample's true value. Measured: 333 s."""
     d = tmp_path / "lab"
     truth = generate_campaign(d, effect="top_load_friction", effect_params={"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0},
                       also={"slowing_latency": {"delay_s": 0.006}}, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
@@ -131,8 +132,13 @@ def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
     for rnd in (1, 2):
         acc = next(c for c in rep["candidates"] if c["accepted"] and c["round"] == rnd)
         assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
+    # measured (seed 3): total lag 6.76 ms (+13 %), alpha +0.94 %, top load F0 -4 %, but k -61 %
+    # and mu_r +61 % (they trade: the spindle sees mu_r k, the screw k): k and mu_r FAIL the 30 %
     lat = rep["final_model"]["effects"]["slowing_latency"]
-    assert 0.5 * 0.006 <= lat["delay_s"] + lat["filter_s"] <= 2.0 * 0.006, lat
+    assert abs((lat["delay_s"] + lat["filter_s"]) / 0.006 - 1.0) <= PARAM_REL, lat
+    top = rep["final_model"]["effects"]["top_load_friction"]
+    for k, v in {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}.items():
+        assert abs(top[k] / v - 1.0) <= PARAM_REL, (k, top[k], v)
     # the reference sample's TRUE alpha (truth.json), not the nominal 1.15
     assert rep["final_model"]["base"]["alpha"] == pytest.approx(truth["tests"][str(REF)]["alpha"], rel=ALPHA_REL)
     s = rep["summary"]["all"]
