@@ -27,22 +27,59 @@ CASES = {
 }
 
 
+#: margins the acceptance rule (evidence >= 0.25, dBIC <= -10) does not imply, each from a
+#: measured spread (seed 3 unless stated; 4-22 min per run on the shared 2-core machine,
+#: measured 2026-12-16 with scripts equal to these tests):
+#: - the planted effect's evidence beats the runner-up's by EVIDENCE_MARGIN; measured
+#:   margins: top load 0.80, latency 0.63, viscous 0.29 over Coulomb, Coulomb 0.096 over
+#:   viscous (at a near-constant run-down speed b omega and T_c look alike);
+#: - the effect's parameters within PARAM_REL (the issue's 30 %); measured: b -1.1 %,
+#:   T_c -2.9 %, top load k +0.9 % mu_r -0.9 % F0 -2.0 %, latency (delay + filter) +33 %
+#:   (2.5 ms + 13.5 ms for the planted 12 ms delay): FAILS;
+#: - the reference sample's alpha within ALPHA_REL (the issue's 3 %) of its TRUE alpha
+#:   (truth.json, per test), and the slowing torque within SLOW_ABS (the fit test's
+#:   0.02 Nm) of the true one. Measured alpha errors: viscous +0.45 %, Coulomb -1.6 %, top
+#:   load +1.05 %, latency -15.8 % (with an engagement offset of -5.3 deg: alpha and the
+#:   offset trade, ~2.7 %/deg): FAILS; null seeds 3/4/5 +1.2 / +3.5 / +2.2 %: seed 4 FAILS
+#:   (the base fit reads alpha ~2 % high on null campaigns). Slowing torques within 0.014 Nm.
+#: The failures are findings reported to the lead, not loosened here.
+EVIDENCE_MARGIN = 0.05
+PARAM_REL = 0.30
+ALPHA_REL = 0.03
+SLOW_ABS = 0.02
+REF = 3  # the reference test
+
+
+def _diagnose(tmp_path, effect, params, seed=3):
+    d = tmp_path / "lab"
+    truth = generate_campaign(d, effect=effect, effect_params=params, seed=seed, n_low=5, n_high=5, model_overrides=LIKE_LAB)
+    rep = run_diagnose(
+        load_lab(d), REF, max_effects=1, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False,
+        log=lambda *a: None,
+    )
+    return truth, rep
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_diagnose_finds_nothing_on_the_null_campaign(tmp_path, seed):
+    """No planted effect, three seeds: nothing is accepted, and the base fit's alpha is the
+    reference sample's true alpha."""
+    truth, rep = _diagnose(tmp_path, None, {}, seed)
+    assert rep["accepted"] == []
+    assert rep["message"] == "no missing effect found"
+    best = max(rep["candidates"], key=lambda c: c["evidence"])
+    assert best["accepted"] is False
+    alpha_true = truth["tests"][str(REF)]["alpha"]
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
+    assert rep["final_model"]["base"]["slowing_torque_Nm"] == pytest.approx(truth["slowing_torque_true_Nm"], abs=SLOW_ABS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", [c for c in CASES if c != "null"])
 def test_diagnose_names_the_planted_effect(tmp_path, case):
     effect, params = CASES[case]
-    d = tmp_path / "lab"
-    generate_campaign(d, effect=effect, effect_params=params, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
-    lab = load_lab(d)
-    rep = run_diagnose(
-        lab, 3, max_effects=1, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
-    )
-    if effect is None:
-        assert rep["accepted"] == []
-        assert rep["message"] == "no missing effect found"
-        best = max(rep["candidates"], key=lambda c: c["evidence"])
-        assert best["accepted"] is False
-        return
+    truth, rep = _diagnose(tmp_path, effect, params)
     assert rep["accepted"] == [effect]
     acc = next(c for c in rep["candidates"] if c["accepted"])
     assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
@@ -68,15 +105,25 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
         fitted = {"delay_s": fitted["delay_s"] + fitted["filter_s"]}
     for k, v in params.items():
         assert np.isfinite(fitted[k])
-        assert 0.2 * v <= fitted[k] <= 5.0 * v, (k, fitted[k], v)
+        assert abs(fitted[k] / v - 1.0) <= PARAM_REL, (k, fitted[k], v)
+    # the planted effect wins by a margin, not by the rule alone
+    runner_up = max(c["evidence"] for c in rep["candidates"] if c["name"] != effect)
+    assert acc["evidence"] - runner_up >= EVIDENCE_MARGIN, (acc["evidence"], runner_up)
+    # with the effect added, the base parameters return to the truth: alpha to the reference
+    # sample's own (not the nominal) alpha, the slowing torque to the true one
+    alpha_true = truth["tests"][str(REF)]["alpha"]
+    assert acc["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
+    assert acc["base"]["slowing_torque_Nm"] == pytest.approx(truth["slowing_torque_true_Nm"], abs=SLOW_ABS)
 
 
 @pytest.mark.slow
 def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
     """A top load and a 6 ms slowing latency together: the first round names the top load
-    (the larger drop), the second the latency, and alpha returns to the planted value."""
+    (the larger drop), the second the latency, both of the planted size, and alpha returns
+    to the reference sample's true value. Measured: 333 s."""
     d = tmp_path / "lab"
-    generate_campaign(d, effect="top_load_friction", effect_params={"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0},
+    truth = generate_campaign(d, effect="top_load_friction", effect_params={"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0},
                       also={"slowing_latency": {"delay_s": 0.006}}, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
     rep = run_diagnose(
         load_lab(d), 3, max_effects=2, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
@@ -85,9 +132,15 @@ def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
     for rnd in (1, 2):
         acc = next(c for c in rep["candidates"] if c["accepted"] and c["round"] == rnd)
         assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
+    # measured (seed 3): total lag 6.76 ms (+13 %), alpha +0.94 %, top load F0 -4 %, but k -61 %
+    # and mu_r +61 % (they trade: the spindle sees mu_r k, the screw k): k and mu_r FAIL the 30 %
     lat = rep["final_model"]["effects"]["slowing_latency"]
-    assert 0.5 * 0.006 <= lat["delay_s"] + lat["filter_s"] <= 2.0 * 0.006, lat
-    assert rep["final_model"]["base"]["alpha"] == pytest.approx(1.15, rel=0.05)
+    assert abs((lat["delay_s"] + lat["filter_s"]) / 0.006 - 1.0) <= PARAM_REL, lat
+    top = rep["final_model"]["effects"]["top_load_friction"]
+    for k, v in {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}.items():
+        assert abs(top[k] / v - 1.0) <= PARAM_REL, (k, top[k], v)
+    # the reference sample's TRUE alpha (truth.json), not the nominal 1.15
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(truth["tests"][str(REF)]["alpha"], rel=ALPHA_REL)
     s = rep["summary"]["all"]
     assert s["after"]["torque_angle_rms_Nm"] < 0.6 * s["before"]["torque_angle_rms_Nm"]
     assert s["after"]["closure_time_error_ms"] < 0.5 * s["before"]["closure_time_error_ms"]
