@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Doc", "diagnose_doc", "fit_doc", "sweep_doc"]
+__all__ = ["Doc", "campaign_doc", "diagnose_doc", "fit_doc", "sweep_doc"]
 
 #: before/after metrics: key -> label
 METRIC_LABELS = {
@@ -145,6 +145,39 @@ def fit_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
         _before_after(doc, rep["summary"], "before (nominal) / after (fitted), all tests")
         _reference(doc, rep.get("reference_check"))
         _per_test(doc, rep.get("tests"))
+    if plots_note:
+        doc.p(plots_note)
+    return doc
+
+
+def campaign_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
+    """The campaign fit's summary from its report (``capper-tune fit --tests SPEC``)."""
+    fm, st, cv = rep["final_model"], rep["study"], rep["cv"]
+    doc = Doc(f"campaign fit on tests {rep['tests_spec']}")
+    doc.p(f"Tests fitted: {', '.join(str(t) for t in rep['tests_fitted'])}"
+          + (f"; left out: {', '.join(f'{k} ({v})' for k, v in rep['left_out'].items())}" if rep.get("left_out") else "")
+          + f". Study `{st['name']}`, {st['trials_per_fit']} trials per fit ({st['sampler']}). Every machine parameter is "
+          "shared by the tests; each cap sample has its own alpha from a population whose mean and spread are estimated.")
+    doc.h("shared parameters and population (95 % intervals)")
+    doc.table(["parameter", "value", "lo95", "hi95", "identifiable"],
+              [[k, u["value"], u["lo95"], u["hi95"], u["identifiable"]] for k, u in rep["uncertainty"].items()]
+              + [["population.alpha_sd", fm["population"]["alpha_sd"], None, None, None]])
+    doc.p(f"Intervals: {rep['method']['intervals_shared']}.")
+    doc.h(f"cross-validation ({cv['folds']} folds by test)")
+    doc.p(f"Typical held-out loss: before (nominal) {fmt(cv['heldout_loss_before'])}, after {fmt(cv['heldout_loss_after'])}; "
+          "each test predicted by the fold that did not see it, at the population's mean alpha.")
+    _before_after(doc, {s: {"before": v["before"], "after": v["after"]} for s, v in rep["summary"].items()},
+                  "before (nominal) / after (cross-validated), per series")
+    doc.h("predictions with 90 % intervals")
+    doc.p(f"Interval: {rep['method']['interval90']}. Coverage: "
+          + "; ".join(f"{k} {fmt(None if c['coverage'] is None else 100 * c['coverage'], 3)} % of {c['n']} tests "
+                      f"(mean width {fmt(c['mean_width'], 3)})" for k, c in rep["interval_coverage"].items()) + ".")
+    rows = []
+    for r in rep["tests"]:
+        fa, ct = r["interval90"]["final_wrap_angle_deg"], r["interval90"]["closure_time_ms"]
+        rows.append([r["test"], r["series"], r["fold"], r["alpha"], r["measured"]["final_wrap_angle_deg"], f"[{fmt(fa[0])}, {fmt(fa[1])}]",
+                     r["measured"]["closure_time_ms"], f"[{fmt(ct[0])}, {fmt(ct[1])}]"])
+    doc.table(["test", "series", "fold", "alpha_i", "final angle [deg]", "90 % interval", "closure time [ms]", "90 % interval"], rows)
     if plots_note:
         doc.p(plots_note)
     return doc

@@ -10,9 +10,11 @@ import json
 import math
 import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import optuna
 
 from capper_tune.errors import InputError
 from capper_tune.identify.campaign import (
@@ -39,7 +41,8 @@ from capper_tune.identify.cases import (
 from capper_tune.identify.metrics import METRICS
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import Lab, load_lab
-from capper_tune.paths import check_output, check_study_name
+from capper_tune.paths import check_output, check_study_name, default_storage
+from capper_tune.publish import artifact_dir
 from capper_tune.twin.sim import SimResult, simulate_batch
 
 __all__ = ["campaign_command", "predict_heldout", "run_campaign"]
@@ -252,12 +255,63 @@ def _print_table(rep: Mapping[str, Any]) -> None:
             print(f" 90 % interval of {k}: coverage {100 * c['coverage']:.0f} % of {c['n']} tests, mean width {c['mean_width']:.2f}")
 
 
+def campaign_plots(rep: Mapping[str, Any], outdir: Path) -> list[Path]:
+    """What a person looks at: per test, the measured final angle and closure time against
+    the cross-validated prediction and its 90 % interval; each sample's alpha against the
+    population."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from capper_tune.plots import save_figure
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    rows = rep["tests"]
+    x = np.arange(len(rows))
+    labels = [str(r["test"]) for r in rows]
+    fig, axs = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    for ax, key, unit in ((axs[0], "final_wrap_angle_deg", "final wrap angle [deg]"), (axs[1], "closure_time_ms", "closure time [ms]")):
+        lo = np.array([np.nan if r["interval90"][key][0] is None else r["interval90"][key][0] for r in rows], float)
+        hi = np.array([np.nan if r["interval90"][key][1] is None else r["interval90"][key][1] for r in rows], float)
+        meas = np.array([r["measured"][key] for r in rows], float)
+        err = {"final_wrap_angle_deg": "final_angle_error_deg", "closure_time_ms": "closure_time_error_ms"}[key]
+        pred = meas + np.array([r["after"].get(err, np.nan) for r in rows], float)
+        ax.vlines(x, lo, hi, color="tab:blue", lw=6, alpha=0.35, label="twin, 90 % interval (cross-validated)")
+        ax.plot(x, pred, "o", color="tab:blue", ms=5, label="twin at the population's mean alpha")
+        ax.plot(x, meas, "kx", ms=8, label="measured")
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3)
+    axs[0].legend(loc="best")
+    axs[1].set_xticks(x, labels)
+    axs[1].set_xlabel("test")
+    fig.suptitle(f"campaign fit on tests {rep['tests_spec']}: predictions of held-out tests")
+    paths = [save_figure(fig, outdir / "predictions.png")]
+    pop = rep["final_model"]["population"]
+    fig, ax = plt.subplots(figsize=(10, 4))
+    ax.axhspan(pop["alpha_mean"] - pop["alpha_sd"], pop["alpha_mean"] + pop["alpha_sd"], color="tab:orange", alpha=0.2,
+               label="population mean +- sd")
+    ax.axhline(pop["alpha_mean"], color="tab:orange")
+    ax.plot(x, [r["alpha"] for r in rows], "o", label="sample's alpha_i")
+    ax.set_xticks(x, labels)
+    ax.set_xlabel("test")
+    ax.set_ylabel("alpha [-]")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    paths.append(save_figure(fig, outdir / "alphas.png"))
+    return paths
+
+
 def campaign_command(a: argparse.Namespace) -> int:
     """``capper-tune fit --tests SPEC``."""
     lab = load_lab(a.data)
     label = spec_label(a.tests)
     name = check_study_name(a.study or f"fit-tests-{label}")
     report_path = check_output(a.report or f"out/fit-tests-{label}/report.json", [lab.root], "--report")
+    plots_dir = Path(a.plots or report_path.parent / "plots")
+    check_output(plots_dir / "x.png", [lab.root], "--plots")
+    artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
+    check_output(artifacts / "x", [lab.root], "--artifacts")
     trials = a.trials if a.trials is not None else DEFAULT_CAMPAIGN_TRIALS
     folds = a.folds if a.folds is not None else DEFAULT_FOLDS
     rep = run_campaign(lab, a.tests, trials=trials, folds=folds, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity)
@@ -270,6 +324,15 @@ def campaign_command(a: argparse.Namespace) -> int:
     print(f"cv: {rep['cv']['folds']} folds, typical held-out loss before {rep['cv']['heldout_loss_before']:.4g}, after {rep['cv']['heldout_loss_after']:.4g}")
     print(f"studies '{name}' and '{name}-fold*of{folds}' in {a.storage or 'sqlite:///studies/capper.db'}")
     report_path.parent.mkdir(parents=True, exist_ok=True)
+    plots = campaign_plots(rep, plots_dir)
+    for p in plots:
+        print(f"wrote plot: {p}")
     report_path.write_text(json.dumps(_clean(rep), indent=2))
     print(f"wrote report: {report_path} ({rep['wall_time_s']:.0f} s)")
+    from capper_tune.publish import share
+    from capper_tune.studies import make_storage
+    from capper_tune.summary import campaign_doc
+
+    study = optuna.load_study(study_name=name, storage=make_storage(a.storage or default_storage()))
+    share(study, campaign_doc(_clean(rep)), plots, trial=study.best_trial, artifacts=artifacts, report_path=report_path)
     return 0
