@@ -1,30 +1,96 @@
-//! Batches of runs on all cores (rayon). Results keep the input order, and every run is
-//! the same computation whatever the thread count, so outputs are bit-identical.
+//! Batches of runs on all cores (rayon), several runs per core in lockstep SIMD lanes
+//! ([`crate::model::lanes`]). Results keep the input order, and every run is the same
+//! computation whatever the thread count, the lanes and the grouping, so outputs are
+//! bit-identical.
 
 use crate::error::{CoreError, CoreResult};
+use crate::model::lanes::{lane_chunks, simulate_lanes};
 use crate::model::{
-    contact_groups, simulate, simulate_group, Fidelity, RunInputs, SimOutput, Summary,
+    contact_groups, simulate, simulate_group, simulate_group_lanes, Fidelity, RunInputs, SimOutput,
+    Summary, LANES,
 };
 use rayon::prelude::*;
 
-/// Runs every input with `threads` worker threads (None: all cores).
+/// How many runs go in lockstep: `None` (automatic: [`LANES`]), `Some(1)` (the scalar
+/// path, one run at a time) or `Some(LANES)`; anything else is an error.
+pub fn check_lanes(lanes: Option<usize>) -> CoreResult<usize> {
+    match lanes {
+        None => Ok(LANES),
+        Some(1) => Ok(1),
+        Some(k) if k == LANES => Ok(LANES),
+        Some(k) => Err(CoreError::invalid(
+            "lanes",
+            k as f64,
+            &format!("must be None, 1 or {LANES}"),
+        )),
+    }
+}
+
+/// Runs every input with `threads` worker threads (None: all cores), in lockstep lanes
+/// where runs allow it ([`simulate_batch_lanes`] with `lanes = None`).
 pub fn simulate_batch(
     inputs: &[RunInputs],
     fidelity: Fidelity,
     threads: Option<usize>,
 ) -> Vec<CoreResult<SimOutput>> {
+    inputs_results(
+        simulate_batch_lanes(inputs, fidelity, threads, None),
+        inputs,
+    )
+}
+
+/// A lanes error for the whole call becomes every run's error.
+fn inputs_results<T>(
+    r: CoreResult<Vec<CoreResult<T>>>,
+    inputs: &[RunInputs],
+) -> Vec<CoreResult<T>> {
+    r.unwrap_or_else(|e| inputs.iter().map(|_| Err(e.clone())).collect())
+}
+
+/// [`simulate_batch`] with the lane count chosen ([`check_lanes`]): runs that share a
+/// lane key (fidelity, resistant-torque path, step, output interval) go in lockstep
+/// chunks of [`LANES`], the others one at a time. Results are bit-identical to
+/// `lanes = Some(1)` (but `wall_time_s`, a chunk's time loop divided among its runs).
+pub fn simulate_batch_lanes(
+    inputs: &[RunInputs],
+    fidelity: Fidelity,
+    threads: Option<usize>,
+    lanes: Option<usize>,
+) -> CoreResult<Vec<CoreResult<SimOutput>>> {
+    let lanes = check_lanes(lanes)?;
+    let refs: Vec<&RunInputs> = inputs.iter().collect();
+    let chunks = lane_chunks(&refs, lanes);
     let work = || {
-        inputs
+        if lanes == 1 {
+            return inputs
+                .par_iter()
+                .map(|inp| simulate(inp, fidelity))
+                .collect::<Vec<_>>();
+        }
+        let done: Vec<(Vec<usize>, Vec<CoreResult<SimOutput>>)> = chunks
             .par_iter()
-            .map(|inp| simulate(inp, fidelity))
-            .collect::<Vec<_>>()
+            .map(|c| {
+                let chunk: Vec<&RunInputs> = c.iter().map(|&i| refs[i]).collect();
+                (c.clone(), simulate_lanes(&chunk, fidelity, false))
+            })
+            .collect();
+        let mut out: Vec<Option<CoreResult<SimOutput>>> = inputs.iter().map(|_| None).collect();
+        for (idx, rs) in done {
+            for (i, r) in idx.into_iter().zip(rs) {
+                out[i] = Some(r);
+            }
+        }
+        out.into_iter()
+            .zip(inputs)
+            .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity)))
+            .collect()
     };
     match rayon::ThreadPoolBuilder::new()
         .num_threads(threads.unwrap_or(0))
         .build()
     {
-        Ok(pool) => pool.install(work),
-        Err(_) => inputs.iter().map(|inp| simulate(inp, fidelity)).collect(),
+        Ok(pool) => Ok(pool.install(work)),
+        Err(_) => Ok(inputs.iter().map(|inp| simulate(inp, fidelity)).collect()),
     }
 }
 
@@ -47,6 +113,23 @@ pub fn simulate_overrides(
     fidelity: Fidelity,
     threads: Option<usize>,
 ) -> CoreResult<Vec<CoreResult<Summary>>> {
+    simulate_overrides_lanes(base, names, values, n_runs, fidelity, threads, None)
+}
+
+/// [`simulate_overrides`] with the lane count chosen ([`check_lanes`]): the runs of a
+/// contact group continue from its fork in lockstep chunks, and groups of one run go in
+/// lockstep chunks with runs of other groups ([`simulate_group_lanes`]). Results are
+/// bit-identical to `lanes = Some(1)` (but `wall_time_s`).
+pub fn simulate_overrides_lanes(
+    base: &RunInputs,
+    names: &[&str],
+    values: &[f64],
+    n_runs: usize,
+    fidelity: Fidelity,
+    threads: Option<usize>,
+    lanes: Option<usize>,
+) -> CoreResult<Vec<CoreResult<Summary>>> {
+    let lanes = check_lanes(lanes)?;
     let mut probe = base.params.clone();
     for name in names {
         probe.set(name, 0.0)?;
@@ -72,11 +155,55 @@ pub fn simulate_overrides(
     // Runs that share their steps up to contact (a recipe's draws) run them once.
     let groups = contact_groups(&inputs);
     let work = || {
-        groups
-            .par_iter()
-            .flat_map_iter(|g| simulate_group(&inputs[g.clone()], fidelity))
-            .map(|r| r.map(|out| out.summary))
-            .collect::<Vec<_>>()
+        if lanes == 1 {
+            return groups
+                .par_iter()
+                .flat_map_iter(|g| simulate_group(&inputs[g.clone()], fidelity))
+                .map(|r| r.map(|out| out.summary))
+                .collect::<Vec<_>>();
+        }
+        // Groups of one run (different recipes) go in lockstep with each other; larger
+        // groups fork once and continue in lockstep.
+        let mut items: Vec<Vec<usize>> = Vec::new();
+        let mut singles: Vec<usize> = Vec::new();
+        for g in &groups {
+            if g.len() == 1 {
+                singles.push(g.start);
+            } else {
+                items.push(g.clone().collect());
+            }
+        }
+        let single_refs: Vec<&RunInputs> = singles.iter().map(|&i| &inputs[i]).collect();
+        for c in lane_chunks(&single_refs, lanes) {
+            items.push(c.into_iter().map(|j| singles[j]).collect());
+        }
+        let done: Vec<(Vec<usize>, Vec<CoreResult<SimOutput>>)> = items
+            .into_par_iter()
+            .map(|idx| {
+                let rs = if idx.len() > 1
+                    && idx.windows(2).all(|w| w[1] == w[0] + 1)
+                    && groups
+                        .iter()
+                        .any(|g| g.start == idx[0] && g.len() == idx.len())
+                {
+                    simulate_group_lanes(&inputs[idx[0]..idx[0] + idx.len()], fidelity, false)
+                } else {
+                    let chunk: Vec<&RunInputs> = idx.iter().map(|&i| &inputs[i]).collect();
+                    simulate_lanes(&chunk, fidelity, false)
+                };
+                (idx, rs)
+            })
+            .collect();
+        let mut out: Vec<Option<CoreResult<Summary>>> = inputs.iter().map(|_| None).collect();
+        for (idx, rs) in done {
+            for (i, r) in idx.into_iter().zip(rs) {
+                out[i] = Some(r.map(|o| o.summary));
+            }
+        }
+        out.into_iter()
+            .zip(&inputs)
+            .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity).map(|o| o.summary)))
+            .collect()
     };
     Ok(
         match rayon::ThreadPoolBuilder::new()

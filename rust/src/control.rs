@@ -50,13 +50,13 @@ impl PiController {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PiPair {
     /// K_ps [A/(rad/s)].
-    kp: Pair,
+    pub(crate) kp: Pair,
     /// K_is [A/rad].
-    ki: Pair,
+    pub(crate) ki: Pair,
     /// Output limit [A].
-    limit: Pair,
+    pub(crate) limit: Pair,
     /// -limit [A].
-    neg_limit: Pair,
+    pub(crate) neg_limit: Pair,
     /// Integrator states [A].
     pub integ: Pair,
 }

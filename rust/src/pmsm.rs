@@ -6,6 +6,7 @@
 
 use crate::error::{CoreError, CoreResult};
 use crate::transforms::{Lane, Pair};
+use nalgebra::{SimdRealField, Vector2};
 
 /// Electrical data of one PMSM. SI units.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -62,16 +63,16 @@ impl PmsmParams {
 #[derive(Debug, Clone, Copy)]
 pub struct TorquePair {
     /// 1.5 P [-].
-    c_1: Pair,
+    pub(crate) c_1: Pair,
     /// lambda [Wb].
-    lambda: Pair,
+    pub(crate) lambda: Pair,
     /// L_d - L_q [H].
-    d_l: Pair,
+    pub(crate) d_l: Pair,
     /// K_t = 1.5 P lambda [Nm/A].
-    k_t: Pair,
+    pub(crate) k_t: Pair,
     /// L_d == L_q on both axes: the reluctance term (L_d - L_q) i_d is an exact zero for
     /// finite i_d, so T = K_t i_q bit for bit.
-    non_salient: bool,
+    pub(crate) non_salient: bool,
 }
 
 impl TorquePair {
@@ -143,16 +144,59 @@ impl DqStepper {
     }
 }
 
+/// The exact R-L step of [`DqStepper::step`] on nalgebra vectors, generic over the
+/// scalar (f64, or a SIMD type whose lanes are runs), in the same operations and order:
+/// i = [i_q, i_d] [A], i_ss = [v_q - omega_e (L_d i_d + lambda), v_d + omega_e L_q i_q] / R,
+/// i(t + dt) = i_ss + (i - i_ss) .* [exp(-R dt / L_q), exp(-R dt / L_d)].
+#[derive(Debug, Clone, Copy)]
+pub struct DqLanes<T> {
+    /// L_d [H].
+    pub l_d: T,
+    /// L_q [H].
+    pub l_q: T,
+    /// lambda [Wb].
+    pub lambda: T,
+    /// 1 / R [1/ohm].
+    pub inv_r: T,
+    /// [exp(-R dt / L_q), exp(-R dt / L_d)] [-].
+    pub e: Vector2<T>,
+}
+
+impl<T: SimdRealField + Copy> DqLanes<T> {
+    /// Advances i = [i_q, i_d] [A] by one step under v = [v_q, v_d] [V] at electrical
+    /// speed omega_e [rad/s].
+    #[inline(always)]
+    pub fn step(&self, i: Vector2<T>, v: Vector2<T>, omega_e: T) -> Vector2<T> {
+        let i_ss = Vector2::new(
+            (v[0] - omega_e * (self.l_d * i[1] + self.lambda)) * self.inv_r,
+            (v[1] + omega_e * self.l_q * i[0]) * self.inv_r,
+        );
+        i_ss + (i - i_ss).component_mul(&self.e)
+    }
+}
+
+impl DqLanes<f64> {
+    pub fn new(s: &DqStepper) -> Self {
+        Self {
+            l_d: s.m.l_d,
+            l_q: s.m.l_q,
+            lambda: s.m.lambda,
+            inv_r: s.inv_r,
+            e: Vector2::new(s.e_q, s.e_d),
+        }
+    }
+}
+
 /// [`DqStepper`] for both axes, lanes [rotational, vertical]: lane for lane the
 /// operations of [`DqStepper::step`].
 #[derive(Debug, Clone, Copy)]
 pub struct DqPair {
-    l_d: Pair,
-    l_q: Pair,
-    lambda: Pair,
-    inv_r: Pair,
-    e_d: Pair,
-    e_q: Pair,
+    pub(crate) l_d: Pair,
+    pub(crate) l_q: Pair,
+    pub(crate) lambda: Pair,
+    pub(crate) inv_r: Pair,
+    pub(crate) e_d: Pair,
+    pub(crate) e_q: Pair,
 }
 
 impl DqPair {
@@ -238,6 +282,22 @@ mod tests {
         let t = tq.torque(q, d);
         assert_eq!(t, Pair::new(a.torque(1.7, 0.3), a.torque(-0.4, -2.5)));
         assert!(tq.torque(q, Pair::new(f64::NAN, 0.0)).rot().is_nan());
+    }
+
+    #[test]
+    fn nalgebra_step_is_the_scalar_step() {
+        let s = DqStepper::new(motor(), 1e-6);
+        let n = DqLanes::new(&s);
+        let (mut i, mut iv) = ((0.3, -0.1), Vector2::new(0.3, -0.1));
+        for k in 0..500 {
+            let (v, om) = ((k % 5) as f64 * 50.0 - 100.0, 40.0 + 0.1 * k as f64);
+            i = s.step(i.0, i.1, v, -0.3 * v, om);
+            iv = n.step(iv, Vector2::new(v, -0.3 * v), om);
+            assert_eq!(
+                (i.0.to_bits(), i.1.to_bits()),
+                (iv[0].to_bits(), iv[1].to_bits())
+            );
+        }
     }
 
     #[test]

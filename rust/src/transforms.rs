@@ -7,6 +7,8 @@
 //! lane exactly the scalar operations, so both axes advance in one pass (the compiler
 //! emits two-wide SSE2 / NEON instructions for them) with the scalar results bit for bit.
 
+use nalgebra::{Matrix2x3, SimdRealField, Vector2, Vector3};
+use simba::simd::AutoF64x4;
 use std::ops::{Add, Div, Mul, Neg, Sub};
 
 /// sqrt(3)/2
@@ -24,6 +26,14 @@ impl Lane for f64 {
     #[inline(always)]
     fn splat(x: f64) -> Self {
         x
+    }
+}
+
+/// Four runs in lockstep (simba's `AutoSimd`): lane-wise IEEE arithmetic.
+impl Lane for AutoF64x4 {
+    #[inline(always)]
+    fn splat(x: f64) -> Self {
+        <AutoF64x4 as nalgebra::SimdValue>::splat(x)
     }
 }
 
@@ -195,24 +205,41 @@ pub fn phase_trig<T: Lane>(c: T, s: T) -> ([T; 3], [T; 3]) {
     ([c, cb, cc], [s, sb, sc])
 }
 
-/// abc -> (q, d), amplitude invariant, eq. 3.14. The zero-sequence part drops out.
+/// The Park rows of the three phases, generic over the scalar (f64, or a SIMD type whose
+/// lanes are runs): row q is (cos theta_a, cos theta_b, cos theta_c), row d the sines,
+/// theta_a = theta_e, theta_b,c = theta_e -+ 2pi/3, from (cos, sin) theta_e by
+/// [`phase_trig`]. `P x` sums the phases in order a, b, c; (2/3) P is the amplitude-
+/// invariant abc -> (q, d) of eq. 3.14 and P^T its inverse for balanced sets.
 #[inline(always)]
-pub fn park(abc: [f64; 3], c: f64, s: f64) -> (f64, f64) {
+pub fn park_matrix<T: Lane + nalgebra::Scalar>(c: T, s: T) -> Matrix2x3<T> {
     let (cs, ss) = phase_trig(c, s);
-    let q = (2.0 / 3.0) * (cs[0] * abc[0] + cs[1] * abc[1] + cs[2] * abc[2]);
-    let d = (2.0 / 3.0) * (ss[0] * abc[0] + ss[1] * abc[1] + ss[2] * abc[2]);
-    (q, d)
+    Matrix2x3::new(cs[0], cs[1], cs[2], ss[0], ss[1], ss[2])
 }
 
-/// (q, d) -> abc, the inverse of [`park`] for balanced sets.
+/// abc -> (q, d) [same unit], amplitude invariant, eq. 3.14: (2/3) P abc. The
+/// zero-sequence part drops out.
+#[inline(always)]
+pub fn park_dq<T: SimdRealField + Lane>(abc: &Vector3<T>, c: T, s: T) -> Vector2<T> {
+    park_matrix(c, s) * abc * <T as Lane>::splat(2.0 / 3.0)
+}
+
+/// (q, d) -> abc, the inverse of [`park_dq`] for balanced sets: P^T dq.
+#[inline(always)]
+pub fn inverse_park_dq<T: SimdRealField + Lane>(dq: &Vector2<T>, c: T, s: T) -> Vector3<T> {
+    park_matrix(c, s).transpose() * dq
+}
+
+/// [`park_dq`] on plain f64 values: (q, d).
+#[inline(always)]
+pub fn park(abc: [f64; 3], c: f64, s: f64) -> (f64, f64) {
+    let dq = park_dq(&Vector3::from(abc), c, s);
+    (dq[0], dq[1])
+}
+
+/// [`inverse_park_dq`] on plain f64 values.
 #[inline(always)]
 pub fn inverse_park(q: f64, d: f64, c: f64, s: f64) -> [f64; 3] {
-    let (cs, ss) = phase_trig(c, s);
-    [
-        q * cs[0] + d * ss[0],
-        q * cs[1] + d * ss[1],
-        q * cs[2] + d * ss[2],
-    ]
+    inverse_park_dq(&Vector2::new(q, d), c, s).into()
 }
 
 /// Rotates the unit phasor (c, s) by a small angle `delta` [rad] with a 4th-order series,

@@ -54,25 +54,25 @@ impl CurrentLoop for LagLoop {
 /// step, lanes [rotational, vertical].
 #[derive(Clone)]
 pub(crate) struct HysteresisLoop {
-    stepper: DqPair,
-    pole_pairs: Pair,
+    pub(crate) stepper: DqPair,
+    pub(crate) pole_pairs: Pair,
     /// band/2 [A].
-    half_band: Pair,
+    pub(crate) half_band: Pair,
     /// -band/2 [A].
-    neg_half_band: Pair,
+    pub(crate) neg_half_band: Pair,
     /// 2/3 * V_dc/2: Park of the leg voltages +-V_dc/2 (the zero sequence drops out).
-    v_scale: Pair,
+    pub(crate) v_scale: Pair,
     /// (cos, sin) theta_e.
-    c: Pair,
-    s: Pair,
-    theta_e_last: Pair,
+    pub(crate) c: Pair,
+    pub(crate) s: Pair,
+    pub(crate) theta_e_last: Pair,
     /// Leg states per phase: the mask is set where the leg sits at -V_dc/2.
-    legs: [Mask; 3],
-    i_q: Pair,
-    i_d: Pair,
+    pub(crate) legs: [Mask; 3],
+    pub(crate) i_q: Pair,
+    pub(crate) i_d: Pair,
     /// Toggle counts per axis, as wrapping sums of the (all-ones = -1) change masks.
-    neg_toggles: [u64; 2],
-    k: u32,
+    pub(crate) neg_toggles: [u64; 2],
+    pub(crate) k: u32,
 }
 
 impl HysteresisLoop {

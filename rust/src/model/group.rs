@@ -134,3 +134,124 @@ pub(crate) fn finish<L>(r: CoreResult<Ran<L>>) -> CoreResult<SimOutput> {
         Ran::Forked(_) => unreachable_fork(),
     }
 }
+
+/// [`simulate_group`] with the runs after the shared fork in lockstep chunks of
+/// [`super::LANES`] (`force_base`: the baseline kernel whatever the CPU). Each result is
+/// exactly that of [`simulate`] (but `wall_time_s`).
+pub fn simulate_group_lanes(
+    inputs: &[RunInputs],
+    fidelity: Fidelity,
+    force_base: bool,
+) -> Vec<CoreResult<SimOutput>> {
+    let refs: Vec<&RunInputs> = inputs.iter().collect();
+    let alone = || -> Vec<CoreResult<SimOutput>> {
+        super::lanes::lane_chunks(&refs, super::LANES)
+            .into_iter()
+            .flat_map(|c| {
+                let chunk: Vec<&RunInputs> = c.iter().map(|&i| refs[i]).collect();
+                super::lanes::simulate_lanes(&chunk, fidelity, force_base)
+                    .into_iter()
+                    .zip(c)
+            })
+            .fold(
+                inputs.iter().map(|_| None).collect::<Vec<_>>(),
+                |mut acc, (r, i)| {
+                    acc[i] = Some(r);
+                    acc
+                },
+            )
+            .into_iter()
+            .zip(inputs)
+            .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity)))
+            .collect()
+    };
+    if inputs.len() < 2
+        || super::lanes::lane_key(&inputs[0]).is_none()
+        || !inputs[1..]
+            .iter()
+            .all(|b| same_until_contact(&inputs[0], b))
+    {
+        return alone();
+    }
+    let mut prepared = Vec::with_capacity(inputs.len());
+    for inp in inputs {
+        match prepare(inp, fidelity) {
+            Ok(x) => prepared.push(x),
+            Err(_) => return alone(),
+        }
+    }
+    let eng = super::lanes::lane_key(&inputs[0]).is_some_and(|k| k.0);
+    match fidelity {
+        Fidelity::Averaged => {
+            let ls: Option<Vec<LagLoop>> = prepared
+                .iter()
+                .map(|(_, _, l)| match l {
+                    Loop::Lag(l) => Some(l.clone()),
+                    Loop::Hysteresis(_) => None,
+                })
+                .collect();
+            match ls {
+                Some(ls) => lanes_from_fork::<super::lanes::LagLanes<_>>(
+                    inputs, &prepared, ls, eng, force_base,
+                )
+                .unwrap_or_else(alone),
+                None => alone(),
+            }
+        }
+        Fidelity::Switching => {
+            let ls: Option<Vec<HysteresisLoop>> = prepared
+                .iter()
+                .map(|(_, _, l)| match l {
+                    Loop::Hysteresis(l) => Some((**l).clone()),
+                    Loop::Lag(_) => None,
+                })
+                .collect();
+            match ls {
+                Some(ls) => lanes_from_fork::<super::lanes::HystLanes<_>>(
+                    inputs, &prepared, ls, eng, force_base,
+                )
+                .unwrap_or_else(alone),
+                None => alone(),
+            }
+        }
+    }
+}
+
+/// The first input up to contact, then every input from its fork in lockstep chunks;
+/// None if the first run has no step before contact to fork at.
+fn lanes_from_fork<L>(
+    inputs: &[RunInputs],
+    prepared: &[(CamProfile, Characteristic, Loop)],
+    loops: Vec<L::Scalar>,
+    eng: bool,
+    force_base: bool,
+) -> Option<Vec<CoreResult<SimOutput>>>
+where
+    L: super::lanes::LaneLoop<simba::simd::AutoF64x4>,
+    L::Scalar: CurrentLoop + Send + Sync,
+{
+    use rayon::prelude::*;
+    let (cam, charac, _) = &prepared[0];
+    let first = loops.first()?.clone();
+    let f = match dispatch(&inputs[0], cam, charac, first, None, true) {
+        Ok(Ran::Forked(f)) => f,
+        _ => return None,
+    };
+    let idx: Vec<usize> = (0..inputs.len()).collect();
+    Some(
+        idx.par_chunks(super::LANES)
+            .flat_map_iter(|c| {
+                let runs = c
+                    .iter()
+                    .map(|&i| super::lanes::LaneRun {
+                        inp: &inputs[i],
+                        cam: &prepared[i].0,
+                        charac: &prepared[i].1,
+                        cl: loops[i].clone(),
+                    })
+                    .collect();
+                super::lanes::kernel::<L>(runs, Some(&f), eng, force_base)
+            })
+            .collect(),
+    )
+}

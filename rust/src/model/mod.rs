@@ -34,13 +34,15 @@
 mod current;
 mod events;
 mod group;
+pub mod lanes;
 mod output;
 mod spindle;
 mod time_loop;
 mod vertical;
 
 pub use crate::error::CoreError;
-pub use group::{contact_groups, simulate_group};
+pub use group::{contact_groups, simulate_group, simulate_group_lanes};
+pub use lanes::{lane_isa, LANES};
 
 use crate::error::CoreResult;
 use crate::params::Params;

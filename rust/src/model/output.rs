@@ -59,6 +59,15 @@ impl ChannelSums {
         self.len = 0;
     }
 
+    /// The sums so far, the buffered values folded in (the same additions in order).
+    pub(crate) fn folded(&self) -> [Pair; 5] {
+        let mut sum = self.sum;
+        for v in &self.buf[..self.len] {
+            Self::add(&mut sum, v);
+        }
+        sum
+    }
+
     /// The sums so far; restarts them at zero.
     #[inline(always)]
     pub(crate) fn take(&mut self) -> [Pair; 5] {

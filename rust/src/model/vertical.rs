@@ -7,7 +7,6 @@
 
 use crate::params::Params;
 use crate::pmsm::PmsmParams;
-use nalgebra::SimdRealField;
 use std::f64::consts::TAU;
 
 /// The per-run constants of the vertical axis.
@@ -54,7 +53,25 @@ impl VerticalAxis<f64> {
     }
 }
 
-impl<T: SimdRealField<Element = f64> + Copy> VerticalAxis<T> {
+impl<T: super::lanes::Real> VerticalAxis<T> {
+    /// The constants of several runs, lane i from `axes[i]`.
+    pub fn gather(axes: &[VerticalAxis<f64>]) -> Self {
+        let g = |f: fn(&VerticalAxis<f64>) -> f64| -> T {
+            super::lanes::gather(axes.len(), |i| f(&axes[i]))
+        };
+        Self {
+            s_screw: g(|a| a.s_screw),
+            inv_s_screw: g(|a| a.inv_s_screw),
+            dt_j: g(|a| a.dt_j),
+            weight: g(|a| a.weight),
+            neg_gravity_torque: g(|a| a.neg_gravity_torque),
+            kpp_e: g(|a| a.kpp_e),
+            pole_pairs: g(|a| a.pole_pairs),
+            g_hold: g(|a| a.g_hold),
+            k_t: g(|a| a.k_t),
+        }
+    }
+
     /// The P position loop: electrical speed reference omega_e,ref = K_pp P (y_ref / s -
     /// theta_m) [rad/s], from the cam reference y_ref [m] and the motor angle [rad].
     #[inline(always)]

@@ -1,0 +1,1148 @@
+//! Several runs in lockstep: lane i of every state is run i. The step is written once,
+//! generic over the scalar `T` (simba's `SimdRealField` with `f64` elements): `f64` runs
+//! one run, `AutoF64x4` four. Where a run branches (events, the trigger, the hold, the
+//! drive switch-off, the early end, the end of a run) a per-lane mask or a per-lane
+//! scalar pass decides; every arithmetic operation on the physics is the one of
+//! [`super::time_loop::run`], in the same order, without fused multiply-adds, and every
+//! transcendental or table lookup is the same scalar call per lane. So each lane's
+//! results are bit for bit those of the run alone, whatever it shares its lanes with.
+//!
+//! Covered: both fidelities, the plain and the engagement-angle resistant-torque paths,
+//! the drive switch-off, the early end, resuming from a shared fork. Runs with an effect
+//! of the library, a torque-constant scale or a speed-sensor disturbance run alone
+//! ([`lane_key`] is `None`).
+
+use super::current::{lag_coeff, motor_params, HysteresisLoop, LagLoop};
+use super::events::{first_step_at, NEVER};
+use super::output::{check_row, row_ok, summarise};
+use super::spindle::{axes_independent, torque_path, TorquePath};
+use super::time_loop::Fork;
+use super::vertical::VerticalAxis;
+use super::{prepare, simulate, Fidelity, Loop, RunInputs, SimOutput, Summary, N_OUT, REF_BLOCK};
+use crate::control::{PiController, PiPair};
+use crate::effects::Effects;
+use crate::error::{CoreError, CoreResult};
+use crate::pmsm::{DqLanes, TorquePair};
+use crate::tables::{CamProfile, Characteristic};
+use crate::transforms::{clamp, park_matrix, rotate_small, Lane};
+use nalgebra::{Scalar, SimdBool, SimdRealField, SimdValue, Vector2, Vector3};
+use simba::simd::AutoF64x4;
+use std::time::Instant;
+
+/// The scalar of the lockstep step: f64 lanes with IEEE-exact lane-wise arithmetic.
+pub(crate) trait Real: SimdRealField<Element = f64> + Scalar + Lane + Copy {}
+impl<T: SimdRealField<Element = f64> + Scalar + Lane + Copy> Real for T {}
+
+/// What runs must share to run in lockstep: the fidelity's loop kind, the torque path
+/// (`true`: the engagement angle), the step and the output interval. `None`: the run
+/// runs alone (an effect, a torque-constant scale or a speed disturbance).
+pub(crate) fn lane_key(inp: &RunInputs) -> Option<(bool, u64, u64)> {
+    let p = &inp.params;
+    if p.speed_dist_amp != 0.0 {
+        return None;
+    }
+    let eng = match torque_path(p, &Effects::new(p, &inp.dd_coeffs)) {
+        TorquePath::Plain => false,
+        TorquePath::Engagement => true,
+        TorquePath::General => return None,
+    };
+    let out_every = ((p.out_dt / p.dt).round() as usize).max(1) as u64;
+    Some((eng, p.dt.to_bits(), out_every))
+}
+
+/// A SIMD value whose lane i is `f(i)` for i < n (lanes from n on repeat lane n - 1).
+#[inline(always)]
+pub(crate) fn gather<T: Real>(n: usize, f: impl Fn(usize) -> f64) -> T {
+    let mut v = <T as SimdValue>::splat(f(n - 1));
+    for i in 0..n.min(T::LANES) {
+        v.replace(i, f(i));
+    }
+    v
+}
+
+/// Rust's `f64::max` lane for lane (the same call as the scalar path, signed zeros
+/// included).
+#[inline(always)]
+fn max_lanes<T: Real>(x: T, y: f64) -> T {
+    let mut out = x;
+    for i in 0..T::LANES {
+        out.replace(i, x.extract(i).max(y));
+    }
+    out
+}
+
+/// [`clamp`] lane for lane: NaN passes through.
+#[inline(always)]
+fn clamp_lanes<T: Real>(x: T, lo: T, hi: T) -> T {
+    let x = lo.select(x.simd_lt(lo), x);
+    hi.select(x.simd_gt(hi), x)
+}
+
+/// The lanes where `flag` (0 or 1 per lane) is set.
+#[inline(always)]
+fn on<T: Real>(flag: T) -> T::SimdBool {
+    flag.simd_ne(T::zero())
+}
+
+/// The speed PI of [`PiPair::update`] for one axis, lane for lane, in the same order.
+#[derive(Clone, Copy)]
+struct PiLanes<T> {
+    kp: T,
+    ki: T,
+    limit: T,
+    neg_limit: T,
+    integ: T,
+}
+
+impl<T: Real> PiLanes<T> {
+    #[inline(always)]
+    fn update(&mut self, err: T, dt: T) -> T {
+        let kp_err = self.kp * err;
+        let u = kp_err + self.integ;
+        let zero = T::zero();
+        let sat_hi = u.simd_ge(self.limit) & err.simd_gt(zero);
+        let sat_lo = u.simd_le(self.neg_limit) & err.simd_lt(zero);
+        let integ = clamp_lanes(self.integ + self.ki * err * dt, self.neg_limit, self.limit);
+        self.integ = self.integ.select(sat_hi | sat_lo, integ);
+        clamp_lanes(kp_err + self.integ, self.neg_limit, self.limit)
+    }
+}
+
+/// A current loop over lanes: per axis (rotational, vertical) the i_q reference, rotor
+/// angle and speed in, (i_q, i_d) out.
+pub(crate) trait LaneLoop<T: Real>: Sized {
+    /// The scalar loop a run starts with (or resumes from).
+    type Scalar: Clone;
+    const ZERO_ID: bool;
+    const SETTLES: bool;
+    fn gather(loops: &[Self::Scalar]) -> Self;
+    /// Returns ([i_q rot, i_q vert], [i_d rot, i_d vert]) [A].
+    fn step(&mut self, iq_ref: [T; 2], theta_m: [T; 2], omega_m: [T; 2]) -> ([T; 2], [T; 2]);
+    /// Leg toggles of lane `i`, [rot, vert].
+    fn toggles(&self, i: usize) -> [u64; 2];
+    /// The rotational lane's state (compared step to step by the early end).
+    fn rot_state(&self) -> T;
+}
+
+/// [`LagLoop`] over lanes.
+pub(crate) struct LagLanes<T> {
+    a: [T; 2],
+    iq: [T; 2],
+}
+
+impl<T: Real> LaneLoop<T> for LagLanes<T> {
+    type Scalar = LagLoop;
+    const ZERO_ID: bool = true;
+    const SETTLES: bool = true;
+    fn gather(l: &[LagLoop]) -> Self {
+        let n = l.len();
+        Self {
+            a: [gather(n, |i| l[i].a.rot()), gather(n, |i| l[i].a.vert())],
+            iq: [gather(n, |i| l[i].iq.rot()), gather(n, |i| l[i].iq.vert())],
+        }
+    }
+    #[inline(always)]
+    fn step(&mut self, iq_ref: [T; 2], _th: [T; 2], _om: [T; 2]) -> ([T; 2], [T; 2]) {
+        #[allow(clippy::needless_range_loop)] // the two axes, indexed alike
+        for x in 0..2 {
+            self.iq[x] = self.iq[x] + (iq_ref[x] - self.iq[x]) * self.a[x];
+        }
+        (self.iq, [T::zero(); 2])
+    }
+    fn toggles(&self, _i: usize) -> [u64; 2] {
+        [0, 0]
+    }
+    #[inline(always)]
+    fn rot_state(&self) -> T {
+        self.iq[0]
+    }
+}
+
+/// [`HysteresisLoop`] over lanes: per axis the phasor, the three legs (+1 or -1, the
+/// sign of the leg voltage), the dq currents as a nalgebra `Vector2` [i_q, i_d], the
+/// Park matrix of the legs and the exact R-L step ([`DqLanes`]).
+pub(crate) struct HystLanes<T> {
+    stepper: [DqLanes<T>; 2],
+    pole_pairs: [T; 2],
+    half_band: [T; 2],
+    neg_half_band: [T; 2],
+    v_scale: [T; 2],
+    c: [T; 2],
+    s: [T; 2],
+    theta_e_last: [T; 2],
+    legs: [Vector3<T>; 2],
+    i: [Vector2<T>; 2],
+    /// Leg toggles so far per lane, counted in f64 (exact below 2^53).
+    toggles: [T; 2],
+    k: u32,
+}
+
+impl<T: Real> LaneLoop<T> for HystLanes<T> {
+    type Scalar = HysteresisLoop;
+    const ZERO_ID: bool = false;
+    const SETTLES: bool = false;
+    fn gather(l: &[HysteresisLoop]) -> Self {
+        let n = l.len();
+        let ax =
+            |x: usize, f: fn(&HysteresisLoop, usize) -> f64| -> T { gather(n, |i| f(&l[i], x)) };
+        let leg = |x: usize, ph: usize| -> T {
+            gather(n, |i| if l[i].legs[ph].0[x] != 0 { -1.0 } else { 1.0 })
+        };
+        let both = |f: fn(&HysteresisLoop, usize) -> f64| [ax(0, f), ax(1, f)];
+        let stepper = |x: usize| DqLanes {
+            l_d: ax(x, |h, x| h.stepper.l_d.0[x]),
+            l_q: ax(x, |h, x| h.stepper.l_q.0[x]),
+            lambda: ax(x, |h, x| h.stepper.lambda.0[x]),
+            inv_r: ax(x, |h, x| h.stepper.inv_r.0[x]),
+            e: Vector2::new(
+                ax(x, |h, x| h.stepper.e_q.0[x]),
+                ax(x, |h, x| h.stepper.e_d.0[x]),
+            ),
+        };
+        Self {
+            stepper: [stepper(0), stepper(1)],
+            pole_pairs: both(|h, x| h.pole_pairs.0[x]),
+            half_band: both(|h, x| h.half_band.0[x]),
+            neg_half_band: both(|h, x| h.neg_half_band.0[x]),
+            v_scale: both(|h, x| h.v_scale.0[x]),
+            c: both(|h, x| h.c.0[x]),
+            s: both(|h, x| h.s.0[x]),
+            theta_e_last: both(|h, x| h.theta_e_last.0[x]),
+            legs: [0, 1].map(|x| Vector3::new(leg(x, 0), leg(x, 1), leg(x, 2))),
+            i: [0, 1].map(|x| Vector2::new(ax(x, |h, x| h.i_q.0[x]), ax(x, |h, x| h.i_d.0[x]))),
+            toggles: both(|h, x| h.neg_toggles[x].wrapping_neg() as f64),
+            k: l[0].k,
+        }
+    }
+
+    #[inline(always)]
+    fn step(&mut self, iq_ref: [T; 2], theta_m: [T; 2], omega_m: [T; 2]) -> ([T; 2], [T; 2]) {
+        self.k = self.k.wrapping_add(1);
+        let resync = self.k & 4095 == 0;
+        let mut iq = [T::zero(); 2];
+        let mut id = [T::zero(); 2];
+        for x in 0..2 {
+            // The phasor (cos, sin) theta_e, as HysteresisLoop::advance_phasor.
+            let theta_e = self.pole_pairs[x] * theta_m[x];
+            let delta = theta_e - self.theta_e_last[x];
+            let jump = !delta.simd_abs().simd_lt(<T as SimdValue>::splat(0.05));
+            if resync || jump.any() {
+                let jumps = jump.bitmask();
+                for i in 0..T::LANES {
+                    let (s, c) = if resync || (jumps >> i) & 1 != 0 {
+                        let (s, c) = theta_e.extract(i).sin_cos();
+                        (s, c)
+                    } else {
+                        let (c, s) = rotate_small(
+                            self.c[x].extract(i),
+                            self.s[x].extract(i),
+                            delta.extract(i),
+                        );
+                        (s, c)
+                    };
+                    self.s[x].replace(i, s);
+                    self.c[x].replace(i, c);
+                }
+            } else {
+                (self.c[x], self.s[x]) = rotate_small(self.c[x], self.s[x], delta);
+            }
+            self.theta_e_last[x] = theta_e;
+            // Rows (cos, sin) of the three phase angles (phase_trig).
+            let p = park_matrix(self.c[x], self.s[x]);
+            // Per phase: the error i_x* - i_x against the band picks the leg (above
+            // band/2: +V_dc/2, below -band/2: -V_dc/2, else hold).
+            let one = T::one();
+            let neg = -one;
+            for ph in 0..3 {
+                let i_x = self.i[x][0] * p[(0, ph)] + self.i[x][1] * p[(1, ph)];
+                let err = iq_ref[x] * p[(0, ph)] - i_x;
+                let old = self.legs[x][ph].simd_lt(T::zero());
+                let down =
+                    (old & !err.simd_gt(self.half_band[x])) | err.simd_lt(self.neg_half_band[x]);
+                self.toggles[x] += one.select(down ^ old, T::zero());
+                self.legs[x][ph] = neg.select(down, one);
+            }
+            // Park of the legs: v = P legs, then the scale 2/3 V_dc/2.
+            let v = p * self.legs[x];
+            self.i[x] = self.stepper[x].step(
+                self.i[x],
+                v * self.v_scale[x],
+                self.pole_pairs[x] * omega_m[x],
+            );
+            iq[x] = self.i[x][0];
+            id[x] = self.i[x][1];
+        }
+        (iq, id)
+    }
+    fn toggles(&self, i: usize) -> [u64; 2] {
+        [
+            self.toggles[0].extract(i) as u64,
+            self.toggles[1].extract(i) as u64,
+        ]
+    }
+    fn rot_state(&self) -> T {
+        <T as SimdValue>::splat(f64::NAN)
+    }
+}
+
+/// One run of a lockstep group: its inputs, tables and initial current loop.
+pub(crate) struct LaneRun<'a, S> {
+    pub inp: &'a RunInputs,
+    pub cam: &'a CamProfile,
+    pub charac: &'a Characteristic,
+    pub cl: S,
+}
+
+/// The per-run constants and scalar state of a lane (what the step reads per lane).
+struct LaneCtl<'a> {
+    inp: &'a RunInputs,
+    cam: &'a CamProfile,
+    charac: &'a Characteristic,
+    n: i64,
+    n_rows: usize,
+    t_contact: f64,
+    k_rot: i64,
+    k_contact: i64,
+    k_slow: i64,
+    next_event: i64,
+    rotating: bool,
+    contact: bool,
+    slowed: bool,
+    armed: bool,
+    triggered: bool,
+    released: bool,
+    held_from: i64,
+    release_steps: i64,
+    t_trigger: f64,
+    t_slowing: f64,
+    tq_at_trigger: f64,
+    early: bool,
+    early_steps: i64,
+    k_end: i64,
+    settled_from: [u64; 7],
+    steps_done: i64,
+    i_runaway: f64,
+    om_runaway: f64,
+    data: Vec<f64>,
+    rows_done: usize,
+    done: bool,
+    /// Leg toggles [rot, vert] when the run ended.
+    toggles: [u64; 2],
+    err: Option<CoreError>,
+}
+
+/// Runs up to `T::LANES` runs in lockstep, each exactly as [`super::simulate`] runs it
+/// (or, given `resume`, as its group's runs continue from the shared fork). The runs share
+/// [`lane_key`]. A run's `wall_time_s` is the group's time loop divided among its runs
+/// (plus the shared steps of a fork).
+#[inline(always)]
+pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+) -> Vec<CoreResult<SimOutput>> {
+    let wall = Instant::now();
+    let nl = runs.len();
+    debug_assert!(nl >= 1 && nl <= T::LANES);
+    let p0 = &runs[0].inp.params;
+    let dt = p0.dt;
+    let out_every = ((p0.out_dt / dt).round() as usize).max(1);
+    let out_every_k = out_every as i64;
+    let dtt = <T as SimdValue>::splat(dt);
+
+    // Per-lane constants, each computed as the scalar time loop computes it.
+    let mut ctl: Vec<LaneCtl> = Vec::with_capacity(nl);
+    let mut vaxes = Vec::with_capacity(nl);
+    let mut torques = Vec::with_capacity(nl);
+    let mut pis = Vec::with_capacity(nl);
+    let mut loops = Vec::with_capacity(nl);
+    for r in &runs {
+        let p = &r.inp.params;
+        let (m_rot, m_vert) = motor_params(p);
+        torques.push(TorquePair::new(&m_rot, &m_vert));
+        let vax = VerticalAxis::new(p, &m_vert);
+        let n_steps = (p.t_end / dt).round() as usize;
+        let n = n_steps as i64;
+        let t_contact = match r.cam.first_down_crossing(p.y_contact) {
+            Some(phi) => phi / p.cam_speed,
+            None => f64::NAN,
+        };
+        let err = t_contact.is_nan().then(|| {
+            CoreError::invalid(
+                "y_contact",
+                p.y_contact,
+                "the cam never descends to the contact height",
+            )
+        });
+        let pi_rot = PiController::new(p.rot_kp, p.rot_ki, p.rot_i_lim);
+        let mut pi_vert = PiController::new(p.vert_kp, p.vert_ki, p.vert_i_lim);
+        pi_vert.integ = clamp(vax.g_hold, -p.vert_i_lim, p.vert_i_lim);
+        pis.push(PiPair::new(&pi_rot, &pi_vert));
+        let k_rot = first_step_at(dt, p.t_rot_start, 1, n);
+        let k_contact = first_step_at(dt, t_contact, 1, n);
+        let release_steps = if p.stall_release > 0.0 {
+            ((p.stall_release / dt).ceil() as i64).max(1)
+        } else {
+            NEVER
+        };
+        let early_steps = (p.end_after_stop_s / dt).ceil();
+        let early = p.end_after_stop_s > 0.0
+            && L::SETTLES
+            && axes_independent(p, &r.inp.dd_coeffs)
+            && early_steps < n as f64;
+        let n_rows = n_steps / out_every + 1;
+        ctl.push(LaneCtl {
+            inp: r.inp,
+            cam: r.cam,
+            charac: r.charac,
+            n,
+            n_rows,
+            t_contact,
+            k_rot,
+            k_contact,
+            k_slow: NEVER,
+            next_event: k_rot.min(k_contact),
+            rotating: false,
+            contact: false,
+            slowed: false,
+            armed: false,
+            triggered: false,
+            released: false,
+            held_from: NEVER,
+            release_steps,
+            t_trigger: f64::NAN,
+            t_slowing: f64::NAN,
+            tq_at_trigger: f64::NAN,
+            early,
+            early_steps: if early { early_steps as i64 } else { NEVER },
+            k_end: NEVER,
+            settled_from: [0; 7],
+            steps_done: n,
+            i_runaway: 50.0 * p.rot_i_lim.max(p.vert_i_lim),
+            om_runaway: 100.0 * p.omega_head + 1000.0,
+            data: vec![0.0; n_rows * N_OUT],
+            rows_done: 0,
+            done: err.is_some(),
+            toggles: [0, 0],
+            err,
+        });
+        vaxes.push(vax);
+        loops.push(r.cl.clone());
+    }
+    let g = |f: &dyn Fn(&RunInputs) -> f64| -> T { gather(nl, |i| f(ctl[i].inp)) };
+    let vax = VerticalAxis::<T>::gather(&vaxes);
+    let pp_r = g(&|inp| inp.params.rot_pole_pairs);
+    let dt_j_rot = g(&|inp| {
+        dt / ((inp.params.rot_j_motor + inp.params.rot_j_head) * inp.params.inertia_scale)
+    });
+    let t_slow = g(&|inp| inp.params.t_slow);
+    let alpha = g(&|inp| inp.params.alpha);
+    let t_noload = g(&|inp| inp.params.rot_t_noload);
+    let kt_nom = g(&|inp| inp.params.rot_kt_nominal);
+    let theta_eng = g(&|inp| inp.params.theta_eng);
+    let b1 = g(&|inp| lag_coeff(dt, inp.params.torque_filter));
+    let b2 = g(&|inp| lag_coeff(dt, inp.params.slowing_filter));
+    let ramp = g(&|inp| {
+        if inp.params.rot_ref_ramp > 0.0 {
+            inp.params.rot_ref_ramp * dt
+        } else {
+            f64::INFINITY
+        }
+    });
+    let neg_ramp = -ramp;
+    let tq_c1: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].c_1.0[x]));
+    let tq_lambda: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].lambda.0[x]));
+    let tq_dl: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].d_l.0[x]));
+    let tq_kt: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].k_t.0[x]));
+    let pi_of = |x: usize, integ: &dyn Fn(usize) -> f64| PiLanes::<T> {
+        kp: gather(nl, |i| pis[i].kp.0[x]),
+        ki: gather(nl, |i| pis[i].ki.0[x]),
+        limit: gather(nl, |i| pis[i].limit.0[x]),
+        neg_limit: gather(nl, |i| pis[i].neg_limit.0[x]),
+        integ: gather(nl, integ),
+    };
+
+    // States [rot, vert] per lane.
+    let mut th: [T; 2] = [
+        T::zero(),
+        gather(nl, |i| ctl[i].cam.height(0.0) / vaxes[i].s_screw),
+    ];
+    let mut om = [T::zero(); 2];
+    let mut th_at_contact = T::zero();
+    let mut om_ref = T::zero();
+    let mut target = T::zero();
+    let mut tq_f1 = T::zero();
+    let mut tq_f2 = T::zero();
+    // Flags as 0/1 lanes: contact, "rotating and not slowed", triggered, released.
+    let mut f_contact = T::zero();
+    let mut f_noload = T::zero();
+    let mut f_triggered = T::zero();
+    let mut f_released = T::zero();
+    let mut pi_r = pi_of(0, &|i| pis[i].integ.0[0]);
+    let mut pi_v = pi_of(1, &|i| pis[i].integ.0[1]);
+    let mut cl: L;
+    // Sums of the mean channels: est rot/vert, shaft, load, i_q refs, i_q, i_d rot.
+    let zero = T::zero();
+    let mut sums = [zero; 9];
+    let mut until_out = out_every;
+    let mut k_start = 1;
+    let mut wall_before = 0.0;
+    if let Some(f) = resume {
+        for c in ctl.iter_mut() {
+            let keep = (f.rows * N_OUT).min(c.data.len());
+            c.data[..keep].copy_from_slice(&f.data[..keep]);
+            c.rows_done = f.rows;
+            (c.t_trigger, c.t_slowing, c.tq_at_trigger) =
+                (f.t_trigger, f.t_slowing, f.tq_at_trigger);
+            (c.k_slow, c.next_event) = (f.k_slow, f.next_event);
+            (c.rotating, c.contact, c.slowed, c.armed) = (f.rotating, f.contact, f.slowed, f.armed);
+            (c.triggered, c.held_from, c.released) = (f.triggered, f.held_from, f.released);
+        }
+        k_start = f.k + 1;
+        wall_before = f.wall_s;
+        th = [
+            <T as SimdValue>::splat(f.th.rot()),
+            <T as SimdValue>::splat(f.th.vert()),
+        ];
+        om = [
+            <T as SimdValue>::splat(f.om.rot()),
+            <T as SimdValue>::splat(f.om.vert()),
+        ];
+        th_at_contact = <T as SimdValue>::splat(f.th_at_contact);
+        (om_ref, target) = (
+            <T as SimdValue>::splat(f.om_ref),
+            <T as SimdValue>::splat(f.target),
+        );
+        (tq_f1, tq_f2) = (
+            <T as SimdValue>::splat(f.tq_f1),
+            <T as SimdValue>::splat(f.tq_f2),
+        );
+        pi_r.integ = <T as SimdValue>::splat(f.pi.integ.rot());
+        pi_v.integ = <T as SimdValue>::splat(f.pi.integ.vert());
+        let cls: Vec<L::Scalar> = (0..nl).map(|_| f.cl.clone()).collect();
+        cl = L::gather(&cls);
+        let s = f.acc.folded();
+        sums = [
+            s[0].rot(),
+            s[0].vert(),
+            s[1].rot(),
+            s[1].vert(),
+            s[2].rot(),
+            s[2].vert(),
+            s[3].rot(),
+            s[3].vert(),
+            s[4].vert(),
+        ]
+        .map(<T as SimdValue>::splat);
+        until_out = f.until_out;
+    } else {
+        cl = L::gather(&loops);
+        // The first row (k = 0) shows the initial state.
+        for (i, c) in ctl.iter_mut().enumerate() {
+            if c.done {
+                continue;
+            }
+            let v = &vaxes[i];
+            let th_v = c.cam.height(0.0) / v.s_screw;
+            let y0 = c.cam.height(0.0);
+            let row = row_of(
+                0.0,
+                1.0,
+                &[
+                    0.0,
+                    v.k_t * v.g_hold,
+                    0.0,
+                    0.0,
+                    0.0,
+                    v.g_hold,
+                    0.0,
+                    v.g_hold,
+                    0.0,
+                ],
+                [0.0, th_v],
+                [0.0, 0.0],
+                [v.s_screw, y0, 0.0, 0.0],
+            );
+            push_row(c, &row, 0.0);
+        }
+    }
+    for (i, c) in ctl.iter_mut().enumerate() {
+        let on = |b: bool| if b { 1.0 } else { 0.0 };
+        f_contact.replace(i, on(c.contact));
+        f_noload.replace(i, on(c.rotating && !c.slowed));
+        f_triggered.replace(i, on(c.triggered));
+        f_released.replace(i, on(c.released));
+    }
+    let mut next_any = ctl
+        .iter()
+        .filter(|c| !c.done)
+        .map(|c| c.next_event)
+        .min()
+        .unwrap_or(NEVER);
+    let k_last = ctl
+        .iter()
+        .filter(|c| !c.done)
+        .map(|c| c.n)
+        .max()
+        .unwrap_or(0);
+    let mut y_ref_blk = [zero; REF_BLOCK];
+    let mut ref_i = REF_BLOCK;
+    let mut armed_any = ctl.iter().any(|c| !c.done && c.armed);
+    let mut release_any = ctl
+        .iter()
+        .any(|c| !c.done && c.slowed && !c.released && c.release_steps != NEVER);
+    let early_any = ctl.iter().any(|c| c.early);
+
+    macro_rules! lane_bits {
+        ($i:expr) => {
+            [
+                om_ref.extract($i),
+                pi_r.integ.extract($i),
+                cl.rot_state().extract($i),
+                th[0].extract($i),
+                om[0].extract($i),
+                tq_f1.extract($i),
+                tq_f2.extract($i),
+            ]
+            .map(f64::to_bits)
+        };
+    }
+
+    for k in k_start..=k_last {
+        if early_any && until_out == 1 {
+            for (i, c) in ctl.iter_mut().enumerate() {
+                if c.early && !c.done && c.k_end == NEVER {
+                    c.settled_from = lane_bits!(i);
+                }
+            }
+        }
+        // --- rotational reference generator: events, per lane ---
+        if k == next_any {
+            for (i, c) in ctl.iter_mut().enumerate() {
+                if c.done || c.next_event != k {
+                    continue;
+                }
+                if k == c.k_rot {
+                    c.rotating = true;
+                }
+                if k == c.k_contact {
+                    c.contact = true;
+                    th_at_contact.replace(i, th[0].extract(i));
+                    c.armed = !c.triggered;
+                }
+                if k == c.k_slow {
+                    c.slowed = true;
+                    c.t_slowing = k as f64 * dt;
+                }
+                c.next_event = [c.k_rot, c.k_contact, c.k_slow]
+                    .into_iter()
+                    .filter(|&e| e > k)
+                    .min()
+                    .unwrap_or(NEVER);
+                let p = &c.inp.params;
+                target.replace(
+                    i,
+                    if !c.rotating {
+                        0.0
+                    } else if c.slowed {
+                        p.omega_closure
+                    } else {
+                        p.omega_head
+                    },
+                );
+                f_contact.replace(i, if c.contact { 1.0 } else { 0.0 });
+                f_noload.replace(i, if c.rotating && !c.slowed { 1.0 } else { 0.0 });
+            }
+            armed_any = ctl.iter().any(|c| !c.done && c.armed);
+            release_any = ctl
+                .iter()
+                .any(|c| !c.done && c.slowed && !c.released && c.release_steps != NEVER);
+            next_any = ctl
+                .iter()
+                .filter(|c| !c.done)
+                .map(|c| c.next_event)
+                .min()
+                .unwrap_or(NEVER);
+        }
+        if armed_any && tq_f2.simd_ge(t_slow).any() {
+            for (i, c) in ctl.iter_mut().enumerate() {
+                let tq = tq_f2.extract(i);
+                // The scalar test `tq_f2 >= t_slow` (false for NaN).
+                let fires = tq >= c.inp.params.t_slow;
+                if c.done || !c.armed || !fires {
+                    continue;
+                }
+                let p = &c.inp.params;
+                c.armed = false;
+                c.triggered = true;
+                f_triggered.replace(i, 1.0);
+                c.t_trigger = k as f64 * dt;
+                c.tq_at_trigger = tq;
+                c.k_slow = first_step_at(dt, c.t_trigger + p.slowing_delay, k, c.n);
+                if c.k_slow == k {
+                    c.slowed = true;
+                    c.t_slowing = c.t_trigger;
+                    if c.rotating {
+                        target.replace(i, p.omega_closure);
+                    }
+                    f_noload.replace(i, 0.0);
+                } else {
+                    c.next_event = c.next_event.min(c.k_slow);
+                }
+            }
+            armed_any = ctl.iter().any(|c| !c.done && c.armed);
+            release_any = ctl
+                .iter()
+                .any(|c| !c.done && c.slowed && !c.released && c.release_steps != NEVER);
+            next_any = ctl
+                .iter()
+                .filter(|c| !c.done)
+                .map(|c| c.next_event)
+                .min()
+                .unwrap_or(NEVER);
+        }
+        om_ref += clamp_lanes(target - om_ref, neg_ramp, ramp);
+
+        // --- vertical reference (a block ahead, per lane) and position loop ---
+        if ref_i == REF_BLOCK {
+            for (j, r) in y_ref_blk.iter_mut().enumerate() {
+                for (i, c) in ctl.iter().enumerate() {
+                    let cs = c.inp.params.cam_speed;
+                    r.replace(i, c.cam.height(cs * ((k + j as i64) as f64 * dt)));
+                }
+                for i in nl..T::LANES {
+                    r.replace(i, r.extract(nl - 1));
+                }
+            }
+            ref_i = 0;
+        }
+        let y_ref = y_ref_blk[ref_i];
+        ref_i += 1;
+        let om_e_ref_v = vax.omega_e_ref(y_ref, th[1]);
+
+        // --- speed PIs -> i_q references; a switched-off spindle drive has none ---
+        let iq_ref_r = pi_r.update(pp_r * (om_ref - om[0]), dtt);
+        let iq_ref_v = pi_v.update(om_e_ref_v - vax.pole_pairs * om[1], dtt);
+        let rel = on(f_released);
+        pi_r.integ = zero.select(rel, pi_r.integ);
+        let iq_ref_r = zero.select(rel, iq_ref_r);
+
+        // --- current loops and motor torques ---
+        let (iq, id) = cl.step([iq_ref_r, iq_ref_v], th, om);
+        let tq: [T; 2] = if L::ZERO_ID {
+            [tq_kt[0] * iq[0], tq_kt[1] * iq[1]]
+        } else {
+            [0, 1].map(|x| tq_c1[x] * (tq_lambda[x] + tq_dl[x] * id[x]) * iq[x])
+        };
+        let t_shaft = tq[0];
+        let est = [kt_nom * iq[0], vax.k_t * iq[1]];
+        let trig = on(f_triggered);
+        let f1 = tq_f1 + (est[0] - tq_f1) * b1;
+        let f2 = tq_f2 + (f1 - tq_f2) * b2;
+        tq_f1 = tq_f1.select(trig, f1);
+        tq_f2 = tq_f2.select(trig, f2);
+
+        // --- resistant torque: alpha f(theta_wrap - theta_eng) + no-load, >= 0 ---
+        let mut f_theta = zero;
+        if on(f_contact).any() {
+            let wrap = th[0] - th_at_contact;
+            let arg = if ENG { wrap - theta_eng } else { wrap };
+            for (i, c) in ctl.iter().enumerate() {
+                if c.contact {
+                    f_theta.replace(i, c.charac.eval(arg.extract(i)));
+                }
+            }
+        }
+        let tau = if ENG {
+            alpha * f_theta + zero
+        } else {
+            alpha * f_theta
+        };
+        let tau = (tau + t_noload).select(on(f_noload), tau);
+        let tau_res = max_lanes(tau, 0.0);
+
+        // --- mechanics (semi-implicit Euler); resistive loads hold instead of reversing ---
+        let om_new_r = om[0] + dt_j_rot * (tq[0] - tau_res);
+        let om_new_v = om[1] + vax.dt_j * (tq[1] - vax.neg_gravity_torque);
+        let hold = om_new_r.simd_lt(zero);
+        om = [zero.select(hold, om_new_r), om_new_v];
+        let load = clamp_lanes(t_shaft, zero, tau_res).select(hold, tau_res);
+        th = [th[0] + dtt * om[0], th[1] + dtt * om[1]];
+        if release_any {
+            for (i, c) in ctl.iter_mut().enumerate() {
+                if c.done || !c.slowed || c.released || c.release_steps == NEVER {
+                    continue;
+                }
+                if om[0].extract(i) == 0.0 {
+                    if c.held_from == NEVER {
+                        c.held_from = k;
+                    } else if k - c.held_from >= c.release_steps {
+                        c.released = true;
+                        f_released.replace(i, 1.0);
+                        target.replace(i, 0.0);
+                        om_ref.replace(i, 0.0);
+                    }
+                } else {
+                    c.held_from = NEVER;
+                }
+            }
+        }
+
+        // --- channel sums, and a row every out_every steps ---
+        let add = [
+            est[0], est[1], t_shaft, load, iq_ref_r, iq_ref_v, iq[0], iq[1], id[0],
+        ];
+        for (s, x) in sums
+            .iter_mut()
+            .zip(add)
+            .take(if L::ZERO_ID { 8 } else { 9 })
+        {
+            *s += x;
+        }
+        until_out -= 1;
+        if until_out == 0 {
+            until_out = out_every;
+            let t = k as f64 * dt;
+            for (i, c) in ctl.iter_mut().enumerate() {
+                if c.done || k > c.n {
+                    continue;
+                }
+                let s: [f64; 9] = sums.map(|s| s.extract(i));
+                let wrap = if c.contact {
+                    th[0].extract(i) - th_at_contact.extract(i)
+                } else {
+                    0.0
+                };
+                let row = row_of(
+                    t,
+                    out_every as f64,
+                    &s,
+                    [th[0].extract(i), th[1].extract(i)],
+                    [om[0].extract(i), om[1].extract(i)],
+                    [vaxes[i].s_screw, y_ref.extract(i), wrap, om_ref.extract(i)],
+                );
+                if !push_row(c, &row, t) {
+                    continue;
+                }
+                if c.early {
+                    if k == c.k_end {
+                        c.steps_done = k;
+                        c.done = true;
+                        c.toggles = cl.toggles(i);
+                        continue;
+                    }
+                    if c.k_end == NEVER && c.next_event == NEVER && lane_bits!(i) == c.settled_from
+                    {
+                        let k_e = k.saturating_add(c.early_steps);
+                        c.k_end = k_e
+                            .div_euclid(out_every_k)
+                            .saturating_add(i64::from(k_e.rem_euclid(out_every_k) != 0))
+                            .saturating_mul(out_every_k)
+                            .min(c.n);
+                    }
+                }
+            }
+            sums = [zero; 9];
+        }
+        let mut all_done = true;
+        for (i, c) in ctl.iter_mut().enumerate() {
+            if !c.done && k >= c.n {
+                c.done = true;
+                c.toggles = cl.toggles(i);
+            }
+            all_done &= c.done;
+        }
+        if all_done {
+            break;
+        }
+    }
+
+    let wall_s = wall.elapsed().as_secs_f64() / nl as f64;
+    ctl.into_iter()
+        .map(|c| {
+            if let Some(e) = c.err {
+                return Err(e);
+            }
+            let p = &c.inp.params;
+            let mut data = c.data;
+            let n_rows = if c.steps_done < c.n {
+                let rows = (c.steps_done / out_every_k) as usize + 1;
+                data.truncate(rows * N_OUT);
+                rows
+            } else {
+                c.n_rows
+            };
+            let toggles = c.toggles;
+            let mut out = SimOutput {
+                n_rows,
+                n_cols: N_OUT,
+                data,
+                summary: Summary {
+                    final_wrap_angle_rad: f64::NAN,
+                    closure_time_s: f64::NAN,
+                    closure_torque_nm: f64::NAN,
+                    t_contact_s: c.t_contact,
+                    t_trigger_s: c.t_trigger,
+                    t_slowing_s: c.t_slowing,
+                    t_stop_s: f64::NAN,
+                    cycle_time_s: f64::NAN,
+                    peak_rot_torque_nm: 0.0,
+                    peak_vert_torque_nm: 0.0,
+                    slowing_torque_at_trigger_nm: c.tq_at_trigger,
+                    max_vert_error_capping_m: 0.0,
+                    switching_freq_rot_hz: toggles[0] as f64 / (6.0 * p.t_end),
+                    switching_freq_vert_hz: toggles[1] as f64 / (6.0 * p.t_end),
+                    stalled: 0.0,
+                    steps: c.steps_done as f64,
+                    wall_time_s: 0.0,
+                },
+            };
+            summarise(&mut out, p, c.t_contact);
+            out.summary.wall_time_s = wall_before + wall_s;
+            Ok(out)
+        })
+        .collect()
+}
+
+/// One output row of a lane, as the scalar loop's `emit` builds it. `s`: the sums (est
+/// rot, est vert, shaft, load, i_q ref rot/vert, i_q rot/vert, i_d rot); `geo`: [s_screw,
+/// y_ref, wrap angle, om_ref].
+#[inline(always)]
+fn row_of(
+    t: f64,
+    n_avg: f64,
+    s: &[f64; 9],
+    th: [f64; 2],
+    om: [f64; 2],
+    geo: [f64; 4],
+) -> [f64; N_OUT] {
+    let [s_screw, y_ref, wrap, om_ref] = geo;
+    [
+        t,
+        s_screw * th[1],
+        y_ref,
+        s_screw * om[1],
+        th[0],
+        om[0],
+        om[0] + 0.0,
+        wrap,
+        s[0] / n_avg,
+        s[2] / n_avg,
+        s[1] / n_avg,
+        s[3] / n_avg,
+        s[4] / n_avg,
+        s[5] / n_avg,
+        s[6] / n_avg,
+        s[7] / n_avg,
+        om_ref,
+        0.0 / n_avg,
+        s[8] / n_avg,
+    ]
+}
+
+/// Checks a row and stores it; false (the lane ended with its error) if it diverged.
+fn push_row(c: &mut LaneCtl, row: &[f64; N_OUT], t: f64) -> bool {
+    if !row_ok(row, c.om_runaway, c.i_runaway) {
+        if let Err(e) = check_row(row, t, c.om_runaway, c.i_runaway) {
+            c.err = Some(e);
+            c.done = true;
+            return false;
+        }
+    }
+    let at = c.rows_done * N_OUT;
+    if at + N_OUT <= c.data.len() {
+        c.data[at..at + N_OUT].copy_from_slice(row);
+    }
+    c.rows_done += 1;
+    true
+}
+
+/// Runs per lockstep group: four f64 lanes (one AVX2 register, two SSE2 registers).
+pub const LANES: usize = 4;
+
+/// The instruction set the lockstep kernels run with on this CPU: "avx2+fma" or "sse2"
+/// (chosen at run time; the wheel is built for the baseline).
+pub fn lane_isa() -> &'static str {
+    if has_avx2_fma() {
+        "avx2+fma"
+    } else {
+        "sse2"
+    }
+}
+
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The kernel compiled for AVX2 and FMA. FMA being available changes nothing in the
+/// results: Rust never contracts a multiply and an add, and the step calls no fused
+/// multiply-add, so the lanes stay bit for bit the scalar runs.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline(never)]
+unsafe fn kernel_avx2<L: LaneLoop<AutoF64x4>, const ENG: bool>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+) -> Vec<CoreResult<SimOutput>> {
+    run_lanes::<AutoF64x4, L, ENG>(runs, resume)
+}
+
+/// The kernel for the baseline instruction set (SSE2 on x86-64).
+#[inline(never)]
+fn kernel_base<L: LaneLoop<AutoF64x4>, const ENG: bool>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+) -> Vec<CoreResult<SimOutput>> {
+    run_lanes::<AutoF64x4, L, ENG>(runs, resume)
+}
+
+/// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU).
+pub(crate) fn kernel<L: LaneLoop<AutoF64x4>>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+    eng: bool,
+    force_base: bool,
+) -> Vec<CoreResult<SimOutput>> {
+    #[cfg(target_arch = "x86_64")]
+    if !force_base && has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        return unsafe {
+            if eng {
+                kernel_avx2::<L, true>(runs, resume)
+            } else {
+                kernel_avx2::<L, false>(runs, resume)
+            }
+        };
+    }
+    let _ = force_base;
+    if eng {
+        kernel_base::<L, true>(runs, resume)
+    } else {
+        kernel_base::<L, false>(runs, resume)
+    }
+}
+
+/// Runs up to [`LANES`] inputs that share a [`lane_key`] in lockstep, each result exactly
+/// that of [`simulate`] (but `wall_time_s`). `force_base`: the baseline kernel whatever
+/// the CPU. Inputs that fail their checks give their error; a single valid input, or
+/// inputs that do not share a key or are more than [`LANES`], run one at a time.
+pub fn simulate_lanes(
+    inputs: &[&RunInputs],
+    fidelity: Fidelity,
+    force_base: bool,
+) -> Vec<CoreResult<SimOutput>> {
+    let mut out: Vec<Option<CoreResult<SimOutput>>> = inputs.iter().map(|_| None).collect();
+    let mut prepared = Vec::with_capacity(inputs.len());
+    for (i, inp) in inputs.iter().enumerate() {
+        match prepare(inp, fidelity) {
+            Ok(x) => prepared.push((i, x)),
+            Err(e) => out[i] = Some(Err(e)),
+        }
+    }
+    let key = prepared.first().and_then(|(i, _)| lane_key(inputs[*i]));
+    let shared = prepared.iter().all(|(i, _)| lane_key(inputs[*i]) == key);
+    if prepared.len() == 1 || !shared || prepared.len() > LANES {
+        // Alone: a single run, or runs that cannot share lanes.
+        for (i, _) in &prepared {
+            out[*i] = Some(simulate(inputs[*i], fidelity));
+        }
+    } else if let Some(key) = key {
+        let idx: Vec<usize> = prepared.iter().map(|(i, _)| *i).collect();
+        let results = match fidelity {
+            Fidelity::Averaged => {
+                let runs = prepared
+                    .iter()
+                    .filter_map(|(i, (cam, charac, l))| match l {
+                        Loop::Lag(l) => Some(LaneRun {
+                            inp: inputs[*i],
+                            cam,
+                            charac,
+                            cl: l.clone(),
+                        }),
+                        Loop::Hysteresis(_) => None,
+                    })
+                    .collect::<Vec<_>>();
+                kernel::<LagLanes<AutoF64x4>>(runs, None, key.0, force_base)
+            }
+            Fidelity::Switching => {
+                let runs = prepared
+                    .iter()
+                    .filter_map(|(i, (cam, charac, l))| match l {
+                        Loop::Hysteresis(l) => Some(LaneRun {
+                            inp: inputs[*i],
+                            cam,
+                            charac,
+                            cl: (**l).clone(),
+                        }),
+                        Loop::Lag(_) => None,
+                    })
+                    .collect::<Vec<_>>();
+                kernel::<HystLanes<AutoF64x4>>(runs, None, key.0, force_base)
+            }
+        };
+        for (i, r) in idx.into_iter().zip(results) {
+            out[i] = Some(r);
+        }
+    }
+    out.into_iter()
+        .zip(inputs)
+        .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity)))
+        .collect()
+}
+
+/// Splits a batch into work items: lockstep chunks of up to [`LANES`] inputs that share a
+/// [`lane_key`] (in input order), and single inputs that run alone. Each item lists input
+/// indices.
+pub(crate) fn lane_chunks(inputs: &[&RunInputs], lanes: usize) -> Vec<Vec<usize>> {
+    let mut items = Vec::new();
+    let mut open: Vec<((bool, u64, u64), Vec<usize>)> = Vec::new();
+    for (i, inp) in inputs.iter().enumerate() {
+        match lane_key(inp).filter(|_| lanes > 1) {
+            None => items.push(vec![i]),
+            Some(key) => match open.iter_mut().find(|(k, _)| *k == key) {
+                Some((_, v)) => {
+                    v.push(i);
+                    if v.len() == lanes {
+                        items.push(std::mem::take(v));
+                    }
+                }
+                None => open.push((key, vec![i])),
+            },
+        }
+    }
+    items.extend(open.into_iter().map(|(_, v)| v).filter(|v| !v.is_empty()));
+    items
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use simba::simd::AutoF64x4;
+
+    #[test]
+    fn lane_helpers_are_the_scalar_ones() {
+        let x = AutoF64x4::from([f64::NAN, -3.0, 0.5, 7.0]);
+        let c = clamp_lanes(
+            x,
+            <AutoF64x4 as Lane>::splat(-1.0),
+            <AutoF64x4 as Lane>::splat(1.0),
+        );
+        let want = [f64::NAN, -3.0, 0.5, 7.0].map(|v| clamp(v, -1.0, 1.0));
+        for (i, w) in want.iter().enumerate() {
+            assert_eq!(c.extract(i).to_bits(), w.to_bits());
+        }
+        let m = max_lanes(AutoF64x4::from([-0.0, f64::NAN, -2.0, 3.0]), 0.0);
+        for (i, v) in [-0.0f64, f64::NAN, -2.0, 3.0].iter().enumerate() {
+            assert_eq!(m.extract(i).to_bits(), v.max(0.0).to_bits());
+        }
+    }
+}
