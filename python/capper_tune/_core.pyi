@@ -12,6 +12,8 @@ __all__ = [
     "DivergedError",
     "InvalidParameterError",
     "InvalidTableError",
+    "LANES",
+    "LANE_ISA",
     "OUTPUT_NAMES",
     "PARAM_NAMES",
     "SUMMARY_NAMES",
@@ -25,6 +27,8 @@ OUTPUT_NAMES: list[str]
 PARAM_NAMES: list[str]
 SUMMARY_NAMES: list[str]
 DATA_DRIVEN_FEATURES: list[str]
+LANES: int  # runs per lockstep SIMD group
+LANE_ISA: str  # the lockstep kernels' instruction set on this CPU: "avx2+fma" or "sse2"
 
 class CoreException(Exception): ...
 class InvalidParameterError(CoreException): ...
@@ -47,8 +51,11 @@ def simulate_batch(
     fidelity: str = "averaged",
     threads: int | None = None,
     outputs: bool = True,
+    lanes: int | None = None,
 ) -> list[dict[str, Any] | CoreException]:
-    """Runs in parallel (rayon, GIL released); a failed run gives its exception in place."""
+    """Runs in parallel (rayon, GIL released); a failed run gives its exception in place.
+    ``lanes``: runs per lockstep SIMD group, None (automatic, ``LANES``), 1 (the scalar
+    path, one run at a time) or ``LANES``; results are bit-identical whatever it is."""
 
 def simulate_overrides(
     base: _Run | dict[str, Any],
@@ -56,6 +63,7 @@ def simulate_overrides(
     values: npt.NDArray[np.float64],
     fidelity: str = "averaged",
     threads: int | None = None,
+    lanes: int | None = None,
 ) -> tuple[npt.NDArray[np.float64], list[CoreException | None]]:
     """Runs of one base run dict, run i with parameters ``names[j] = values[i, j]``, in
     parallel (rayon, GIL released); summaries only, as an (n, len(SUMMARY_NAMES)) array
@@ -63,7 +71,7 @@ def simulate_overrides(
     or a column count other than ``len(names)`` raises. Consecutive runs that differ only
     in ``alpha``, ``theta_eng`` and ``end_after_stop_s`` run their common steps up to
     contact once; every result is still that of ``simulate`` (``wall_time_s`` includes the
-    shared steps)."""
+    shared steps). ``lanes`` as in ``simulate_batch``."""
 
 def design_speed_pi(
     k_t: float, inertia: float, pole_pairs: float, t_i: float, t_omega: float, k_i: float = 1.0

@@ -152,18 +152,20 @@ def simulate_batch(
     threads: int | None = None,
     outputs: bool = True,
     return_exceptions: bool = False,
+    lanes: int | None = None,
 ) -> list[SimResult | Exception]:
-    """Simulate many configs in parallel in the core (rayon, GIL released).
+    """Simulate many configs in parallel in the core (rayon, GIL released), several runs
+    per core in lockstep SIMD lanes.
 
-    Results keep the input order and are bit-identical whatever ``threads`` is. A run
-    that fails raises its core exception, or, with ``return_exceptions=True``, gives the
-    exception in its place.
+    Results keep the input order and are bit-identical whatever ``threads`` and ``lanes``
+    are (``lanes``: None automatic, 1 the scalar path). A run that fails raises its core
+    exception, or, with ``return_exceptions=True``, gives the exception in its place.
     """
     if not configs:
         return []
     fid = fidelity or configs[0].model.fidelity
     runs = [c.to_core(fid) for c in configs]
-    raw = _core.simulate_batch(runs, fid, threads, outputs)
+    raw = _core.simulate_batch(runs, fid, threads, outputs, lanes)
     out: list[SimResult | Exception] = []
     for c, r in zip(configs, raw, strict=True):
         if isinstance(r, BaseException):

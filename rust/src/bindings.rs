@@ -137,9 +137,7 @@ fn simulate<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let fid = Fidelity::parse(fidelity).map_err(to_py)?;
     let inputs = to_inputs(&run)?;
-    let out = py
-        .allow_threads(|| model::simulate(&inputs, fid))
-        .map_err(to_py)?;
+    let out = no_panic(py, || model::simulate(&inputs, fid))?.map_err(to_py)?;
     result_to_py(py, out, outputs)
 }
 
@@ -147,18 +145,38 @@ fn simulate<'py>(
 ///
 /// A run that fails gives its exception object in place of a result, so one bad recipe
 /// does not lose the others.
+/// Runs `f` with the GIL released; a panic in the core (a bug: the core returns errors
+/// for everything a caller can cause) becomes a `CoreException`, never a crash of the
+/// interpreter or a `PanicException`.
+fn no_panic<T: Send>(py: Python<'_>, f: impl FnOnce() -> T + Send) -> PyResult<T> {
+    py.allow_threads(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)))
+        .map_err(|p| {
+            let what = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            CoreException::new_err(format!("internal error in the core: {what}"))
+        })
+}
+
 #[pyfunction]
-#[pyo3(signature = (runs, fidelity = "averaged", threads = None, outputs = true))]
+#[pyo3(signature = (runs, fidelity = "averaged", threads = None, outputs = true, lanes = None))]
 fn simulate_batch<'py>(
     py: Python<'py>,
     runs: Vec<PyRun<'py>>,
     fidelity: &str,
     threads: Option<usize>,
     outputs: bool,
+    lanes: Option<usize>,
 ) -> PyResult<Bound<'py, PyList>> {
     let fid = Fidelity::parse(fidelity).map_err(to_py)?;
+    batch::check_lanes(lanes).map_err(to_py)?;
     let inputs = runs.iter().map(to_inputs).collect::<PyResult<Vec<_>>>()?;
-    let results = py.allow_threads(|| batch::simulate_batch(&inputs, fid, threads));
+    let results = no_panic(py, || {
+        batch::simulate_batch_lanes(&inputs, fid, threads, lanes)
+    })?
+    .map_err(to_py)?;
     let list = PyList::empty(py);
     for r in results {
         match r {
@@ -176,7 +194,8 @@ fn simulate_batch<'py>(
 /// (columns `SUMMARY_NAMES`, a row of NaN where the run failed, its exception in
 /// `errors`). The GIL is released while the runs go on all cores.
 #[pyfunction]
-#[pyo3(signature = (base, names, values, fidelity = "averaged", threads = None))]
+#[pyo3(signature = (base, names, values, fidelity = "averaged", threads = None, lanes = None))]
+#[allow(clippy::too_many_arguments)] // the Python signature
 fn simulate_overrides<'py>(
     py: Python<'py>,
     base: PyRun<'py>,
@@ -184,8 +203,10 @@ fn simulate_overrides<'py>(
     values: PyReadonlyArray2<'py, f64>,
     fidelity: &str,
     threads: Option<usize>,
+    lanes: Option<usize>,
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyList>)> {
     let fid = Fidelity::parse(fidelity).map_err(to_py)?;
+    batch::check_lanes(lanes).map_err(to_py)?;
     let inputs = to_inputs(&base)?;
     let v = values.as_array();
     let (n, k) = (v.nrows(), v.ncols());
@@ -198,9 +219,10 @@ fn simulate_overrides<'py>(
     // Row-major whatever the array's layout.
     let flat: Vec<f64> = v.iter().copied().collect();
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
-    let results = py
-        .allow_threads(|| batch::simulate_overrides(&inputs, &names, &flat, n, fid, threads))
-        .map_err(to_py)?;
+    let results = no_panic(py, || {
+        batch::simulate_overrides_lanes(&inputs, &names, &flat, n, fid, threads, lanes)
+    })?
+    .map_err(to_py)?;
     let m = SUMMARY_NAMES.len();
     let mut out = numpy::ndarray::Array2::<f64>::from_elem((n, m), f64::NAN);
     let errors = PyList::empty(py);
@@ -271,6 +293,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PARAM_NAMES", PARAM_NAMES.to_vec())?;
     m.add("SUMMARY_NAMES", SUMMARY_NAMES.to_vec())?;
     m.add("DATA_DRIVEN_FEATURES", DATA_DRIVEN_FEATURES.to_vec())?;
+    m.add("LANES", model::LANES)?;
+    m.add("LANE_ISA", model::lane_isa())?;
     m.add("CoreException", py.get_type::<CoreException>())?;
     m.add(
         "InvalidParameterError",

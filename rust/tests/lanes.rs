@@ -6,6 +6,7 @@
 
 use capper_core::batch::{simulate_batch_lanes, simulate_overrides_lanes};
 use capper_core::control::{design_speed_pi, SoDesign};
+use capper_core::error::CoreError;
 use capper_core::model::lanes::simulate_lanes;
 use capper_core::model::{simulate, Fidelity, RunInputs, SimOutput, Summary};
 use capper_core::params::Params;
@@ -272,9 +273,12 @@ fn mixed_averaged() -> Vec<RunInputs> {
     let mut bad = params(&[("dt", 5e-5)]);
     bad.rot_j_motor = -1.0;
     runs.insert(8, inputs(bad));
-    let mut wild = params(&[("dt", 5e-5), ("T_slow", 0.5)]);
-    wild.rot_kp *= -50.0; // an unstable speed loop: a divergence error
-    runs.push(inputs(wild));
+    // A head of almost no inertia: the speed runs away, a divergence error.
+    runs.push(inputs(params(&[
+        ("dt", 5e-5),
+        ("rot_J_head", 1e-9),
+        ("rot_J_motor", 1e-9),
+    ])));
     runs
 }
 
@@ -283,7 +287,15 @@ fn averaged_mixed_batch_is_bit_identical_in_any_lanes() {
     let runs = mixed_averaged();
     let fid = Fidelity::Averaged;
     let scalar: Vec<_> = runs.iter().map(|r| simulate(r, fid)).collect();
-    assert!(scalar.iter().any(|r| r.is_err()), "the batch holds errors");
+    assert!(
+        scalar
+            .iter()
+            .any(|r| matches!(r, Err(CoreError::Diverged { .. })))
+            && scalar
+                .iter()
+                .any(|r| matches!(r, Err(CoreError::InvalidParameter { .. }))),
+        "the batch holds a divergence and a failed check"
+    );
     let ends: Vec<f64> = scalar
         .iter()
         .filter_map(|r| r.as_ref().ok())

@@ -1,0 +1,95 @@
+"""Lockstep lanes in the core: a run's results depend only on the run.
+
+Mixed batches (runs that stop at different times, early ends, a drive switch-off, an
+engagement angle, an effect of the library and a speed disturbance that run alone, a run
+that fails its checks) must give, bit for bit, the same outputs and summaries with
+``lanes=1`` (the scalar path), ``lanes=None`` (automatic), other thread counts and
+another grouping (the batch reversed). ``wall_time_s`` is a timing and is left out.
+"""
+
+from __future__ import annotations
+
+import capper_tune as ct
+import numpy as np
+import pytest
+from capper_tune import _core
+
+EARLY = 0.04
+
+
+@pytest.fixture(scope="module")
+def run6() -> dict:
+    return ct.config_for_test(ct.load_lab(), 6).to_core("averaged")
+
+
+def _with(run: dict, **params: float) -> dict:
+    return {**run, "params": {**run["params"], **params}}
+
+
+def _mixed(run6: dict) -> list[dict]:
+    runs = []
+    for i in range(10):
+        p: dict[str, float] = {"alpha": 0.75 + 0.05 * i, "T_slow": 0.45 + 0.04 * i}
+        if i % 3 == 0:
+            p["end_after_stop_s"] = EARLY + 0.01 * i
+        if i % 4 == 1:
+            p["stall_release"] = 0.05
+        if i % 5 == 2:
+            p["theta_eng"] = 0.3 + 0.1 * i
+        runs.append(_with(run6, **p))
+    runs.insert(2, _with(run6, viscous_b=1e-3))
+    runs.insert(5, _with(run6, speed_dist_amp=0.5, speed_dist_freq=30.0))
+    runs.insert(7, _with(run6, y_contact=1.0))  # never reached: an error in its place
+    runs.append(_with(run6, rot_J_head=1e-9, rot_J_motor=1e-9))  # diverges
+    return runs
+
+
+def _key(r):
+    if isinstance(r, BaseException):
+        return (type(r).__name__, str(r))
+    s = {k: np.float64(v).tobytes() for k, v in r["summary"].items() if k != "wall_time_s"}
+    return (r["data"].tobytes(), r["data"].shape, s)
+
+
+def test_mixed_batch_is_bit_identical_in_any_lanes(run6: dict) -> None:
+    runs = _mixed(run6)
+    one = [_key(r) for r in _core.simulate_batch(runs, "averaged", 1, True, 1)]
+    assert any(isinstance(k[0], str) for k in one), "the batch holds an error"
+    steps = {np.frombuffer(k[2]["steps"]).item() for k in one if not isinstance(k[0], str)}
+    assert len(steps) > 1, "runs stop at different steps"
+    for threads in (1, 2):
+        auto = [_key(r) for r in _core.simulate_batch(runs, "averaged", threads, True, None)]
+        assert auto == one, f"lanes=None, threads={threads}"
+    back = [_key(r) for r in _core.simulate_batch(runs[::-1], "averaged", 1, True, _core.LANES)]
+    assert back[::-1] == one, "another grouping"
+
+
+def test_switching_lanes_are_bit_identical(run6: dict) -> None:
+    sw = ct.config_for_test(ct.load_lab(), 6).replace(t_end_s=0.7).to_core("switching")
+    runs = [_with(sw, alpha=0.8 + 0.1 * i, T_slow=0.3 + 0.05 * i) for i in range(5)]
+    one = [_key(r) for r in _core.simulate_batch(runs, "switching", 1, True, 1)]
+    auto = [_key(r) for r in _core.simulate_batch(runs, "switching", 2, True, None)]
+    assert auto == one
+
+
+def test_overrides_in_lanes_are_the_scalar_path(run6: dict) -> None:
+    names = ["alpha", "theta_eng", "T_slow", "end_after_stop_s"]
+    rows = []
+    for i in range(21):
+        t_slow = 0.5 if i < 8 else (0.6 if i < 13 else 0.4 + 0.02 * i)
+        rows.append([0.8 + 0.02 * i, 0.5 * (i % 3), t_slow, EARLY * (i % 2)])
+    v = np.array(rows)
+    j = _core.SUMMARY_NAMES.index("wall_time_s")
+    s1, e1 = _core.simulate_overrides(run6, names, v, "averaged", 1, 1)
+    for threads in (1, 2):
+        s2, e2 = _core.simulate_overrides(run6, names, v, "averaged", threads, None)
+        assert np.delete(s1, j, axis=1).tobytes() == np.delete(s2, j, axis=1).tobytes()
+        assert [repr(e) for e in e1] == [repr(e) for e in e2]
+
+
+def test_lanes_other_than_one_or_auto_are_refused(run6: dict) -> None:
+    with pytest.raises(_core.InvalidParameterError, match="lanes"):
+        _core.simulate_batch([run6], "averaged", None, False, 3)
+    with pytest.raises(_core.InvalidParameterError, match="lanes"):
+        _core.simulate_overrides(run6, ["alpha"], np.ones((2, 1)), "averaged", None, 0)
+    assert _core.LANE_ISA in ("avx2+fma", "sse2")
