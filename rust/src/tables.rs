@@ -245,6 +245,18 @@ impl Characteristic {
             .fold(0.0, |acc, (k, &c)| acc * x + k as f64 * c)
     }
 
+    /// What [`Characteristic::eval`] reads: the coefficients c_0 .. c_{n-1}, theta_max
+    /// [rad], f(theta_max) [Nm] and the slope beyond it [Nm/rad] (for the lockstep lanes,
+    /// which evaluate it in the same operations).
+    pub fn parts(&self) -> (&[f64], f64, f64, f64) {
+        (
+            &self.coeffs[..self.n],
+            self.theta_max,
+            self.f_max,
+            self.slope_max,
+        )
+    }
+
     /// f(theta) [Nm], never negative.
     #[inline(always)]
     pub fn eval(&self, theta: f64) -> f64 {

@@ -8,7 +8,7 @@
 //! emits two-wide SSE2 / NEON instructions for them) with the scalar results bit for bit.
 
 use nalgebra::{Matrix2x3, SimdRealField, Vector2, Vector3};
-use simba::simd::AutoF64x4;
+use simba::simd::{AutoF64x4, AutoF64x8, WideF64x4};
 use std::ops::{Add, Div, Mul, Neg, Sub};
 
 /// sqrt(3)/2
@@ -34,6 +34,23 @@ impl Lane for AutoF64x4 {
     #[inline(always)]
     fn splat(x: f64) -> Self {
         <AutoF64x4 as nalgebra::SimdValue>::splat(x)
+    }
+}
+
+/// Eight runs in lockstep (simba's `AutoSimd`): lane-wise IEEE arithmetic.
+impl Lane for AutoF64x8 {
+    #[inline(always)]
+    fn splat(x: f64) -> Self {
+        <AutoF64x8 as nalgebra::SimdValue>::splat(x)
+    }
+}
+
+/// Four runs in lockstep (simba's `WideF64x4`: AVX or two SSE2 registers): lane-wise
+/// IEEE arithmetic, masks as blend operands.
+impl Lane for WideF64x4 {
+    #[inline(always)]
+    fn splat(x: f64) -> Self {
+        <WideF64x4 as nalgebra::SimdValue>::splat(x)
     }
 }
 

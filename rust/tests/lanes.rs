@@ -313,7 +313,8 @@ fn averaged_mixed_batch_is_bit_identical_in_any_lanes() {
     }
     // Another grouping: reversed order, and every chunk on the baseline kernel.
     let rev: Vec<RunInputs> = runs.iter().rev().cloned().collect();
-    let mut back = simulate_batch_lanes(&rev, fid, Some(1), Some(4)).unwrap();
+    let mut back =
+        simulate_batch_lanes(&rev, fid, Some(1), Some(capper_core::model::LANES)).unwrap();
     back.reverse();
     assert_same(&scalar, &back, "reversed");
     // The plain-path runs (the error and the divergence among them), four to a chunk.

@@ -1,6 +1,6 @@
 //! Several runs in lockstep: lane i of every state is run i. The step is written once,
 //! generic over the scalar `T` (simba's `SimdRealField` with `f64` elements): `f64` runs
-//! one run, `AutoF64x4` four. Where a run branches (events, the trigger, the hold, the
+//! one run, `F64x4` four. Where a run branches (events, the trigger, the hold, the
 //! drive switch-off, the early end, the end of a run) a per-lane mask or a per-lane
 //! scalar pass decides; every arithmetic operation on the physics is the one of
 //! [`super::time_loop::run`], in the same order, without fused multiply-adds, and every
@@ -26,7 +26,6 @@ use crate::pmsm::{DqLanes, TorquePair};
 use crate::tables::{CamProfile, Characteristic};
 use crate::transforms::{clamp, park_matrix, rotate_small, Lane};
 use nalgebra::{Scalar, SimdBool, SimdRealField, SimdValue, Vector2, Vector3};
-use simba::simd::AutoF64x4;
 use std::time::Instant;
 
 /// The scalar of the lockstep step: f64 lanes with IEEE-exact lane-wise arithmetic.
@@ -60,15 +59,16 @@ pub(crate) fn gather<T: Real>(n: usize, f: impl Fn(usize) -> f64) -> T {
     v
 }
 
-/// Rust's `f64::max` lane for lane (the same call as the scalar path, signed zeros
-/// included).
+/// `f64::max(x, y)` for y = +0 lane for lane, as a compare and a blend (no lane
+/// extraction on the step's chain): x where x > 0, else +0, so NaN gives 0 as
+/// `f64::max` does. The one case `f64::max` leaves open, x = -0, gives +0; the scalar
+/// path's maximum gives the same on this platform (`max0_is_f64_max` checks it), and the
+/// resistant torque it clamps is never -0 anyway (alpha f(theta) with alpha > 0 and
+/// f(theta) >= 0, plus a positive no-load torque or +0).
 #[inline(always)]
-fn max_lanes<T: Real>(x: T, y: f64) -> T {
-    let mut out = x;
-    for i in 0..T::LANES {
-        out.replace(i, x.extract(i).max(y));
-    }
-    out
+fn max0<T: Real>(x: T) -> T {
+    let zero = T::zero();
+    x.select(x.simd_gt(zero), zero)
 }
 
 /// [`clamp`] lane for lane: NaN passes through.
@@ -76,6 +76,59 @@ fn max_lanes<T: Real>(x: T, y: f64) -> T {
 fn clamp_lanes<T: Real>(x: T, lo: T, hi: T) -> T {
     let x = lo.select(x.simd_lt(lo), x);
     hi.select(x.simd_gt(hi), x)
+}
+
+/// [`Characteristic::eval`] over lanes that share one characteristic, in its operations:
+/// 0 for theta <= 0, Horner from the highest coefficient up to theta_max, the tangent
+/// line beyond, each branch's `f64::max(.., 0)` lane for lane.
+struct CharLanes<T> {
+    /// Coefficients, highest first, splatted.
+    rev: Vec<T>,
+    theta_max: T,
+    f_max: T,
+    slope_max: T,
+}
+
+impl<T: Real> CharLanes<T> {
+    /// The lanes' characteristic if every lane has the same one, bit for bit.
+    fn shared(ch: &[&Characteristic]) -> Option<Self> {
+        let bits = |c: &Characteristic| {
+            let (k, a, b, d) = c.parts();
+            (
+                k.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                a.to_bits(),
+                b.to_bits(),
+                d.to_bits(),
+            )
+        };
+        let b0 = bits(ch[0]);
+        if !ch[1..].iter().all(|c| bits(c) == b0) {
+            return None;
+        }
+        let (k, theta_max, f_max, slope_max) = ch[0].parts();
+        let sp = <T as SimdValue>::splat;
+        Some(Self {
+            rev: k.iter().rev().map(|c| sp(*c)).collect(),
+            theta_max: sp(theta_max),
+            f_max: sp(f_max),
+            slope_max: sp(slope_max),
+        })
+    }
+
+    #[inline(always)]
+    fn eval(&self, theta: T) -> T {
+        let mut acc = self.rev[0];
+        for ck in &self.rev[1..] {
+            acc = acc * theta + *ck;
+        }
+        let poly = max0(acc);
+        let line = max0(self.f_max + self.slope_max * (theta - self.theta_max));
+        let zero = T::zero();
+        zero.select(
+            theta.simd_le(zero),
+            poly.select(theta.simd_le(self.theta_max), line),
+        )
+    }
 }
 
 /// The lanes where `flag` (0 or 1 per lane) is set.
@@ -449,6 +502,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         }
     });
     let neg_ramp = -ramp;
+    let charac = CharLanes::<T>::shared(&ctl.iter().map(|c| c.charac).collect::<Vec<_>>());
     let tq_c1: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].c_1.0[x]));
     let tq_lambda: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].lambda.0[x]));
     let tq_dl: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].d_l.0[x]));
@@ -584,6 +638,18 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         .map(|c| c.n)
         .max()
         .unwrap_or(0);
+    // The cam reference depends on the cam table and speed alone.
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let cam0 = (
+        bits(&ctl[0].inp.cam_angle),
+        bits(&ctl[0].inp.cam_height),
+        ctl[0].inp.params.cam_speed.to_bits(),
+    );
+    let shared_cam = ctl[1..].iter().all(|c| {
+        c.inp.params.cam_speed.to_bits() == cam0.2
+            && bits(&c.inp.cam_angle) == cam0.0
+            && bits(&c.inp.cam_height) == cam0.1
+    });
     let mut y_ref_blk = [zero; REF_BLOCK];
     let mut ref_i = REF_BLOCK;
     let mut armed_any = ctl.iter().any(|c| !c.done && c.armed);
@@ -591,6 +657,12 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         .iter()
         .any(|c| !c.done && c.slowed && !c.released && c.release_steps != NEVER);
     let early_any = ctl.iter().any(|c| c.early);
+    let mut next_end = ctl
+        .iter()
+        .filter(|c| !c.done)
+        .map(|c| c.n)
+        .min()
+        .unwrap_or(NEVER);
 
     macro_rules! lane_bits {
         ($i:expr) => {
@@ -705,6 +777,13 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         // --- vertical reference (a block ahead, per lane) and position loop ---
         if ref_i == REF_BLOCK {
             for (j, r) in y_ref_blk.iter_mut().enumerate() {
+                if shared_cam {
+                    // One lookup for all lanes: the same table, the same cam speed.
+                    let c = &ctl[0];
+                    let cs = c.inp.params.cam_speed;
+                    *r = <T as SimdValue>::splat(c.cam.height(cs * ((k + j as i64) as f64 * dt)));
+                    continue;
+                }
                 for (i, c) in ctl.iter().enumerate() {
                     let cs = c.inp.params.cam_speed;
                     r.replace(i, c.cam.height(cs * ((k + j as i64) as f64 * dt)));
@@ -743,12 +822,17 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
 
         // --- resistant torque: alpha f(theta_wrap - theta_eng) + no-load, >= 0 ---
         let mut f_theta = zero;
-        if on(f_contact).any() {
+        let in_contact = on(f_contact);
+        if in_contact.any() {
             let wrap = th[0] - th_at_contact;
             let arg = if ENG { wrap - theta_eng } else { wrap };
-            for (i, c) in ctl.iter().enumerate() {
-                if c.contact {
-                    f_theta.replace(i, c.charac.eval(arg.extract(i)));
+            if let Some(ch) = &charac {
+                f_theta = ch.eval(arg).select(in_contact, zero);
+            } else {
+                for (i, c) in ctl.iter().enumerate() {
+                    if c.contact {
+                        f_theta.replace(i, c.charac.eval(arg.extract(i)));
+                    }
                 }
             }
         }
@@ -758,7 +842,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
             alpha * f_theta
         };
         let tau = (tau + t_noload).select(on(f_noload), tau);
-        let tau_res = max_lanes(tau, 0.0);
+        let tau_res = max0(tau);
 
         // --- mechanics (semi-implicit Euler); resistive loads hold instead of reversing ---
         let om_new_r = om[0] + dt_j_rot * (tq[0] - tau_res);
@@ -843,16 +927,25 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
             }
             sums = [zero; 9];
         }
-        let mut all_done = true;
-        for (i, c) in ctl.iter_mut().enumerate() {
-            if !c.done && k >= c.n {
-                c.done = true;
-                c.toggles = cl.toggles(i);
+        // A lane ends on its last step, or ended on a row (early end, divergence).
+        if k >= next_end || until_out == out_every {
+            let mut all_done = true;
+            for (i, c) in ctl.iter_mut().enumerate() {
+                if !c.done && k >= c.n {
+                    c.done = true;
+                    c.toggles = cl.toggles(i);
+                }
+                all_done &= c.done;
             }
-            all_done &= c.done;
-        }
-        if all_done {
-            break;
+            if all_done {
+                break;
+            }
+            next_end = ctl
+                .iter()
+                .filter(|c| !c.done)
+                .map(|c| c.n)
+                .min()
+                .unwrap_or(NEVER);
         }
     }
 
@@ -956,8 +1049,15 @@ fn push_row(c: &mut LaneCtl, row: &[f64; N_OUT], t: f64) -> bool {
     true
 }
 
+/// The lockstep scalar: four f64 lanes. simba's `AutoF64x4` (an array of four f64 with
+/// lane-wise operations) rather than `WideF64x4`: the `wide` crate picks its instructions
+/// when the crate is compiled (SSE2 halves in a baseline wheel), while the array
+/// operations are vectorised by the compiler inside each kernel for the instruction set
+/// it is compiled for, 256-bit wide in the AVX2 kernel.
+pub type F64x4 = simba::simd::AutoF64x8;
+
 /// Runs per lockstep group: four f64 lanes (one AVX2 register, two SSE2 registers).
-pub const LANES: usize = 4;
+pub const LANES: usize = 8;
 
 /// The instruction set the lockstep kernels run with on this CPU: "avx2+fma" or "sse2"
 /// (chosen at run time; the wheel is built for the baseline).
@@ -989,24 +1089,24 @@ fn has_avx2_fma() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
-unsafe fn kernel_avx2<L: LaneLoop<AutoF64x4>, const ENG: bool>(
+unsafe fn kernel_avx2<L: LaneLoop<F64x4>, const ENG: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<AutoF64x4, L, ENG>(runs, resume)
+    run_lanes::<F64x4, L, ENG>(runs, resume)
 }
 
 /// The kernel for the baseline instruction set (SSE2 on x86-64).
 #[inline(never)]
-fn kernel_base<L: LaneLoop<AutoF64x4>, const ENG: bool>(
+fn kernel_base<L: LaneLoop<F64x4>, const ENG: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<AutoF64x4, L, ENG>(runs, resume)
+    run_lanes::<F64x4, L, ENG>(runs, resume)
 }
 
 /// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU).
-pub(crate) fn kernel<L: LaneLoop<AutoF64x4>>(
+pub(crate) fn kernel<L: LaneLoop<F64x4>>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
     eng: bool,
@@ -1071,7 +1171,7 @@ pub fn simulate_lanes(
                         Loop::Hysteresis(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<LagLanes<AutoF64x4>>(runs, None, key.0, force_base)
+                kernel::<LagLanes<F64x4>>(runs, None, key.0, force_base)
             }
             Fidelity::Switching => {
                 let runs = prepared
@@ -1086,7 +1186,7 @@ pub fn simulate_lanes(
                         Loop::Lag(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<HystLanes<AutoF64x4>>(runs, None, key.0, force_base)
+                kernel::<HystLanes<F64x4>>(runs, None, key.0, force_base)
             }
         };
         for (i, r) in idx.into_iter().zip(results) {
@@ -1140,9 +1240,27 @@ mod tests {
         for (i, w) in want.iter().enumerate() {
             assert_eq!(c.extract(i).to_bits(), w.to_bits());
         }
-        let m = max_lanes(AutoF64x4::from([-0.0, f64::NAN, -2.0, 3.0]), 0.0);
-        for (i, v) in [-0.0f64, f64::NAN, -2.0, 3.0].iter().enumerate() {
-            assert_eq!(m.extract(i).to_bits(), v.max(0.0).to_bits());
+    }
+
+    #[test]
+    fn max0_is_f64_max() {
+        let xs = [
+            -0.0,
+            0.0,
+            f64::NAN,
+            -2.0,
+            3.0,
+            1e-310,
+            -1e-310,
+            f64::INFINITY,
+        ];
+        for w in xs.chunks(4) {
+            let v: [f64; 4] = w.try_into().unwrap();
+            let m = max0(AutoF64x4::from(v));
+            for (i, x) in v.iter().enumerate() {
+                let want = std::hint::black_box(*x).max(0.0).to_bits();
+                assert_eq!(m.extract(i).to_bits(), want, "{x}");
+            }
         }
     }
 }
