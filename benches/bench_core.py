@@ -14,7 +14,16 @@ Measured side by side in one run, each as the median of ``--reps`` repetitions:
 3. the plain-Python reference (``capper_tune.reference``) against the core on the same
    short switching window (target: core >= 200x faster);
 4. ``simulate_batch`` of ``--batch`` averaged test-6 variants at threads = 1 and 2
-   (target speed-up >= 1.8x).
+   (target speed-up >= 1.8x);
+5. lockstep lanes, side by side on one thread: ``--batch`` averaged test-6 variants
+   with ``lanes=None`` against ``lanes=1`` (target >= 3x), and ``--sw-batch`` switching
+   ones (target >= 2.5x, ``--sw-reps`` repetitions: a switching cycle is 2 M steps).
+   Each as wall-clock and as process CPU time (on a shared machine the CPU time is the
+   steadier of the two).
+
+BLAS is held to one thread (``OPENBLAS_NUM_THREADS=1``, set before numpy loads): its
+idle worker threads spin and, on a 2-core machine, take a core from the simulation
+(measured under ``perf``: 40-50 % of the process's samples in ``blas_thread_server``).
 
 "core" figures are the summary's ``wall_time_s`` (timed inside Rust, the time loop
 only); "python" figures are wall-clock around the Python call (config flattening,
@@ -33,9 +42,15 @@ import sys
 import time
 from typing import Any
 
-import capper_tune as ct
-from capper_tune import _core
-from capper_tune.reference import simulate_reference
+# Before numpy loads (through capper_tune): see the module docstring.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import capper_tune as ct  # noqa: E402
+from capper_tune import _core  # noqa: E402
+from capper_tune.reference import simulate_reference  # noqa: E402
+
+_SW_BATCH = 16
+_SW_REPS = 1
 
 
 def _median_timed(fn, reps: int) -> tuple[float, Any]:
@@ -47,6 +62,41 @@ def _median_timed(fn, reps: int) -> tuple[float, Any]:
         out = fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), out
+
+
+def _timed_lanes(runs: list, fid: str, lanes: int | None, reps: int) -> tuple[float, float, Any]:
+    """Median wall and CPU time [s] of one-thread ``simulate_batch`` over reps calls."""
+    walls, cpus = [], []
+    out = None
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = _core.simulate_batch(runs, fid, 1, False, lanes)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus), out
+
+
+def bench_lanes(cfg: Any, n_batch: int, n_sw: int, reps: int, sw_reps: int) -> dict[str, float]:
+    """Figure 5: the lanes ratio, lanes=None against lanes=1, one thread."""
+    fig: dict[str, float] = {}
+    for tag, fid, n, r in (("averaged", "averaged", n_batch, reps), ("switching", "switching", n_sw, sw_reps)):
+        runs = [cfg.replace(alpha=0.8 + 0.4 * i / n).to_core(fid) for i in range(n)]
+        w1, c1, o1 = _timed_lanes(runs, fid, 1, r)
+        wn, cn, on = _timed_lanes(runs, fid, None, r)
+        same = all(
+            {k: v for k, v in a["summary"].items() if k != "wall_time_s"}
+            == {k: v for k, v in b["summary"].items() if k != "wall_time_s"}
+            for a, b in zip(o1, on, strict=True)
+        )
+        fig[f"lanes_{tag}_n"] = float(n)
+        fig[f"lanes_{tag}_scalar_ms"] = 1e3 * w1
+        fig[f"lanes_{tag}_lanes_ms"] = 1e3 * wn
+        fig[f"lanes_{tag}_ratio_wall"] = w1 / wn
+        fig[f"lanes_{tag}_scalar_cpu_ms"] = 1e3 * c1
+        fig[f"lanes_{tag}_lanes_cpu_ms"] = 1e3 * cn
+        fig[f"lanes_{tag}_ratio_cpu"] = c1 / cn
+        fig[f"lanes_{tag}_summaries_identical"] = float(same)
+    return fig
 
 
 def bench(reps: int, n_batch: int, window_ms: float) -> dict[str, float]:
@@ -132,6 +182,7 @@ def bench(reps: int, n_batch: int, window_ms: float) -> dict[str, float]:
         fig[f"batch{n_batch}_threads{threads}_ms"] = 1e3 * w
         fig[f"batch{n_batch}_threads{threads}_core_sum_ms"] = 1e3 * statistics.median(core_sums)
     fig["batch_speedup_2_over_1"] = fig[f"batch{n_batch}_threads1_ms"] / fig[f"batch{n_batch}_threads2_ms"]
+    fig.update(bench_lanes(cfg, n_batch, _SW_BATCH, reps, _SW_REPS))
     fig["reps"] = float(reps)
     fig["cpu_count"] = float(os.cpu_count() or 0)
     return fig
@@ -162,6 +213,19 @@ def _table(fig: dict[str, float], n_batch: int) -> str:
         ("batch speed-up 2 / 1 threads", f"{fig['batch_speedup_2_over_1']:.2f}x", ">= 1.8x",
          ok(fig["batch_speedup_2_over_1"] >= 1.8)),
     ]  # fmt: skip
+    for tag, target in (("averaged", 3.0), ("switching", 2.5)):
+        n = int(fig[f"lanes_{tag}_n"])
+        same = "identical" if fig[f"lanes_{tag}_summaries_identical"] else "DIFFER"
+        rows += [
+            (f"lanes, {n} {tag} runs, 1 thread, lanes=1 (wall / cpu)",
+             f"{fig[f'lanes_{tag}_scalar_ms']:.1f} / {fig[f'lanes_{tag}_scalar_cpu_ms']:.1f} ms", "", ""),
+            (f"lanes, {n} {tag} runs, 1 thread, lanes=None (wall / cpu)",
+             f"{fig[f'lanes_{tag}_lanes_ms']:.1f} / {fig[f'lanes_{tag}_lanes_cpu_ms']:.1f} ms", "", same),
+            (f"lanes ratio, {tag} (wall)", f"{fig[f'lanes_{tag}_ratio_wall']:.2f}x", f">= {target:g}x",
+             ok(fig[f"lanes_{tag}_ratio_wall"] >= target)),
+            (f"lanes ratio, {tag} (cpu)", f"{fig[f'lanes_{tag}_ratio_cpu']:.2f}x", f">= {target:g}x",
+             ok(fig[f"lanes_{tag}_ratio_cpu"] >= target)),
+        ]  # fmt: skip
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
     lines = [f"{'figure':<{w0}}  {'median':>{w1}}  {'target':<8}  ", "-" * (w0 + w1 + 20)]
@@ -174,12 +238,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=5, help="repetitions per figure (median)")
     ap.add_argument("--batch", type=int, default=64, help="configs in the batch figure")
     ap.add_argument("--window-ms", type=float, default=5.0, help="reference-vs-core window [ms]")
+    ap.add_argument("--sw-batch", type=int, default=16, help="switching runs in the lanes figure")
+    ap.add_argument("--sw-reps", type=int, default=1, help="repetitions of the switching lanes figure")
     ap.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     args = ap.parse_args(argv)
+    global _SW_BATCH, _SW_REPS
+    _SW_BATCH, _SW_REPS = args.sw_batch, args.sw_reps
     cmd = " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
     fig = bench(args.reps, args.batch, args.window_ms)
     print(f"command: {cmd}")
-    print(f"python {platform.python_version()}, {platform.machine()}, {os.cpu_count()} cpus, reps {args.reps}")
+    print(f"python {platform.python_version()}, {platform.machine()}, {os.cpu_count()} cpus, reps {args.reps}, "
+          f"lanes {_core.LANES} ({_core.LANE_ISA}), load average {os.getloadavg()[0]:.1f}")
     print(_table(fig, args.batch))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:

@@ -7,7 +7,7 @@
 use capper_core::batch::{simulate_batch_lanes, simulate_overrides_lanes};
 use capper_core::control::{design_speed_pi, SoDesign};
 use capper_core::error::CoreError;
-use capper_core::model::lanes::simulate_lanes;
+use capper_core::model::lanes::{simulate_generic_f64, simulate_lanes};
 use capper_core::model::{simulate, Fidelity, RunInputs, SimOutput, Summary};
 use capper_core::params::Params;
 use std::f64::consts::{PI, TAU};
@@ -331,6 +331,9 @@ fn averaged_mixed_batch_is_bit_identical_in_any_lanes() {
         got.extend(simulate_lanes(c, fid, true));
     }
     assert_same(&want, &got, "baseline kernel");
+    // The generic step at T = f64, run by run.
+    let generic: Vec<_> = runs.iter().map(|r| simulate_generic_f64(r, fid)).collect();
+    assert_same(&scalar, &generic, "generic step at f64");
     assert!(
         simulate_batch_lanes(&runs, fid, None, Some(3)).is_err(),
         "lanes=3 is refused"
@@ -361,6 +364,11 @@ fn switching_mixed_batch_is_bit_identical_in_any_lanes() {
     assert!(scalar.iter().all(|r| r.is_ok()));
     let auto = simulate_batch_lanes(&runs, fid, Some(1), None).unwrap();
     assert_same(&scalar, &auto, "switching lanes=None");
+    let generic: Vec<_> = runs[..2]
+        .iter()
+        .map(|r| simulate_generic_f64(r, fid))
+        .collect();
+    assert_same(&scalar[..2], &generic, "switching generic step at f64");
     let refs: Vec<&RunInputs> = runs.iter().filter(|r| r.params.theta_eng == 0.0).collect();
     let want: Vec<_> = refs.iter().map(|r| simulate(r, fid)).collect();
     let base = simulate_lanes(&refs[1..], fid, true);

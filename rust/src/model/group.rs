@@ -227,7 +227,7 @@ fn lanes_from_fork<L>(
     force_base: bool,
 ) -> Option<Vec<CoreResult<SimOutput>>>
 where
-    L: super::lanes::LaneLoop<super::lanes::F64x4>,
+    L: super::lanes::LaneLoop<super::lanes::LaneF64>,
     L::Scalar: CurrentLoop + Send + Sync,
 {
     use rayon::prelude::*;

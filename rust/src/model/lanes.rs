@@ -1,11 +1,14 @@
 //! Several runs in lockstep: lane i of every state is run i. The step is written once,
 //! generic over the scalar `T` (simba's `SimdRealField` with `f64` elements): `f64` runs
-//! one run, `F64x4` four. Where a run branches (events, the trigger, the hold, the
+//! one run, [`LaneF64`] eight. Where a run branches (events, the trigger, the hold, the
 //! drive switch-off, the early end, the end of a run) a per-lane mask or a per-lane
 //! scalar pass decides; every arithmetic operation on the physics is the one of
-//! [`super::time_loop::run`], in the same order, without fused multiply-adds, and every
-//! transcendental or table lookup is the same scalar call per lane. So each lane's
-//! results are bit for bit those of the run alone, whatever it shares its lanes with.
+//! [`super::time_loop::run`], in the same order, without fused multiply-adds; every
+//! transcendental is the same scalar libm call per lane, and the tables (cam,
+//! characteristic) are evaluated per lane or, shared by all lanes, in their scalar
+//! operations lane-wise. So each lane's results are bit for bit those of the run alone,
+//! whatever it shares its lanes with ([`simulate_generic_f64`] runs the same code at
+//! `T = f64`).
 //!
 //! Covered: both fidelities, the plain and the engagement-angle resistant-torque paths,
 //! the drive switch-off, the early end, resuming from a shared fork. Runs with an effect
@@ -1049,14 +1052,17 @@ fn push_row(c: &mut LaneCtl, row: &[f64; N_OUT], t: f64) -> bool {
     true
 }
 
-/// The lockstep scalar: four f64 lanes. simba's `AutoF64x4` (an array of four f64 with
-/// lane-wise operations) rather than `WideF64x4`: the `wide` crate picks its instructions
-/// when the crate is compiled (SSE2 halves in a baseline wheel), while the array
-/// operations are vectorised by the compiler inside each kernel for the instruction set
-/// it is compiled for, 256-bit wide in the AVX2 kernel.
-pub type F64x4 = simba::simd::AutoF64x8;
+/// The lockstep scalar: eight f64 lanes, simba's `AutoF64x8` (an array of f64 with
+/// lane-wise operations). Not `WideF64x4`: the `wide` crate picks its instructions when
+/// it is compiled (SSE2 halves in a baseline wheel, whatever the CPU), while the array
+/// operations are vectorised inside each kernel for the instruction set that kernel is
+/// compiled for, 256-bit in the AVX2 kernel. Eight rather than four: a step is one long
+/// dependency chain, and two registers per value give the processor two independent
+/// chains to overlap (measured: 64 averaged runs 1.5x faster than the scalar path with
+/// four lanes, 2.3x with eight).
+pub type LaneF64 = simba::simd::AutoF64x8;
 
-/// Runs per lockstep group: four f64 lanes (one AVX2 register, two SSE2 registers).
+/// Runs per lockstep group.
 pub const LANES: usize = 8;
 
 /// The instruction set the lockstep kernels run with on this CPU: "avx2+fma" or "sse2"
@@ -1089,24 +1095,24 @@ fn has_avx2_fma() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
-unsafe fn kernel_avx2<L: LaneLoop<F64x4>, const ENG: bool>(
+unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<F64x4, L, ENG>(runs, resume)
+    run_lanes::<LaneF64, L, ENG>(runs, resume)
 }
 
 /// The kernel for the baseline instruction set (SSE2 on x86-64).
 #[inline(never)]
-fn kernel_base<L: LaneLoop<F64x4>, const ENG: bool>(
+fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<F64x4, L, ENG>(runs, resume)
+    run_lanes::<LaneF64, L, ENG>(runs, resume)
 }
 
 /// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU).
-pub(crate) fn kernel<L: LaneLoop<F64x4>>(
+pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
     eng: bool,
@@ -1171,7 +1177,7 @@ pub fn simulate_lanes(
                         Loop::Hysteresis(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<LagLanes<F64x4>>(runs, None, key.0, force_base)
+                kernel::<LagLanes<LaneF64>>(runs, None, key.0, force_base)
             }
             Fidelity::Switching => {
                 let runs = prepared
@@ -1186,7 +1192,7 @@ pub fn simulate_lanes(
                         Loop::Lag(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<HystLanes<F64x4>>(runs, None, key.0, force_base)
+                kernel::<HystLanes<LaneF64>>(runs, None, key.0, force_base)
             }
         };
         for (i, r) in idx.into_iter().zip(results) {
@@ -1197,6 +1203,56 @@ pub fn simulate_lanes(
         .zip(inputs)
         .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity)))
         .collect()
+}
+
+/// One run through the lockstep step at `T = f64` (one lane, plain scalar code): the
+/// generic step's own check against the scalar time loop. Runs without a [`lane_key`]
+/// run the scalar time loop.
+pub fn simulate_generic_f64(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<SimOutput> {
+    let Some(key) = lane_key(inp) else {
+        return simulate(inp, fidelity);
+    };
+    let (cam, charac, l) = prepare(inp, fidelity)?;
+    let (cam, charac) = (&cam, &charac);
+    let mut out = match (l, key.0) {
+        (Loop::Lag(cl), false) => run_lanes::<f64, LagLanes<f64>, false>(
+            vec![LaneRun {
+                inp,
+                cam,
+                charac,
+                cl,
+            }],
+            None,
+        ),
+        (Loop::Lag(cl), true) => run_lanes::<f64, LagLanes<f64>, true>(
+            vec![LaneRun {
+                inp,
+                cam,
+                charac,
+                cl,
+            }],
+            None,
+        ),
+        (Loop::Hysteresis(cl), false) => run_lanes::<f64, HystLanes<f64>, false>(
+            vec![LaneRun {
+                inp,
+                cam,
+                charac,
+                cl: *cl,
+            }],
+            None,
+        ),
+        (Loop::Hysteresis(cl), true) => run_lanes::<f64, HystLanes<f64>, true>(
+            vec![LaneRun {
+                inp,
+                cam,
+                charac,
+                cl: *cl,
+            }],
+            None,
+        ),
+    };
+    out.pop().unwrap_or_else(|| simulate(inp, fidelity))
 }
 
 /// Splits a batch into work items: lockstep chunks of up to [`LANES`] inputs that share a
