@@ -214,22 +214,109 @@ impl<T: Real> LaneLoop<T> for LagLanes<T> {
     }
 }
 
-/// [`HysteresisLoop`] over lanes: per axis the phasor, the three legs (+1 or -1, the
-/// sign of the leg voltage), the dq currents as a nalgebra `Vector2` [i_q, i_d], the
-/// Park matrix of the legs and the exact R-L step ([`DqLanes`]).
-pub(crate) struct HystLanes<T> {
-    stepper: [DqLanes<T>; 2],
-    pole_pairs: [T; 2],
-    half_band: [T; 2],
-    neg_half_band: [T; 2],
-    v_scale: [T; 2],
-    c: [T; 2],
-    s: [T; 2],
-    theta_e_last: [T; 2],
-    legs: [Vector3<T>; 2],
-    i: [Vector2<T>; 2],
+/// One axis of [`HystLanes`]: the phasor, the three legs (+1 or -1, the sign of the leg
+/// voltage), the dq currents as a nalgebra `Vector2` [i_q, i_d], and the constants of
+/// its inverter and exact R-L step ([`DqLanes`]).
+pub(crate) struct HystAxis<T> {
+    stepper: DqLanes<T>,
+    pole_pairs: T,
+    half_band: T,
+    neg_half_band: T,
+    v_scale: T,
+    c: T,
+    s: T,
+    theta_e_last: T,
+    legs: Vector3<T>,
+    i: Vector2<T>,
     /// Leg toggles so far per lane, counted in f64 (exact below 2^53).
-    toggles: [T; 2],
+    toggles: T,
+}
+
+impl<T: Real> HystAxis<T> {
+    fn gather(l: &[HysteresisLoop], x: usize) -> Self {
+        let n = l.len();
+        let ax = |f: fn(&HysteresisLoop, usize) -> f64| -> T { gather(n, |i| f(&l[i], x)) };
+        let leg =
+            |ph: usize| -> T { gather(n, |i| if l[i].legs[ph].0[x] != 0 { -1.0 } else { 1.0 }) };
+        Self {
+            stepper: DqLanes {
+                l_d: ax(|h, x| h.stepper.l_d.0[x]),
+                l_q: ax(|h, x| h.stepper.l_q.0[x]),
+                lambda: ax(|h, x| h.stepper.lambda.0[x]),
+                inv_r: ax(|h, x| h.stepper.inv_r.0[x]),
+                e: Vector2::new(ax(|h, x| h.stepper.e_q.0[x]), ax(|h, x| h.stepper.e_d.0[x])),
+            },
+            pole_pairs: ax(|h, x| h.pole_pairs.0[x]),
+            half_band: ax(|h, x| h.half_band.0[x]),
+            neg_half_band: ax(|h, x| h.neg_half_band.0[x]),
+            v_scale: ax(|h, x| h.v_scale.0[x]),
+            c: ax(|h, x| h.c.0[x]),
+            s: ax(|h, x| h.s.0[x]),
+            theta_e_last: ax(|h, x| h.theta_e_last.0[x]),
+            legs: Vector3::new(leg(0), leg(1), leg(2)),
+            i: Vector2::new(ax(|h, x| h.i_q.0[x]), ax(|h, x| h.i_d.0[x])),
+            toggles: ax(|h, x| h.neg_toggles[x].wrapping_neg() as f64),
+        }
+    }
+
+    /// The phasor re-synchronised (sin_cos) in the lanes of `jumps` or all (`resync`),
+    /// rotated by the small angle in the others, as `HysteresisLoop::advance_phasor`.
+    #[cold]
+    #[inline(never)]
+    fn resync_phasor(&mut self, theta_e: T, delta: T, jumps: u64, resync: bool) {
+        for i in 0..T::LANES {
+            let (s, c) = if resync || (jumps >> i) & 1 != 0 {
+                theta_e.extract(i).sin_cos()
+            } else {
+                let (c, s) = rotate_small(self.c.extract(i), self.s.extract(i), delta.extract(i));
+                (s, c)
+            };
+            self.s.replace(i, s);
+            self.c.replace(i, c);
+        }
+    }
+
+    /// One step: the phasor at theta_e = P theta_m, the legs under hysteresis, Park of the
+    /// leg voltages and the exact R-L step; returns [i_q, i_d] [A].
+    #[inline(always)]
+    fn step(&mut self, iq_ref: T, theta_m: T, omega_m: T, resync: bool) -> Vector2<T> {
+        let theta_e = self.pole_pairs * theta_m;
+        let delta = theta_e - self.theta_e_last;
+        // !(|delta| < 0.05): a jump, or NaN on the first step.
+        let jump = !delta.simd_abs().simd_lt(<T as SimdValue>::splat(0.05));
+        if resync || jump.any() {
+            self.resync_phasor(theta_e, delta, jump.bitmask(), resync);
+        } else {
+            (self.c, self.s) = rotate_small(self.c, self.s, delta);
+        }
+        self.theta_e_last = theta_e;
+        // Rows (cos, sin) of the three phase angles (phase_trig).
+        let p = park_matrix(self.c, self.s);
+        // Per phase: the error i_x* - i_x against the band picks the leg (above band/2:
+        // +V_dc/2, below -band/2: -V_dc/2, else hold).
+        let one = T::one();
+        let neg = -one;
+        for ph in 0..3 {
+            let i_x = self.i[0] * p[(0, ph)] + self.i[1] * p[(1, ph)];
+            let err = iq_ref * p[(0, ph)] - i_x;
+            let old = self.legs[ph].simd_lt(T::zero());
+            let down = (old & !err.simd_gt(self.half_band)) | err.simd_lt(self.neg_half_band);
+            self.toggles += one.select(down ^ old, T::zero());
+            self.legs[ph] = neg.select(down, one);
+        }
+        // Park of the legs: v = P legs, then the scale 2/3 V_dc/2.
+        let v = p * self.legs;
+        self.i = self
+            .stepper
+            .step(self.i, v * self.v_scale, self.pole_pairs * omega_m);
+        self.i
+    }
+}
+
+/// [`HysteresisLoop`] over lanes, the two axes as two [`HystAxis`].
+pub(crate) struct HystLanes<T> {
+    rot: HystAxis<T>,
+    vert: HystAxis<T>,
     k: u32,
 }
 
@@ -238,35 +325,9 @@ impl<T: Real> LaneLoop<T> for HystLanes<T> {
     const ZERO_ID: bool = false;
     const SETTLES: bool = false;
     fn gather(l: &[HysteresisLoop]) -> Self {
-        let n = l.len();
-        let ax =
-            |x: usize, f: fn(&HysteresisLoop, usize) -> f64| -> T { gather(n, |i| f(&l[i], x)) };
-        let leg = |x: usize, ph: usize| -> T {
-            gather(n, |i| if l[i].legs[ph].0[x] != 0 { -1.0 } else { 1.0 })
-        };
-        let both = |f: fn(&HysteresisLoop, usize) -> f64| [ax(0, f), ax(1, f)];
-        let stepper = |x: usize| DqLanes {
-            l_d: ax(x, |h, x| h.stepper.l_d.0[x]),
-            l_q: ax(x, |h, x| h.stepper.l_q.0[x]),
-            lambda: ax(x, |h, x| h.stepper.lambda.0[x]),
-            inv_r: ax(x, |h, x| h.stepper.inv_r.0[x]),
-            e: Vector2::new(
-                ax(x, |h, x| h.stepper.e_q.0[x]),
-                ax(x, |h, x| h.stepper.e_d.0[x]),
-            ),
-        };
         Self {
-            stepper: [stepper(0), stepper(1)],
-            pole_pairs: both(|h, x| h.pole_pairs.0[x]),
-            half_band: both(|h, x| h.half_band.0[x]),
-            neg_half_band: both(|h, x| h.neg_half_band.0[x]),
-            v_scale: both(|h, x| h.v_scale.0[x]),
-            c: both(|h, x| h.c.0[x]),
-            s: both(|h, x| h.s.0[x]),
-            theta_e_last: both(|h, x| h.theta_e_last.0[x]),
-            legs: [0, 1].map(|x| Vector3::new(leg(x, 0), leg(x, 1), leg(x, 2))),
-            i: [0, 1].map(|x| Vector2::new(ax(x, |h, x| h.i_q.0[x]), ax(x, |h, x| h.i_d.0[x]))),
-            toggles: both(|h, x| h.neg_toggles[x].wrapping_neg() as f64),
+            rot: HystAxis::gather(l, 0),
+            vert: HystAxis::gather(l, 1),
             k: l[0].k,
         }
     }
@@ -275,65 +336,14 @@ impl<T: Real> LaneLoop<T> for HystLanes<T> {
     fn step(&mut self, iq_ref: [T; 2], theta_m: [T; 2], omega_m: [T; 2]) -> ([T; 2], [T; 2]) {
         self.k = self.k.wrapping_add(1);
         let resync = self.k & 4095 == 0;
-        let mut iq = [T::zero(); 2];
-        let mut id = [T::zero(); 2];
-        for x in 0..2 {
-            // The phasor (cos, sin) theta_e, as HysteresisLoop::advance_phasor.
-            let theta_e = self.pole_pairs[x] * theta_m[x];
-            let delta = theta_e - self.theta_e_last[x];
-            let jump = !delta.simd_abs().simd_lt(<T as SimdValue>::splat(0.05));
-            if resync || jump.any() {
-                let jumps = jump.bitmask();
-                for i in 0..T::LANES {
-                    let (s, c) = if resync || (jumps >> i) & 1 != 0 {
-                        let (s, c) = theta_e.extract(i).sin_cos();
-                        (s, c)
-                    } else {
-                        let (c, s) = rotate_small(
-                            self.c[x].extract(i),
-                            self.s[x].extract(i),
-                            delta.extract(i),
-                        );
-                        (s, c)
-                    };
-                    self.s[x].replace(i, s);
-                    self.c[x].replace(i, c);
-                }
-            } else {
-                (self.c[x], self.s[x]) = rotate_small(self.c[x], self.s[x], delta);
-            }
-            self.theta_e_last[x] = theta_e;
-            // Rows (cos, sin) of the three phase angles (phase_trig).
-            let p = park_matrix(self.c[x], self.s[x]);
-            // Per phase: the error i_x* - i_x against the band picks the leg (above
-            // band/2: +V_dc/2, below -band/2: -V_dc/2, else hold).
-            let one = T::one();
-            let neg = -one;
-            for ph in 0..3 {
-                let i_x = self.i[x][0] * p[(0, ph)] + self.i[x][1] * p[(1, ph)];
-                let err = iq_ref[x] * p[(0, ph)] - i_x;
-                let old = self.legs[x][ph].simd_lt(T::zero());
-                let down =
-                    (old & !err.simd_gt(self.half_band[x])) | err.simd_lt(self.neg_half_band[x]);
-                self.toggles[x] += one.select(down ^ old, T::zero());
-                self.legs[x][ph] = neg.select(down, one);
-            }
-            // Park of the legs: v = P legs, then the scale 2/3 V_dc/2.
-            let v = p * self.legs[x];
-            self.i[x] = self.stepper[x].step(
-                self.i[x],
-                v * self.v_scale[x],
-                self.pole_pairs[x] * omega_m[x],
-            );
-            iq[x] = self.i[x][0];
-            id[x] = self.i[x][1];
-        }
-        (iq, id)
+        let r = self.rot.step(iq_ref[0], theta_m[0], omega_m[0], resync);
+        let v = self.vert.step(iq_ref[1], theta_m[1], omega_m[1], resync);
+        ([r[0], v[0]], [r[1], v[1]])
     }
     fn toggles(&self, i: usize) -> [u64; 2] {
         [
-            self.toggles[0].extract(i) as u64,
-            self.toggles[1].extract(i) as u64,
+            self.rot.toggles.extract(i) as u64,
+            self.vert.toggles.extract(i) as u64,
         ]
     }
     fn rot_state(&self) -> T {
