@@ -430,3 +430,30 @@ fn overrides_in_lanes_are_the_scalar_summaries() {
         }
     }
 }
+
+#[test]
+fn switching_overrides_from_a_fork_are_the_scalar_summaries() {
+    // One recipe's draws (one group: the fork before contact, then lanes) and two runs of
+    // their own, through contact and the slowing.
+    let base = inputs(params(&[
+        ("t_end", 0.7),
+        ("t_rot_start", 0.2),
+        ("T_slow", 0.3),
+    ]));
+    let names = ["alpha", "theta_eng", "T_slow"];
+    let mut values = Vec::new();
+    for i in 0..7 {
+        let x = i as f64;
+        let t_slow = if i < 5 { 0.3 } else { 0.25 + 0.1 * x };
+        values.extend([0.8 + 0.05 * x, 0.1 + 0.1 * (i % 3) as f64, t_slow]);
+    }
+    let n = values.len() / names.len();
+    let fid = Fidelity::Switching;
+    let one = simulate_overrides_lanes(&base, &names, &values, n, fid, Some(1), Some(1)).unwrap();
+    let auto = simulate_overrides_lanes(&base, &names, &values, n, fid, Some(2), None).unwrap();
+    for (i, (a, b)) in one.iter().zip(&auto).enumerate() {
+        let (a, b) = (a.as_ref().unwrap(), b.as_ref().unwrap());
+        assert!(a.switching_freq_rot_hz > 0.0);
+        assert_eq!(summary_bits(a), summary_bits(b), "run {i}");
+    }
+}
