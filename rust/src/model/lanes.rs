@@ -304,8 +304,12 @@ impl<T: Real> HystAxis<T> {
             self.toggles += one.select(down ^ old, T::zero());
             self.legs[ph] = neg.select(down, one);
         }
-        // Park of the legs: v = P legs, then the scale 2/3 V_dc/2.
-        let v = p * self.legs;
+        // Park of the legs: v = P legs = sum over the phases a, b, c of column x leg, in
+        // that order (the scalar sum's order), then the scale 2/3 V_dc/2. Written as
+        // column sums: nalgebra's general product is a call the step cannot afford (it
+        // spills every live register around it).
+        let v =
+            p.column(0) * self.legs[0] + p.column(1) * self.legs[1] + p.column(2) * self.legs[2];
         self.i = self
             .stepper
             .step(self.i, v * self.v_scale, self.pole_pairs * omega_m);
@@ -823,7 +827,11 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         let tq: [T; 2] = if L::ZERO_ID {
             [tq_kt[0] * iq[0], tq_kt[1] * iq[1]]
         } else {
-            [0, 1].map(|x| tq_c1[x] * (tq_lambda[x] + tq_dl[x] * id[x]) * iq[x])
+            // Eq. 3.17 per axis, written out (an array map is not always inlined).
+            [
+                tq_c1[0] * (tq_lambda[0] + tq_dl[0] * id[0]) * iq[0],
+                tq_c1[1] * (tq_lambda[1] + tq_dl[1] * id[1]) * iq[1],
+            ]
         };
         let t_shaft = tq[0];
         let est = [kt_nom * iq[0], vax.k_t * iq[1]];
