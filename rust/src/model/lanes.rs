@@ -615,20 +615,21 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
             let v = &vaxes[i];
             let th_v = c.cam.height(0.0) / v.s_screw;
             let y0 = c.cam.height(0.0);
+            let s0 = [
+                0.0,
+                v.k_t * v.g_hold,
+                0.0,
+                0.0,
+                0.0,
+                v.g_hold,
+                0.0,
+                v.g_hold,
+                0.0,
+            ];
             let row = row_of(
                 0.0,
                 1.0,
-                &[
-                    0.0,
-                    v.k_t * v.g_hold,
-                    0.0,
-                    0.0,
-                    0.0,
-                    v.g_hold,
-                    0.0,
-                    v.g_hold,
-                    0.0,
-                ],
+                &s0.map(|x| x / 1.0),
                 [0.0, th_v],
                 [0.0, 0.0],
                 [v.s_screw, y0, 0.0, 0.0],
@@ -907,11 +908,27 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         if until_out == 0 {
             until_out = out_every;
             let t = k as f64 * dt;
+            // The channel means, all lanes at once (the scalar path's divisions, lane-wise).
+            let n_avg = <T as SimdValue>::splat(out_every as f64);
+            let mut means = sums;
+            for m in means.iter_mut() {
+                *m /= n_avg;
+            }
             for (i, c) in ctl.iter_mut().enumerate() {
                 if c.done || k > c.n {
                     continue;
                 }
-                let s: [f64; 9] = sums.map(|s| s.extract(i));
+                let s: [f64; 9] = [
+                    means[0].extract(i),
+                    means[1].extract(i),
+                    means[2].extract(i),
+                    means[3].extract(i),
+                    means[4].extract(i),
+                    means[5].extract(i),
+                    means[6].extract(i),
+                    means[7].extract(i),
+                    means[8].extract(i),
+                ];
                 let wrap = if c.contact {
                     th[0].extract(i) - th_at_contact.extract(i)
                 } else {
@@ -1017,14 +1034,14 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         .collect()
 }
 
-/// One output row of a lane, as the scalar loop's `emit` builds it. `s`: the sums (est
-/// rot, est vert, shaft, load, i_q ref rot/vert, i_q rot/vert, i_d rot); `geo`: [s_screw,
-/// y_ref, wrap angle, om_ref].
+/// One output row of a lane, as the scalar loop's `emit` builds it. `m`: the channel
+/// means, each sum divided by `n_avg` (est rot, est vert, shaft, load, i_q ref rot/vert,
+/// i_q rot/vert, i_d rot); `geo`: [s_screw, y_ref, wrap angle, om_ref].
 #[inline(always)]
 fn row_of(
     t: f64,
     n_avg: f64,
-    s: &[f64; 9],
+    m: &[f64; 9],
     th: [f64; 2],
     om: [f64; 2],
     geo: [f64; 4],
@@ -1039,17 +1056,17 @@ fn row_of(
         om[0],
         om[0] + 0.0,
         wrap,
-        s[0] / n_avg,
-        s[2] / n_avg,
-        s[1] / n_avg,
-        s[3] / n_avg,
-        s[4] / n_avg,
-        s[5] / n_avg,
-        s[6] / n_avg,
-        s[7] / n_avg,
+        m[0],
+        m[2],
+        m[1],
+        m[3],
+        m[4],
+        m[5],
+        m[6],
+        m[7],
         om_ref,
         0.0 / n_avg,
-        s[8] / n_avg,
+        m[8],
     ]
 }
 
