@@ -124,14 +124,17 @@ def simulate_batch(
     outputs: bool = True,
     return_exceptions: bool = False,
     end_after_stop_s: float = 0.0,
+    lanes: int | None = None,
 ) -> list[SimResult | Exception]:
-    """Simulate many configs in parallel in the core (rayon, GIL released).
+    """Simulate many configs in parallel in the core (rayon, GIL released), several runs
+    per core in lockstep SIMD lanes.
 
-    Results keep the input order and are bit-identical whatever ``threads`` is. A run
-    that fails raises its core exception, or, with ``return_exceptions=True``, gives the
-    exception in its place. ``end_after_stop_s`` > 0 (at least 0.03 s + 2 output steps)
-    ends each run that long after the head has settled for good, where the core can (its
-    rows up to then, and the spindle's summary, are those of the full run).
+    Results keep the input order and are bit-identical whatever ``threads`` and ``lanes``
+    are (``lanes``: None automatic, 1 the scalar path). A run that fails raises its core
+    exception, or, with ``return_exceptions=True``, gives the exception in its place.
+    ``end_after_stop_s`` > 0 (at least 0.03 s + 2 output steps) ends each run that long
+    after the head has settled for good, where the core can (its rows up to then, and the
+    spindle's summary, are those of the full run).
     """
     if not configs:
         return []
@@ -140,7 +143,7 @@ def simulate_batch(
     if end_after_stop_s > 0.0:
         for r in runs:
             r["params"]["end_after_stop_s"] = float(end_after_stop_s)
-    raw = _core.simulate_batch(runs, fid, threads, outputs)
+    raw = _core.simulate_batch(runs, fid, threads, outputs, lanes)
     out: list[SimResult | Exception] = []
     for c, r in zip(configs, raw, strict=True):
         if isinstance(r, BaseException):
