@@ -2,6 +2,10 @@
 
 use crate::error::{CoreError, CoreResult};
 
+/// Most grid points of a resampled cam profile: a table whose finest step would need
+/// more over its span is an error, not a coarser grid.
+pub const MAX_CAM_POINTS: usize = 200_001;
+
 /// Cam profile resampled on a uniform angle grid and interpolated by a natural cubic
 /// spline, so the reference has continuous speed and acceleration (a drive interpolates its
 /// cam table smoothly; linear interpolation would give the P position loop a speed step at
@@ -44,7 +48,20 @@ impl CamProfile {
             .map(|w| w[1] - w[0])
             .fold(f64::INFINITY, f64::min);
         let span = angle[angle.len() - 1];
-        let n = ((span / min_step - 1e-9).ceil() as usize + 1).clamp(2, 200_001);
+        // Intervals of the finest step over the span, counted in f64: the ratio of two
+        // finite angles may exceed any usize (a huge span over a fine step), and a cast
+        // would saturate (then `+ 1` overflows) or, clamped, silently resample the table
+        // coarser than its finest step. Either is refused by name instead.
+        let intervals = (span / min_step - 1e-9).ceil().max(1.0);
+        if intervals >= MAX_CAM_POINTS as f64 {
+            return Err(bad(&format!(
+                "its finest step {min_step:e} rad over its span {span:e} rad needs {:e} grid \
+                 points, more than {MAX_CAM_POINTS}",
+                intervals + 1.0
+            )));
+        }
+        // 1 <= intervals <= MAX_CAM_POINTS - 1 here: the cast is exact.
+        let n = intervals as usize + 1;
         let d_phi = span / (n - 1) as f64;
         let mut h = Vec::with_capacity(n);
         let mut j = 0;
@@ -279,6 +296,33 @@ mod tests {
             "never descends to above its start"
         );
         assert!(cam.first_down_crossing(-1.0).is_none());
+    }
+
+    /// The grid the table needs, counted without overflow: a span of 1e300 rad over a
+    /// 0.01 rad step (once a usize overflow in debug, a 2-point table in release) and a
+    /// 1e-12 rad step over 0.02 rad (once silently resampled at 1e-7 rad) are errors that
+    /// name the cam; exactly MAX_CAM_POINTS points on a uniform grid is still accepted,
+    /// one interval more is not.
+    #[test]
+    fn absurd_cam_grid_is_an_error() {
+        let reason = |a: &[f64], h: &[f64]| match CamProfile::new(a, h) {
+            Err(CoreError::InvalidTable { name, reason }) if name == "cam" => reason,
+            other => panic!("expected InvalidTable(cam), got {other:?}"),
+        };
+        let r = reason(&[0.0, 0.01, 1e300], &[0.01, 0.0, 0.0]);
+        assert!(r.contains("more than 200001"), "{r}");
+        reason(&[0.0, 1e-12, 0.02], &[0.01, 0.01, 0.0]);
+        reason(&[0.0, 1e-300, 1e300], &[0.01, 0.01, 0.0]); // the ratio is +inf
+        let step = 1.0 / 8192.0; // a power of two: every i step and difference is exact
+        let uniform = |n: usize| -> Vec<f64> { (0..n).map(|i| i as f64 * step).collect() };
+        let a = uniform(MAX_CAM_POINTS);
+        let h: Vec<f64> = a.iter().map(|x| 0.01 - 0.001 * x).collect();
+        let cam = CamProfile::new(&a, &h).unwrap();
+        assert_eq!(cam.h.len(), MAX_CAM_POINTS);
+        assert!((cam.height(5.0) - 0.005).abs() < 1e-12);
+        let a = uniform(MAX_CAM_POINTS + 1);
+        let h: Vec<f64> = a.iter().map(|x| 0.01 - 0.001 * x).collect();
+        reason(&a, &h);
     }
 
     #[test]
