@@ -23,6 +23,8 @@ use common::*;
 /// The per-step output of one run: each channel as a vector, row k = step k.
 struct Steps {
     dt: f64,
+    /// Rotation start [s].
+    t_rot: f64,
     t: Vec<f64>,
     y: Vec<f64>,
     v_y: Vec<f64>,
@@ -40,10 +42,11 @@ struct Steps {
 }
 
 impl Steps {
-    fn new(out: SimOutput, dt: f64) -> Self {
+    fn new(out: SimOutput, dt: f64, t_rot: f64) -> Self {
         let c = |n: &str| col(&out, n);
         Self {
             dt,
+            t_rot,
             t: c("time_s"),
             y: c("height_m"),
             v_y: c("vert_speed_m_s"),
@@ -81,7 +84,7 @@ fn steps(over: &[(&'static str, f64)], poly: &[f64], dd: &[f64]) -> Steps {
     inp.poly = poly.to_vec();
     inp.dd_coeffs = dd.to_vec();
     let out = simulate(&inp, Fidelity::Averaged).expect("simulation runs");
-    Steps::new(out, DT)
+    Steps::new(out, DT, inp.params.t_rot_start)
 }
 
 /// Mean of `x` over rows [i0, i1).
@@ -120,7 +123,7 @@ fn check_load_law(
             continue;
         }
         let contact = s.t[k] >= t_contact;
-        let rotating = s.t[k] >= T_ROT_START;
+        let rotating = s.t[k] >= s.t_rot;
         let slowed = s.t[k] >= t_slowing; // false while t_slowing is NaN
         let cap = if contact {
             alpha * charac(poly, theta_max, s.wrap[k - 1] - theta_eng)
@@ -467,6 +470,44 @@ fn stribeck_breakaway_at_rest() {
     }
 }
 
+/// The data-driven sign feature is 0 at rest (sign of a speed of 0): a head at rest at
+/// contact breaks away at T_nl alone, not at T_nl + c. Rotation starts after contact
+/// (t_rot_start 0.6 s, contact at 0.557 s) so the term is on while the head is at rest
+/// (the wrap angle, and with it f and every other term but the compression, is 0; only
+/// the sign coefficient is set). Exact, as the breakaway above.
+#[test]
+fn data_driven_sign_is_zero_at_rest() {
+    let c = 0.05;
+    let mut dd = [0.0; 10];
+    dd[1] = c;
+    let t_rot = 0.6;
+    let s = steps(
+        &[("t_rot_start", t_rot), ("rot_ref_ramp", 10.0)],
+        &LAB_POLY,
+        &dd,
+    );
+    assert!(s.out.summary.t_contact_s < t_rot);
+    let k_rot = s.row_at(t_rot);
+    let k_move = (k_rot..s.n()).find(|&k| s.om[k] > 0.0).unwrap();
+    eprintln!(
+        "dd sign at rest: moves after {} steps at {:.5} Nm",
+        k_move - k_rot,
+        s.t_sh[k_move]
+    );
+    assert!(k_move > k_rot + 10, "held for several steps");
+    assert!(s.t_sh[k_move - 1] <= ROT_T_NL && s.t_sh[k_move] > ROT_T_NL);
+    assert!(s.t_sh[k_move] < ROT_T_NL + 0.1 * c, "no sign term at rest");
+    // Once it turns, the term is on: the law, with sign 1.
+    let law = |s: &Steps, k: usize| {
+        if s.t[k] >= s.out.summary.t_contact_s && s.om[k - 1] > 0.0 {
+            c
+        } else {
+            0.0
+        }
+    };
+    check_load_law(&s, 1.0, 0.0, &LAB_POLY, LAB_THETA_MAX, &law);
+}
+
 // ---------------------------------------------------------------------------------------
 // angle_periodic_torque
 // ---------------------------------------------------------------------------------------
@@ -667,9 +708,10 @@ fn data_driven_term_law_and_identities() {
 // ---------------------------------------------------------------------------------------
 
 /// A pure delay between trigger and speed change: the trigger time is the same bit for
-/// bit (nothing before it changes), and t_slowing is the first step at or after t_trigger
-/// + delay: 0 <= t_slowing - t_trigger - delay < dt. The speed reference is the head speed
-/// up to the step before t_slowing and the closure speed from it (the seed's steps).
+/// bit (nothing before it changes), and t_slowing is the first step at or after the
+/// trigger plus the delay: 0 <= t_slowing - t_trigger - delay < dt. The speed reference
+/// is the head speed up to the step before t_slowing and the closure speed from it (the
+/// seed's steps).
 #[test]
 fn slowing_delay_moves_t_slowing_by_the_delay() {
     let base = steps(&[], &LAB_POLY, &[]);
@@ -721,8 +763,8 @@ fn speed_sensor_disturbance_law() {
     );
     let head_angle = col(&s.out, "head_angle_rad");
     let mut worst = 0.0f64;
-    for i in 0..s.n() {
-        let d = a * (std::f64::consts::TAU * f * s.t[i] + n * head_angle[i] + ph).sin();
+    for (i, th) in head_angle.iter().enumerate() {
+        let d = a * (std::f64::consts::TAU * f * s.t[i] + n * th + ph).sin();
         worst = worst.max((s.om_meas[i] - s.om[i] - d).abs());
     }
     assert!(worst < 1e-12, "measured speed off by {worst}");
