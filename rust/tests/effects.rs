@@ -573,7 +573,20 @@ fn periodic_torque_is_a_steady_sine_difference() {
 /// domega_v/dt is measured below 1e-9 Nm there).
 #[test]
 fn top_load_force_on_screw_and_friction_on_spindle() {
-    let (f0, k_ax, mu_r, theta_eng) = (10.0, 2000.0, 0.004, 0.8);
+    // All four on, then the stiffness alone and the preload alone (each must act by
+    // itself: a switch that looked only at the others would drop it).
+    for (f0, k_ax, mu_r, theta_eng) in [
+        (10.0, 2000.0, 0.004, 0.8),
+        (0.0, 2000.0, 0.0, 0.0),
+        (10.0, 0.0, 0.0, 0.0),
+    ] {
+        top_load_case(f0, k_ax, mu_r, theta_eng);
+    }
+}
+
+/// One case of [`top_load_force_on_screw_and_friction_on_spindle`]: F0 [N], k [N/m],
+/// mu_r [m], theta_eng [rad].
+fn top_load_case(f0: f64, k_ax: f64, mu_r: f64, theta_eng: f64) {
     let s = steps(
         &[
             ("top_load_preload", f0),
@@ -609,14 +622,19 @@ fn top_load_force_on_screw_and_friction_on_spindle() {
             n_engaged += 1;
         }
     }
-    assert!(n_contact > 1000 && n_engaged > 1000 && n_engaged < n_contact);
+    assert!(n_contact > 1000 && n_engaged > 1000);
+    assert_eq!(
+        n_engaged < n_contact,
+        theta_eng > 0.0,
+        "engaged after theta_eng only"
+    );
     // Static at the end: the head is held at the bottom, the cap pushes it up with F.
     let sc = screw();
     let i0 = s.row_at(1.8);
     let i1 = s.n();
     let f_end = mean(&s.f_ax, i0, i1);
     assert!(
-        f_end > f0 + k_ax * 2.0e-3,
+        f_end >= f0 + k_ax * 2.0e-3 && f_end > 0.0,
         "the head compresses the spring at the bottom"
     );
     let tv = mean(&s.t_vert, i0, i1);
