@@ -40,6 +40,8 @@ __all__ = ["OUTPUT_NAMES", "ReferenceDiverged", "simulate_reference"]
 
 
 TAU = 2.0 * math.pi
+#: the core's bound on the cam grid (``rust/src/tables.rs``, ``MAX_CAM_POINTS``)
+MAX_CAM_POINTS = 200_001
 SQRT3_2 = 0.8660254037844386  # sqrt(3)/2, as in transforms.rs
 
 #: The output channels, as ``capper_tune._core.OUTPUT_NAMES``.
@@ -155,7 +157,10 @@ class CamProfile:
         for a, b in zip(angle, angle[1:], strict=False):
             min_step = _fmin(min_step, b - a)
         span = angle[-1]
-        n = min(max(int(math.ceil(span / min_step - 1e-9)) + 1, 2), 200_001)
+        intervals = max(math.ceil(span / min_step - 1e-9), 1.0)  # as the core: counted in floats
+        if intervals >= MAX_CAM_POINTS:
+            raise ValueError(f"cam: its finest step needs {intervals + 1:e} grid points, more than {MAX_CAM_POINTS}")
+        n = int(intervals) + 1
         d_phi = span / (n - 1)
         h = []
         j = 0
