@@ -1,8 +1,11 @@
 """The ``capper-tune`` command line. It parses arguments and calls the job modules.
 
-Exit codes: 0 ok, 2 bad input (one line naming the file, line, column or key), 3 a
-simulation failure (naming the time and the signal), 130 interrupted, 141 the output pipe
-was closed (``| head``). ``--debug`` shows tracebacks.
+Exit codes: 0 ok, 2 bad input (one line naming the file, line, column or key; also a
+storage file that is not a SQLite database), 3 a simulation failure (naming the time and
+the signal), 4 a storage or output failure (a full disk, a read-only folder, a missing
+permission, a lost database connection: one line naming the path or the URL, without its
+password, and the cause), 130 interrupted, 141 the output pipe was closed (``| head``).
+``--debug`` shows tracebacks.
 """
 
 from __future__ import annotations
@@ -11,14 +14,15 @@ import argparse
 import logging
 import os
 import sys
+import threading
 import traceback
 from collections.abc import Sequence
 
-from capper_tune.errors import InputError, SimulationError
+from capper_tune.errors import InputError, SimulationError, StorageError
 
 __all__ = ["entry", "main"]
 
-EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_INTERRUPT, EXIT_PIPE = 0, 2, 3, 130, 141
+EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_STORAGE, EXIT_INTERRUPT, EXIT_PIPE = 0, 2, 3, 4, 130, 141
 
 
 class _Parser(argparse.ArgumentParser):
@@ -151,11 +155,39 @@ def _library_tracebacks(show: bool) -> None:
             (target.removeFilter if show else target.addFilter)(_drop_traceback)
 
 
+def _storage_failure(e: StorageError, debug: bool) -> int:
+    if debug:
+        traceback.print_exc()
+    print(f"capper-tune: storage failure: {e}", file=sys.stderr)
+    return EXIT_STORAGE
+
+
+def _quiet_threads(show: bool) -> None:
+    """A library thread that dies on a lost storage (optuna's heartbeat thread) would print
+    its traceback; the main thread meets the same failure on its next write and reports it
+    in one line. Show thread tracebacks only with ``--debug``."""
+    if show:
+        threading.excepthook = threading.__excepthook__
+        return
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if args.exc_type is SystemExit:
+            return
+        from capper_tune.failures import classify
+
+        known = classify(args.exc_value) if args.exc_value is not None else None
+        if known is None:  # not a storage failure: keep Python's report
+            threading.__excepthook__(args)
+
+    threading.excepthook = hook
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (never raises for expected failures)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     _library_tracebacks(show=debug)
+    _quiet_threads(show=debug)
     try:
         a = build_parser().parse_args(argv)
         if getattr(a, "jobs", None) is not None and a.jobs < 1:
@@ -173,6 +205,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"capper-tune: simulation failed: {e}", file=sys.stderr)
         return EXIT_SIM
+    except StorageError as e:
+        return _storage_failure(e, debug)
     except KeyboardInterrupt:
         print(_INTERRUPTED, file=sys.stderr)
         return EXIT_INTERRUPT
@@ -182,20 +216,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (OSError, ValueError):
             pass
         return EXIT_PIPE
-    except OSError as e:  # an output or storage path that cannot be created or written
-        if debug:
-            traceback.print_exc()
-        where = f"{e.filename}: " if e.filename else ""
-        print(f"capper-tune: error: {where}{e.strerror or e}", file=sys.stderr)
-        return EXIT_INPUT
-    except Exception as e:  # the core's typed errors
+    except Exception as e:  # storage and output failures, the core's typed errors
         from capper_tune import _core
+        from capper_tune.failures import classify
 
         if _during_interrupt(e):  # e.g. optuna's own cleanup failing as Ctrl-C unwinds it
             if debug:
                 traceback.print_exc()
             print(_INTERRUPTED, file=sys.stderr)
             return EXIT_INTERRUPT
+        known = classify(e)  # also when it surfaces inside optuna or SQLAlchemy
+        if isinstance(known, StorageError):
+            return _storage_failure(known, debug)
+        if isinstance(known, InputError):
+            if debug:
+                traceback.print_exc()
+            print(f"capper-tune: error: {known}", file=sys.stderr)
+            return EXIT_INPUT
         if isinstance(e, _core.DivergedError):
             code, what = EXIT_SIM, "simulation failed"
         elif isinstance(e, _core.InvalidParameterError | _core.InvalidTableError):
@@ -211,3 +248,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def entry() -> None:
     """Console-script entry point."""
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -16,7 +16,7 @@ import os
 import re
 from typing import Any
 
-__all__ = ["CapperError", "InputError", "SimulationError"]
+__all__ = ["CapperError", "InputError", "SimulationError", "StorageError"]
 
 _WS = re.compile(r"\s+")
 
@@ -176,3 +176,31 @@ class SimulationError(CapperError):
 
 def _rebuild_simulation_error(message: str, t: float | None, signal: str | None) -> SimulationError:
     return SimulationError(message, t=t, signal=signal)
+
+
+class StorageError(CapperError):
+    """A study storage or an output file cannot be written or reached: a full disk, a
+    read-only folder, a missing permission, a lost database connection. The command line
+    exits with 4 (``capper-tune: storage failure: WHERE: CAUSE``).
+
+    Parameters
+    ----------
+    where
+        The file path or the storage URL, with any password removed.
+    cause
+        What the system or the database said, in one line.
+    """
+
+    def __init__(self, where: str | os.PathLike[str], cause: str) -> None:
+        self.where: str = _one_line(os.fspath(where))
+        self.cause: str = _one_line(cause)
+        super().__init__(self._render())
+
+    def _render(self) -> str:
+        return f"{self.where}: {self.cause}"
+
+    def __str__(self) -> str:
+        return self._render()
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (StorageError, (self.where, self.cause))

@@ -19,9 +19,14 @@ __all__ = ["plot_error_table", "plot_overlay", "plot_simulation", "save_figure",
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> Path:
     """Lay out, write and close a figure; returns its path."""
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    from capper_tune.paths import atomic_write
+
+    try:
+        fig.tight_layout()
+        with atomic_write(path) as tmp:  # whole or not at all
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        plt.close(fig)
     return Path(path)
 
 

@@ -13,6 +13,7 @@ longer exists is failed and its parameters are enqueued again.
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import sqlite3
@@ -30,7 +31,8 @@ from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
 from capper_tune.errors import InputError
-from capper_tune.paths import check_study_name, storage_url
+from capper_tune.failures import classify, from_oserror, note_storage, redact, sqlite_file
+from capper_tune.paths import check_study_name, probe_writable, storage_url
 
 __all__ = ["HEARTBEAT_S", "TrialCounter", "count_trials", "make_storage", "open_study", "recover_stale_trials", "tag_trial"]
 
@@ -54,11 +56,17 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
 def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
     """The optuna storage for a ``--storage`` value."""
     url = storage_url(storage)
+    note_storage(url)
     if url.endswith(".journal") and "://" not in url:
-        from optuna.storages.journal import JournalFileBackend
-
-        return optuna.storages.JournalStorage(JournalFileBackend(str(Path(url).expanduser())))
-    engine: dict[str, Any] = {}
+        path = Path(url).expanduser()
+        try:
+            return optuna.storages.JournalStorage(_journal_backend(str(path)))
+        except (ValueError, UnicodeDecodeError, KeyError, TypeError) as e:  # json errors are ValueErrors
+            raise InputError(f"not an optuna journal file ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                             "move it away or give another --storage", path=url) from None
+    check_sqlite_file(url)
+    shown = redact(url)
+    engine: dict[str, Any] = {"pool_pre_ping": True}  # a server restarted between writes: reconnect
     if url.startswith("sqlite"):
         engine = {"connect_args": {"timeout": 60}}
     if url.startswith("postgresql://"):
@@ -84,8 +92,68 @@ def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
             last = e
             time.sleep(0.2 * (attempt + 1))
         except Exception as e:  # sqlalchemy / driver errors: a bad URL or an unreachable server
-            raise InputError(f"cannot open storage: {str(e).splitlines()[0]}", key="--storage") from None
-    raise InputError(f"cannot open storage: {str(last).splitlines()[0]}", key="--storage")
+            known = classify(e)  # a full disk, a read-only folder, a file that is no database
+            if known is not None and not _driver_open_failure(e):
+                raise known from None
+            raise InputError(f"cannot open storage {shown}: {str(e).splitlines()[0]}", key="--storage") from None
+    raise InputError(f"cannot open storage {shown}: {str(last).splitlines()[0]}", key="--storage")
+
+
+def _journal_backend(path: str) -> Any:
+    """optuna's journal file backend, with appends that are whole or not at all: a write
+    cut short (a full disk) is cut back off the file, so the next append does not land
+    after half a line, which would make the journal unreadable from there on."""
+    from optuna.storages.journal import JournalFileBackend
+    from optuna.storages.journal._file import get_lock_file
+
+    class _WholeLines(JournalFileBackend):
+        def append_logs(self, logs: list[dict[str, Any]]) -> None:
+            data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs) + "\n").encode("utf-8")
+            with get_lock_file(self._lock):
+                fd = os.open(self._file_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+                try:
+                    size = os.fstat(fd).st_size
+                    try:
+                        view = memoryview(data)
+                        while view:
+                            view = view[os.write(fd, view):]
+                        os.fsync(fd)
+                    except BaseException:
+                        os.ftruncate(fd, size)
+                        raise
+                finally:
+                    os.close(fd)
+
+    return _WholeLines(path)
+
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def check_sqlite_file(url: str) -> None:
+    """Refuse, naming the file, a ``sqlite:///`` storage that exists but is not a SQLite
+    database (SQLite itself would only say "file is not a database", at the first query)."""
+    db = sqlite_file(url)
+    if db is None:
+        return
+    if not db.is_file():  # SQLite would only say "unable to open database file"
+        probe_writable(db.parent, db)
+        return
+    try:
+        with open(db, "rb") as f:
+            head = f.read(len(_SQLITE_MAGIC))
+    except OSError as e:
+        raise from_oserror(e, where=db) from None
+    if head and head != _SQLITE_MAGIC:
+        raise InputError("not a SQLite database; move it away or give another --storage", path=db)
+
+
+def _driver_open_failure(e: BaseException) -> bool:
+    """A PostgreSQL server that refuses the connection at start (a wrong database, user or
+    host) is bad input, as before; a lost connection later is a storage failure."""
+    from capper_tune.failures import _chain, _is_driver_error
+
+    return any(_is_driver_error(x) for x in _chain(e))
 
 
 def _pid_alive(pid: int) -> bool:

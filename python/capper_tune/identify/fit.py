@@ -57,7 +57,7 @@ from capper_tune.identify.metrics import (
 )
 from capper_tune.identify.reference_check import reference_check, reference_check_text
 from capper_tune.io.campaign import Lab, load_lab
-from capper_tune.paths import check_output, check_study_name
+from capper_tune.paths import check_output, check_study_name, write_text
 from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
 from capper_tune.twin.config import ModelSettings
 from capper_tune.twin.sim import DivergedError, simulate
@@ -336,6 +336,6 @@ def fit_command(a: argparse.Namespace) -> int:
         for p in paths:
             print(f"wrote plot: {p}")
     report["wall_time_s"] = fr.wall_s
-    report_path.write_text(json.dumps(_clean(report), indent=2))
+    write_text(report_path, json.dumps(_clean(report), indent=2))
     print(f"wrote report: {report_path}")
     return 0

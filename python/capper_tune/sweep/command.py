@@ -10,7 +10,7 @@ from pathlib import Path
 
 from capper_tune.errors import InputError
 from capper_tune.io.campaign import load_lab
-from capper_tune.paths import check_output, storage_url
+from capper_tune.paths import check_output, storage_url, write_text
 from capper_tune.sweep.plots import sweep_plots
 from capper_tune.sweep.report import _clean, sweep_report
 from capper_tune.sweep.run import run_sweep
@@ -70,7 +70,7 @@ def sweep_command(a: argparse.Namespace) -> int:
     print(f"wrote runs: {res.out} (checkpoint parts: {res.parts_dir})")
     print(f"study '{res.study.study_name}' in {storage_url(a.storage)}: {rep['study']['trials']} trials "
           f"(optuna-dashboard {storage_url(a.storage)}, or capper-tune dashboard)")
-    report_p.write_text(json.dumps(_clean(rep), indent=2))
+    write_text(report_p, json.dumps(_clean(rep), indent=2))
     print(f"wrote report: {report_p}")
     for p in sweep_plots(res, plots_dir):
         print(f"wrote plot: {p}")

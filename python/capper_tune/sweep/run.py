@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -22,7 +21,7 @@ from tqdm import tqdm
 
 from capper_tune.errors import InputError
 from capper_tune.io.campaign import Lab
-from capper_tune.paths import check_output, check_study_name
+from capper_tune.paths import atomic_write, check_output, check_study_name, write_text
 from capper_tune.studies import open_study, tag_trial
 from capper_tune.sweep import runs  # runs.run_chunk looked up per call: one place to wrap it
 from capper_tune.sweep.runners import _DaskRunner, _LocalRunner
@@ -104,9 +103,8 @@ def sweep_key(spec: SweepSpec, twin: Twin) -> str:
 
 
 def _write_part(path: Path, frame: pd.DataFrame) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp)
 
 
 def _read_part(path: Path) -> pd.DataFrame:
@@ -179,7 +177,7 @@ def run_sweep(
     parts = out_p.with_name(out_p.name + ".parts") / key
     check_output(parts / "part-00000.parquet", guard, "--out")
     parts.mkdir(parents=True, exist_ok=True)
-    (parts / "spec.json").write_text(json.dumps({"spec": spec.as_dict(), "twin": twin.describe()}, indent=2, default=str))
+    write_text(parts / "spec.json", json.dumps({"spec": spec.as_dict(), "twin": twin.describe()}, indent=2, default=str))
 
     directions = ["minimize"] * len(spec.objectives)
     ask = spec.sampler in ("tpe", "nsga2", "random")
@@ -293,9 +291,7 @@ def run_sweep(
     files = sorted(parts.glob("part-*.parquet"))
     frame = pd.concat([_read_part(p) for p in files], ignore_index=True) if files else pd.DataFrame()
     frame = frame.sort_values(["recipe", "sample"], kind="stable", ignore_index=True)
-    tmp = out_p.with_name(out_p.name + ".tmp")
-    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp)
-    os.replace(tmp, out_p)
+    _write_part(out_p, frame)
     timings["parquet_s"] += time.perf_counter() - ts
     rec = recipe_stats(frame, spec)
     if any(v < 0 for v in have.values()):  # trials whose numbers the writes did not give

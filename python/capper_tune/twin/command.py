@@ -8,7 +8,7 @@ from pathlib import Path
 
 import capper_tune as ct
 from capper_tune.errors import InputError
-from capper_tune.paths import check_output
+from capper_tune.paths import atomic_write, check_output, write_text
 from capper_tune.plots import plot_simulation
 
 __all__ = ["simulate_command"]
@@ -60,15 +60,16 @@ def simulate_command(a: argparse.Namespace) -> int:
         print(f"  {'switching_freq_rot_hz':28s} {s['switching_freq_rot_hz']:10.0f}")
     if "out" in outs:
         p = outs["out"]
-        if p.suffix == ".csv":
-            res.frame.to_csv(p, index=False)
-        elif p.suffix == ".parquet":
-            res.frame.to_parquet(p, index=False)
-        else:
+        if p.suffix not in (".csv", ".parquet"):
             raise InputError("expected a .parquet or .csv file", path=p, key="--out")
+        with atomic_write(p) as tmp:
+            if p.suffix == ".csv":
+                res.frame.to_csv(tmp, index=False)
+            else:
+                res.frame.to_parquet(tmp, index=False)
         print(f"wrote trace: {p}")
     if "summary" in outs:
-        outs["summary"].write_text(json.dumps({k: (v if not isinstance(v, float) or v == v else None) for k, v in s.items()}, indent=2))
+        write_text(outs["summary"], json.dumps({k: (v if not isinstance(v, float) or v == v else None) for k, v in s.items()}, indent=2))
         print(f"wrote summary: {outs['summary']}")
     if "plot" in outs:
         plot_simulation(res.frame, s, cfg.machine.container.thread_pitch_mm, outs["plot"], f"{cfg.label} [{a.fidelity}]")

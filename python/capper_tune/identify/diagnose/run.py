@@ -37,7 +37,7 @@ from capper_tune.identify.fit import _clean, _print_table, run_fit
 from capper_tune.identify.metrics import METRICS, sim_comparison
 from capper_tune.identify.reference_check import reference_check, reference_check_text
 from capper_tune.io.campaign import Lab, load_lab
-from capper_tune.paths import check_output, check_study_name
+from capper_tune.paths import check_output, check_study_name, write_text
 from capper_tune.twin.effects import EFFECTS
 from capper_tune.twin.sim import simulate
 
@@ -285,6 +285,6 @@ def diagnose_command(a: argparse.Namespace) -> int:
     for p in diagnose_plots(rep, lab, plots_dir):
         print(f"wrote plot: {p}")
     out = {k: v for k, v in rep.items() if not k.startswith("_")}
-    report_path.write_text(json.dumps(_clean(out), indent=2))
+    write_text(report_path, json.dumps(_clean(out), indent=2))
     print(f"wrote report: {report_path}")
     return 0
