@@ -128,13 +128,13 @@ def run_fit(
         raise InputError("must be >= 1", key="--trials")
     row = lab.plan.row(test)
     tr = lab.trace(test)
+    study = open_study(storage, name, _explorer(seed))  # before the slow preparation: a storage that fails, fails first
     al = _alignment(lab, test)
     settings = measured_settings(tr, al, lab.machine, row.current_limit_rot_A)
     model = dataclasses.replace(model or ModelSettings(), **settings)
     ref = prepare_cases(lab, [test], model=model)[0]
     nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha, "engagement_offset_deg": 0.0}
     x0 = {k: float(np.clip(nominal[k], *FIT_PARAMS[k])) for k in FIT_PARAMS}
-    study = open_study(storage, name, _explorer(seed))
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))[:1]:
         if set(t.params) != set(FIT_PARAMS):
             raise InputError(
