@@ -180,16 +180,43 @@ def _quiet_threads(show: bool) -> None:
             threading.__excepthook__(args)
 
     threading.excepthook = hook
+    sys.unraisablehook = _unraisable if not show else sys.__unraisablehook__
+
+
+def _unraisable(u: sys.UnraisableHookArgs) -> None:
+    """A Ctrl-C that landed in a finaliser is recorded (:mod:`capper_tune.interrupt`) and
+    acted on; do not print it as "Exception ignored"."""
+    if u.exc_type is not None and issubclass(u.exc_type, KeyboardInterrupt):
+        return
+    sys.__unraisablehook__(u)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (never raises for expected failures)."""
+    from capper_tune import interrupt
+
+    interrupt.reset()
+    try:
+        code = _main(argv)
+    finally:
+        interrupt.uninstall()
+    if code != EXIT_INTERRUPT and interrupt.requested():
+        print(_INTERRUPTED, file=sys.stderr)
+        return EXIT_INTERRUPT
+    return code
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     _library_tracebacks(show=debug)
     _quiet_threads(show=debug)
     try:
         a = build_parser().parse_args(argv)
+        if a.command != "dashboard":  # the dashboard's way to stop is Ctrl-C, exit 0
+            from capper_tune import interrupt
+
+            interrupt.install()  # records Ctrl-C, so that one swallowed on its way still exits 130
         if getattr(a, "jobs", None) is not None and a.jobs < 1:
             raise InputError(f"must be >= 1, got {a.jobs}", key="--jobs")
         code = _dispatch(a)

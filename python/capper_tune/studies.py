@@ -30,6 +30,7 @@ from optuna.trial import TrialState
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
+from capper_tune import interrupt
 from capper_tune.errors import InputError
 from capper_tune.failures import classify, from_oserror, note_storage, redact, sqlite_file
 from capper_tune.paths import check_study_name, probe_writable, storage_url
@@ -167,7 +168,9 @@ def _pid_alive(pid: int) -> bool:
 
 
 def tag_trial(trial: optuna.trial.Trial) -> None:
-    """Record which process runs a trial, for :func:`recover_stale_trials`."""
+    """Record which process runs a trial, for :func:`recover_stale_trials`; first, stop
+    if Ctrl-C was pressed and swallowed on its way (:mod:`capper_tune.interrupt`)."""
+    interrupt.check()
     trial.set_user_attr("worker_host", _HOST)
     trial.set_user_attr("worker_pid", os.getpid())
 
@@ -221,6 +224,7 @@ class TrialCounter:
         self.on_trial = on_trial
 
     def __call__(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        interrupt.check()
         done = count_trials(study)
         if self.bar is not None:
             self.bar.n = min(done, self.total)

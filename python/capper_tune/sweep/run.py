@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from capper_tune import interrupt
 from capper_tune.errors import InputError
 from capper_tune.io.campaign import Lab
 from capper_tune.paths import atomic_write, check_output, check_study_name, write_text
@@ -271,6 +272,7 @@ def run_sweep(
                     writes.append(writer.submit(record, part))
                     simulated += len(rows) * m
                     bar.update(len(rows) * m)
+                    interrupt.check()  # a Ctrl-C swallowed on its way
                     if on_batch:
                         on_batch(b)
                     ts = time.perf_counter()
@@ -386,6 +388,7 @@ def _ask_tell(spec: SweepSpec, twin: Twin, study: optuna.Study, key: str, parts:
             timings["study_s"] += time.perf_counter() - ts
             simulated += len(trials) * m
             bar.update(len(trials) * m)
+            interrupt.check()  # a Ctrl-C swallowed on its way
             if on_batch:
                 on_batch(b)
             ts = time.perf_counter()
