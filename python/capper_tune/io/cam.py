@@ -5,7 +5,6 @@ height against cam angle plus the sheet's cam speed and gearing factor.
 from __future__ import annotations
 
 import math
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -134,21 +133,14 @@ def load_cam(path: PathLike) -> Cam:
         missing or text, angles not increasing, data after an empty row (naming the cell).
     """
     import openpyxl
-    from openpyxl.utils.exceptions import InvalidFileException
 
     p = Path(path)
     if not p.is_file():
         raise InputError("cam sheet not found", path=path)
     try:
         wb = openpyxl.load_workbook(p, read_only=False, data_only=True)
-    except (
-        zipfile.BadZipFile,
-        InvalidFileException,
-        KeyError,
-        OSError,
-        ValueError,
-        TypeError,
-    ) as e:
+    except Exception as e:  # BadZipFile, InvalidFileException, and from a damaged zip member
+        # the XML, zlib, index and key errors openpyxl lets through (found by fuzzing)
         raise InputError(
             f"not a readable .xlsx workbook ({type(e).__name__}: {e})", path=path
         ) from None
