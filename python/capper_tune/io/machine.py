@@ -38,11 +38,16 @@ def _check_value(value: Any, kind: str, key: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise InputError(f"expected an integer, got {type(value).__name__} {value!r}", key=key)
         if value <= 0:
-            raise InputError(f"must be a positive integer, got {value!r}", key=key)
+            raise InputError(f"must be a positive integer, got {_short(value)}", key=key)
+        if value > 2**31 - 1:  # the core takes 32-bit counts
+            raise InputError(f"too large, got {_short(value)}", key=key)
         return int(value)
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise InputError(f"expected a number, got {type(value).__name__} {value!r}", key=key)
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond the float range (found by fuzzing)
+        raise InputError(f"must be finite, got {_short(value)}", key=key) from None
     if not math.isfinite(x):
         raise InputError(f"must be finite, got {value!r}", key=key)
     if kind == "pos" and not x > 0.0:
@@ -50,6 +55,12 @@ def _check_value(value: Any, kind: str, key: str) -> Any:
     if kind == "nonneg" and x < 0.0:
         raise InputError(f"must not be negative, got {value!r}", key=key)
     return x
+
+
+def _short(value: Any) -> str:
+    """repr(value), cut to 40 characters: a 400-digit number stays a one-line message."""
+    r = repr(value)
+    return r if len(r) <= 40 else f"{r[:37]}..."
 
 
 def _spec(kind: str, default: Any = dataclasses.MISSING) -> Any:
