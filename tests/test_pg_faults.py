@@ -92,12 +92,12 @@ def _wait_complete(url: str, name: str, n: int, procs: list[subprocess.Popen[byt
         time.sleep(0.1)
 
 
-def _kept(before: list[FrozenTrial], after: list[FrozenTrial]) -> None:
+def _kept(before: list[FrozenTrial], after: list[FrozenTrial], one_worker: bool) -> None:
     """Every trial finished before the fault is there, unchanged; nothing recorded twice:
-    trial numbers and ids are unique, and no worker ran the same parameters twice. (Two
-    workers of one seeded Sobol stage may draw the same point at the same instant, a known
-    property of optuna's QMCSampler under concurrency; that is two trials, not one trial
-    stored twice.)"""
+    trial numbers and ids are unique, and with one worker no parameters were run twice.
+    (Two workers of one seeded Sobol stage may draw the same point at the same instant, a
+    known property of optuna's QMCSampler under concurrency, and the retry of a killed
+    trial then repeats it too: two trials, not one trial stored twice.)"""
     by = {t.number: t for t in after}
     for t in before:
         if t.state == COMPLETE:
@@ -105,9 +105,9 @@ def _kept(before: list[FrozenTrial], after: list[FrozenTrial]) -> None:
             assert by[t.number].params == t.params and by[t.number].value == t.value
     assert sorted(by) == list(range(len(after)))
     assert len({t._trial_id for t in after}) == len(after)
-    complete = [t for t in after if t.state == COMPLETE]
-    keys = {(t.user_attrs.get("worker_pid"), tuple(sorted(t.params.items()))) for t in complete}
-    assert len(keys) == len(complete)
+    if one_worker:
+        complete = [t for t in after if t.state == COMPLETE]
+        assert len({tuple(sorted(t.params.items())) for t in complete}) == len(complete)
 
 
 @pytest.mark.slow
@@ -141,7 +141,7 @@ def test_worker_killed_mid_trial_is_retried_through_heartbeats(pg: dict, tmp_pat
     retries = [t for t in after if t.system_attrs.get("failed_trial") == stale.number]
     assert len(retries) == 1 and retries[0].params == stale.params and retries[0].state == COMPLETE
     assert retries[0].user_attrs["worker_pid"] == b.pid
-    _kept(before, after)
+    _kept(before, after, one_worker=False)
     assert total <= sum(t.state == COMPLETE for t in after) <= total + 1
     assert [t.number for t in after if t.state != COMPLETE] == [stale.number]
 
@@ -154,6 +154,7 @@ def test_server_restarted_mid_study_loses_nothing(pg: dict, tmp_path: Path) -> N
     _wait_complete(url, name, 5, [w])
     before = _trials(url, name)
     pg["restart"]()
+    restarted = time.monotonic()
     rc = w.wait(timeout=600)
     err = (tmp_path / "w.err").read_text()
     assert "Traceback" not in err, err
@@ -163,9 +164,12 @@ def test_server_restarted_mid_study_loses_nothing(pg: dict, tmp_path: Path) -> N
     else:
         assert rc == 0, err  # or it reconnected and finished
     print(f"worker after the restart: exit {rc}: {err.strip().splitlines()[-1] if err.strip() else ''}")
+    # A trial created just before the restart and never started has no tag and no heartbeat;
+    # the next run fails it once it is older than the grace period (recover_stale_trials).
+    time.sleep(max(0.0, GRACE_S + 1 - (time.monotonic() - restarted)))
     r = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     after = _trials(url, name)
-    _kept(before, after)
+    _kept(before, after, one_worker=True)
     assert total <= sum(t.state == COMPLETE for t in after) <= total + 1
     assert not [t for t in after if t.state == RUNNING]

@@ -13,6 +13,7 @@ longer exists is failed and its parameters are enqueued again.
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import socket
@@ -177,11 +178,19 @@ def tag_trial(trial: optuna.trial.Trial) -> None:
 
 def recover_stale_trials(study: optuna.Study) -> int:
     """Fail RUNNING trials whose worker process (on this host) is gone and re-enqueue
-    their parameters. Returns how many were recovered."""
+    their parameters. Returns how many were recovered.
+
+    Also failed: a RUNNING trial with no worker tag and no parameters that is older than
+    the grace period. Its worker lost the storage between creating it and starting it
+    (a database restart), so it has no heartbeat either and would stay RUNNING for ever;
+    a live worker tags its trial within milliseconds of creating it."""
     n = 0
+    now = datetime.datetime.now()
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         host, pid = t.user_attrs.get("worker_host"), t.user_attrs.get("worker_pid")
-        if host != _HOST or not isinstance(pid, int) or _pid_alive(pid) and pid != os.getpid():
+        orphan = (host is None and pid is None and not t.params and t.datetime_start is not None
+                  and (now - t.datetime_start).total_seconds() > GRACE_S)
+        if not orphan and (host != _HOST or not isinstance(pid, int) or _pid_alive(pid) and pid != os.getpid()):
             continue
         try:
             study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
