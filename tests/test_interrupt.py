@@ -12,6 +12,8 @@ from __future__ import annotations
 import gc
 import os
 import signal
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import optuna
@@ -24,9 +26,17 @@ optuna.logging.set_verbosity(optuna.logging.ERROR)
 
 
 class _SignalInFinaliser:
+    """Sends SIGINT from its ``__del__`` and stays inside it until the handler has run
+    (``fired()``), so the handler's KeyboardInterrupt is raised inside the finaliser
+    even when another thread holds the GIL for a while."""
+
+    def __init__(self, fired: Callable[[], bool]) -> None:
+        self.fired = fired
+
     def __del__(self) -> None:
-        os.kill(os.getpid(), signal.SIGINT)  # the handler runs here: inside __del__
-        for _ in range(1000):  # bytecode to run the handler on, still inside the finaliser
+        os.kill(os.getpid(), signal.SIGINT)
+        deadline = time.monotonic() + 30
+        while not self.fired() and time.monotonic() < deadline:
             pass
 
 
@@ -41,7 +51,7 @@ def test_a_swallowed_ctrl_c_exits_130_and_stops_the_study(
     def simulate(*a: object, **k: object) -> object:
         calls["n"] += 1
         if calls["n"] == 4:
-            _SignalInFinaliser()  # dropped at once: CPython finalises it right here
+            _SignalInFinaliser(interrupt.requested)  # dropped at once: finalised right here
             gc.collect()
             assert interrupt.requested()  # the signal did arrive
         return real(*a, **k)
@@ -62,11 +72,18 @@ def test_a_swallowed_ctrl_c_exits_130_and_stops_the_study(
 
 
 def test_the_swallow_is_real() -> None:
-    """The premise: without the recording handler, the interrupt is lost in __del__."""
-    prev = signal.signal(signal.SIGINT, signal.default_int_handler)
+    """The premise: a plain raising SIGINT handler (Python's default does the same) that
+    runs inside a finaliser has its KeyboardInterrupt swallowed; the code runs on."""
+    fired: list[int] = []
+
+    def plain(signum: int, frame: object) -> None:
+        fired.append(signum)
+        raise KeyboardInterrupt
+
+    prev = signal.signal(signal.SIGINT, plain)
     try:
-        _SignalInFinaliser()  # would raise KeyboardInterrupt here if it were not swallowed
+        _SignalInFinaliser(lambda: bool(fired))  # would raise here if it were not swallowed
         ran_on = True
     finally:
         signal.signal(signal.SIGINT, prev)
-    assert ran_on
+    assert fired == [signal.SIGINT] and ran_on
