@@ -60,7 +60,15 @@ def test_a_swallowed_ctrl_c_exits_130_and_stops_the_study(
     monkeypatch.chdir(tmp_path)
     capsys.readouterr()
     spec = f"sqlite:///{tmp_path}/s.db"
-    assert main(["fit", "--trials", "30", "--no-validate", "--storage", spec]) == 130
+    # as started from a terminal: a pytest started in the background (`cmd &` in a script)
+    # inherits SIGINT ignored, and the CLI rightly keeps ignoring it then
+    prev = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        rc = main(["fit", "--trials", "30", "--no-validate", "--storage", spec])
+        after_main = signal.getsignal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, prev)
+    assert rc == 130
     err = capsys.readouterr().err
     assert err.strip().splitlines()[-1] == "capper-tune: interrupted; stored results are intact"
     assert "Traceback" not in err and "Exception ignored" not in err
@@ -68,7 +76,7 @@ def test_a_swallowed_ctrl_c_exits_130_and_stops_the_study(
     # it stopped at the next trial boundary, not at the end of the 30
     assert sum(t.state == TrialState.COMPLETE for t in trials) <= 4
     assert len(trials) <= 5
-    assert signal.getsignal(signal.SIGINT) is not interrupt._handler  # handler restored
+    assert after_main is signal.default_int_handler  # main put the handler back
 
 
 def test_the_swallow_is_real() -> None:
