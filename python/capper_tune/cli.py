@@ -1,8 +1,11 @@
 """The ``capper-tune`` command line. It parses arguments and calls the job modules.
 
-Exit codes: 0 ok, 2 bad input (one line naming the file, line, column or key), 3 a
-simulation failure (naming the time and the signal), 130 interrupted, 141 the output pipe
-was closed (``| head``). ``--debug`` shows tracebacks.
+Exit codes: 0 ok, 2 bad input (one line naming the file, line, column or key; also a
+storage file that is not a SQLite database), 3 a simulation failure (naming the time and
+the signal), 4 a storage or output failure (a full disk, a read-only folder, a missing
+permission, a lost database connection: one line naming the path or the URL, without its
+password, and the cause), 130 interrupted, 141 the output pipe was closed (``| head``).
+``--debug`` shows tracebacks.
 """
 
 from __future__ import annotations
@@ -11,16 +14,17 @@ import argparse
 import logging
 import os
 import sys
+import threading
 import traceback
 from collections.abc import Sequence
 
-from capper_tune.errors import InputError, SimulationError
+from capper_tune.errors import InputError, SimulationError, StorageError
 
 ARTIFACTS_FLAG_HELP = "folder of the plots attached to the study (default: artifacts/ beside the storage file)"
 
 __all__ = ["entry", "main"]
 
-EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_INTERRUPT, EXIT_PIPE = 0, 2, 3, 130, 141
+EXIT_OK, EXIT_INPUT, EXIT_SIM, EXIT_STORAGE, EXIT_INTERRUPT, EXIT_PIPE = 0, 2, 3, 4, 130, 141
 
 
 class _Parser(argparse.ArgumentParser):
@@ -168,13 +172,68 @@ def _library_tracebacks(show: bool) -> None:
             (target.removeFilter if show else target.addFilter)(_drop_traceback)
 
 
+def _storage_failure(e: StorageError, debug: bool) -> int:
+    if debug:
+        traceback.print_exc()
+    print(f"capper-tune: storage failure: {e}", file=sys.stderr)
+    return EXIT_STORAGE
+
+
+def _quiet_threads(show: bool) -> None:
+    """A library thread that dies on a lost storage (optuna's heartbeat thread) would print
+    its traceback; the main thread meets the same failure on its next write and reports it
+    in one line. Show thread tracebacks only with ``--debug``."""
+    if show:
+        threading.excepthook = threading.__excepthook__
+        return
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if args.exc_type is SystemExit:
+            return
+        from capper_tune.failures import classify
+
+        known = classify(args.exc_value) if args.exc_value is not None else None
+        if known is None:  # not a storage failure: keep Python's report
+            threading.__excepthook__(args)
+
+    threading.excepthook = hook
+    sys.unraisablehook = _unraisable if not show else sys.__unraisablehook__
+
+
+def _unraisable(u: sys.UnraisableHookArgs) -> None:
+    """A Ctrl-C that landed in a finaliser is recorded (:mod:`capper_tune.interrupt`) and
+    acted on; do not print it as "Exception ignored"."""
+    if u.exc_type is not None and issubclass(u.exc_type, KeyboardInterrupt):
+        return
+    sys.__unraisablehook__(u)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (never raises for expected failures)."""
+    from capper_tune import interrupt
+
+    interrupt.reset()
+    try:
+        code = _main(argv)
+    finally:
+        interrupt.uninstall()
+    if code != EXIT_INTERRUPT and interrupt.requested():
+        print(_INTERRUPTED, file=sys.stderr)
+        return EXIT_INTERRUPT
+    return code
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     _library_tracebacks(show=debug)
+    _quiet_threads(show=debug)
     try:
         a = build_parser().parse_args(argv)
+        if a.command != "dashboard":  # the dashboard's way to stop is Ctrl-C, exit 0
+            from capper_tune import interrupt
+
+            interrupt.install()  # records Ctrl-C, so that one swallowed on its way still exits 130
         if getattr(a, "jobs", None) is not None and a.jobs < 1:
             raise InputError(f"must be >= 1, got {a.jobs}", key="--jobs")
         code = _dispatch(a)
@@ -190,6 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"capper-tune: simulation failed: {e}", file=sys.stderr)
         return EXIT_SIM
+    except StorageError as e:
+        return _storage_failure(e, debug)
     except KeyboardInterrupt:
         print(_INTERRUPTED, file=sys.stderr)
         return EXIT_INTERRUPT
@@ -199,20 +260,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (OSError, ValueError):
             pass
         return EXIT_PIPE
-    except OSError as e:  # an output or storage path that cannot be created or written
-        if debug:
-            traceback.print_exc()
-        where = f"{e.filename}: " if e.filename else ""
-        print(f"capper-tune: error: {where}{e.strerror or e}", file=sys.stderr)
-        return EXIT_INPUT
-    except Exception as e:  # the core's typed errors
+    except Exception as e:  # storage and output failures, the core's typed errors
         from capper_tune import _core
+        from capper_tune.failures import classify
 
         if _during_interrupt(e):  # e.g. optuna's own cleanup failing as Ctrl-C unwinds it
             if debug:
                 traceback.print_exc()
             print(_INTERRUPTED, file=sys.stderr)
             return EXIT_INTERRUPT
+        known = classify(e)  # also when it surfaces inside optuna or SQLAlchemy
+        if isinstance(known, StorageError):
+            return _storage_failure(known, debug)
+        if isinstance(known, InputError):
+            if debug:
+                traceback.print_exc()
+            print(f"capper-tune: error: {known}", file=sys.stderr)
+            return EXIT_INPUT
         if isinstance(e, _core.DivergedError):
             code, what = EXIT_SIM, "simulation failed"
         elif isinstance(e, _core.InvalidParameterError | _core.InvalidTableError):

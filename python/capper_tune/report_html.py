@@ -10,6 +10,7 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
+from capper_tune.paths import write_text
 from capper_tune.summary import Doc
 
 __all__ = ["render_html", "write_html"]
@@ -60,5 +61,5 @@ def render_html(doc: Doc, plots: Sequence[Path] = (), source: str = "") -> str:
 
 def write_html(path: Path, doc: Doc, plots: Sequence[Path] = (), source: str = "") -> Path:
     """Write :func:`render_html` to ``path``; returns it."""
-    path.write_text(render_html(doc, plots, source), encoding="utf-8")
+    write_text(path, render_html(doc, plots, source))
     return path

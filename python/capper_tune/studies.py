@@ -13,6 +13,8 @@ longer exists is failed and its parameters are enqueued again.
 
 from __future__ import annotations
 
+import datetime
+import json
 import os
 import socket
 import sqlite3
@@ -29,8 +31,10 @@ from optuna.trial import TrialState
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
+from capper_tune import interrupt
 from capper_tune.errors import InputError
-from capper_tune.paths import check_study_name, storage_url
+from capper_tune.failures import classify, from_oserror, note_storage, redact, sqlite_file
+from capper_tune.paths import check_study_name, probe_writable, storage_url
 
 __all__ = ["HEARTBEAT_S", "TrialCounter", "count_trials", "make_storage", "open_study", "recover_stale_trials", "tag_trial"]
 
@@ -54,14 +58,17 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
 def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
     """The optuna storage for a ``--storage`` value."""
     url = storage_url(storage)
+    note_storage(url)
     if url.endswith(".journal") and "://" not in url:
-        from optuna.storages.journal import JournalFileBackend
-
-        from capper_tune._journal_lock import JournalLock
-
-        path = str(Path(url).expanduser())
-        return optuna.storages.JournalStorage(JournalFileBackend(path, lock_obj=JournalLock(path)))
-    engine: dict[str, Any] = {}
+        path = Path(url).expanduser()
+        try:
+            return optuna.storages.JournalStorage(_journal_backend(str(path)))
+        except (ValueError, UnicodeDecodeError, KeyError, TypeError) as e:  # json errors are ValueErrors
+            raise InputError(f"not an optuna journal file ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                             "move it away or give another --storage", path=url) from None
+    check_sqlite_file(url)
+    shown = redact(url)
+    engine: dict[str, Any] = {"pool_pre_ping": True}  # a server restarted between writes: reconnect
     if url.startswith("sqlite"):
         engine = {"connect_args": {"timeout": 60}}
     if url.startswith("postgresql://"):
@@ -87,8 +94,70 @@ def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
             last = e
             time.sleep(0.2 * (attempt + 1))
         except Exception as e:  # sqlalchemy / driver errors: a bad URL or an unreachable server
-            raise InputError(f"cannot open storage: {str(e).splitlines()[0]}", key="--storage") from None
-    raise InputError(f"cannot open storage: {str(last).splitlines()[0]}", key="--storage")
+            known = classify(e)  # a full disk, a read-only folder, a file that is no database
+            if known is not None and not _driver_open_failure(e):
+                raise known from None
+            raise InputError(f"cannot open storage {shown}: {str(e).splitlines()[0]}", key="--storage") from None
+    raise InputError(f"cannot open storage {shown}: {str(last).splitlines()[0]}", key="--storage")
+
+
+def _journal_backend(path: str) -> Any:
+    """optuna's journal file backend, with appends that are whole or not at all: a write
+    cut short (a full disk) is cut back off the file, so the next append does not land
+    after half a line, which would make the journal unreadable from there on."""
+    from optuna.storages.journal import JournalFileBackend
+    from optuna.storages.journal._file import get_lock_file
+
+    class _WholeLines(JournalFileBackend):
+        def append_logs(self, logs: list[dict[str, Any]]) -> None:
+            data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs) + "\n").encode("utf-8")
+            with get_lock_file(self._lock):
+                fd = os.open(self._file_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+                try:
+                    size = os.fstat(fd).st_size
+                    try:
+                        view = memoryview(data)
+                        while view:
+                            view = view[os.write(fd, view):]
+                        os.fsync(fd)
+                    except BaseException:
+                        os.ftruncate(fd, size)
+                        raise
+                finally:
+                    os.close(fd)
+
+    from capper_tune._journal_lock import JournalLock
+
+    return _WholeLines(path, lock_obj=JournalLock(path))
+
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def check_sqlite_file(url: str) -> None:
+    """Refuse, naming the file, a ``sqlite:///`` storage that exists but is not a SQLite
+    database (SQLite itself would only say "file is not a database", at the first query)."""
+    db = sqlite_file(url)
+    if db is None:
+        return
+    if not db.is_file():  # SQLite would only say "unable to open database file"
+        probe_writable(db.parent, db)
+        return
+    try:
+        with open(db, "rb") as f:
+            head = f.read(len(_SQLITE_MAGIC))
+    except OSError as e:
+        raise from_oserror(e, where=db) from None
+    if head and head != _SQLITE_MAGIC:
+        raise InputError("not a SQLite database; move it away or give another --storage", path=db)
+
+
+def _driver_open_failure(e: BaseException) -> bool:
+    """A PostgreSQL server that refuses the connection at start (a wrong database, user or
+    host) is bad input, as before; a lost connection later is a storage failure."""
+    from capper_tune.failures import _chain, _is_driver_error
+
+    return any(_is_driver_error(x) for x in _chain(e))
 
 
 def _pid_alive(pid: int) -> bool:
@@ -102,7 +171,9 @@ def _pid_alive(pid: int) -> bool:
 
 
 def tag_trial(trial: optuna.trial.Trial) -> None:
-    """Record which process runs a trial, for :func:`recover_stale_trials`."""
+    """Record which process runs a trial, for :func:`recover_stale_trials`; first, stop
+    if Ctrl-C was pressed and swallowed on its way (:mod:`capper_tune.interrupt`)."""
+    interrupt.check()
     trial.set_user_attr("worker_host", _HOST)
     trial.set_user_attr("worker_pid", os.getpid())
 
@@ -143,11 +214,19 @@ def _tags() -> dict[str, Any]:
 
 def recover_stale_trials(study: optuna.Study) -> int:
     """Fail RUNNING trials whose worker process (on this host) is gone and re-enqueue
-    their parameters. Returns how many were recovered."""
+    their parameters. Returns how many were recovered.
+
+    Also failed: a RUNNING trial with no worker tag and no parameters that is older than
+    the grace period. Its worker lost the storage between creating it and starting it
+    (a database restart), so it has no heartbeat either and would stay RUNNING for ever;
+    a live worker tags its trial within milliseconds of creating it."""
     n = 0
+    now = datetime.datetime.now()
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         host, pid = t.user_attrs.get("worker_host"), t.user_attrs.get("worker_pid")
-        if host != _HOST or not isinstance(pid, int) or _pid_alive(pid) and pid != os.getpid():
+        orphan = (host is None and pid is None and not t.params and t.datetime_start is not None
+                  and (now - t.datetime_start).total_seconds() > GRACE_S)
+        if not orphan and (host != _HOST or not isinstance(pid, int) or _pid_alive(pid) and pid != os.getpid()):
             continue
         try:
             study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
@@ -191,6 +270,7 @@ class TrialCounter:
         self.on_trial = on_trial
 
     def __call__(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        interrupt.check()
         done = count_trials(study)
         if self.bar is not None:
             from capper_tune.progress import advance_to

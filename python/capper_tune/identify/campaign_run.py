@@ -41,7 +41,7 @@ from capper_tune.identify.cases import (
 from capper_tune.identify.metrics import METRICS
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import Lab, load_lab
-from capper_tune.paths import check_output, check_study_name, default_storage
+from capper_tune.paths import check_output, check_study_name, default_storage, write_text
 from capper_tune.publish import artifact_dir
 from capper_tune.twin.sim import SimResult, simulate_batch
 
@@ -327,7 +327,7 @@ def campaign_command(a: argparse.Namespace) -> int:
     plots = campaign_plots(rep, plots_dir)
     for p in plots:
         print(f"wrote plot: {p}")
-    report_path.write_text(json.dumps(_clean(rep), indent=2))
+    write_text(report_path, json.dumps(_clean(rep), indent=2))
     print(f"wrote report: {report_path} ({rep['wall_time_s']:.0f} s)")
     from capper_tune.publish import share
     from capper_tune.studies import make_storage

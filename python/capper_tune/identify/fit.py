@@ -56,7 +56,7 @@ from capper_tune.identify.metrics import (
 )
 from capper_tune.identify.reference_check import reference_check, reference_check_text
 from capper_tune.io.campaign import Lab, load_lab
-from capper_tune.paths import check_output, check_study_name
+from capper_tune.paths import check_output, check_study_name, write_text
 from capper_tune.progress import progress_bar
 from capper_tune.publish import artifact_dir, loss_metric_name, set_metric_names, share
 from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
@@ -131,13 +131,13 @@ def run_fit(
         raise InputError("must be >= 1", key="--trials")
     row = lab.plan.row(test)
     tr = lab.trace(test)
+    study = open_study(storage, name, _explorer(seed))  # before the slow preparation: a storage that fails, fails first
     al = _alignment(lab, test)
     settings = measured_settings(tr, al, lab.machine, row.current_limit_rot_A)
     model = dataclasses.replace(model or ModelSettings(), **settings)
     ref = prepare_cases(lab, [test], model=model)[0]
     nominal = {"slowing_torque_Nm": ref.config.recipe.slowing_torque_Nm, "alpha": ref.config.cap.alpha, "engagement_offset_deg": 0.0}
     x0 = {k: float(np.clip(nominal[k], *FIT_PARAMS[k])) for k in FIT_PARAMS}
-    study = open_study(storage, name, _explorer(seed))
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))[:1]:
         if set(t.params) != set(FIT_PARAMS):
             raise InputError(
@@ -352,7 +352,7 @@ def fit_command(a: argparse.Namespace) -> int:
     else:
         paths = []
     report["wall_time_s"] = fr.wall_s
-    report_path.write_text(json.dumps(_clean(report), indent=2))
+    write_text(report_path, json.dumps(_clean(report), indent=2))
     print(f"wrote report: {report_path}")
     from capper_tune.summary import fit_doc
 
