@@ -209,9 +209,12 @@ def test_read_only_folder_exits_4_before_the_study(tmpfs: Callable[..., Path], t
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     ro = tmpfs("64k", ro=True)
     monkeypatch.chdir(tmp_path)
+    art = ["--artifacts", str(tmp_path / "artifacts")]  # the storage's own folder is the one refused
     cases = {
-        "sqlite": (["--storage", f"sqlite:///{ro}/s.db"], f"{ro}/s.db"),
-        "journal": (["--storage", str(ro / "s.journal")], f"{ro}/s.journal"),
+        "sqlite": (["--storage", f"sqlite:///{ro}/s.db", *art], f"{ro}/s.db"),
+        "journal": (["--storage", str(ro / "s.journal"), *art], f"{ro}/s.journal"),
+        # the plots' artifact store defaults to the storage's folder: it is refused first
+        "artifacts": (["--storage", f"sqlite:///{ro}/s.db"], f"{ro}/artifacts"),
         "report": (["--storage", f"sqlite:///{tmp_path}/s.db", "--report", str(ro / "r.json")], f"{ro}/r.json"),
     }
     for argv, where in cases.values():
@@ -224,8 +227,10 @@ def test_read_only_folder_exits_4_before_the_study(tmpfs: Callable[..., Path], t
 def test_missing_permission_exits_4(denied_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                     capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.chdir(tmp_path)
-    for argv, where in ((["--storage", f"sqlite:///{denied_dir}/s.db"], f"{denied_dir}/s.db"),
-                        (["--storage", str(denied_dir / "s.journal")], f"{denied_dir}/s.journal"),
+    art = ["--artifacts", str(tmp_path / "artifacts")]  # the storage's own folder is the one refused
+    for argv, where in ((["--storage", f"sqlite:///{denied_dir}/s.db", *art], f"{denied_dir}/s.db"),
+                        (["--storage", str(denied_dir / "s.journal"), *art], f"{denied_dir}/s.journal"),
+                        (["--storage", f"sqlite:///{denied_dir}/s.db"], f"{denied_dir}/artifacts"),
                         (["--plots", str(denied_dir / "plots")], f"{denied_dir}/plots")):
         capsys.readouterr()
         assert main(["fit", "--trials", "2", "--no-validate", *argv]) == 4
