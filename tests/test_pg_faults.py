@@ -112,7 +112,9 @@ def _kept(before: list[FrozenTrial], after: list[FrozenTrial], one_worker: bool)
 
 @pytest.mark.slow
 def test_worker_killed_mid_trial_is_retried_through_heartbeats(pg: dict, tmp_path: Path) -> None:
-    url, name, total = pg["url"]("kill9"), "pg-kill9", 90
+    # enough trials that b runs on well past the grace period after a dies: 90 left b
+    # 7.4 s on a quiet machine (the premise below failed); 400 give it about 30 s
+    url, name, total = pg["url"]("kill9"), "pg-kill9", 400
     argv = [_capper_tune(), "fit", "--trials", str(total), "--no-validate", "--storage", url, "--study", name]
     a = _start(argv, tmp_path, "a.err")
     _wait_complete(url, name, 3, [a])
