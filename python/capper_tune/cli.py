@@ -74,7 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--artifacts", metavar="DIR", help=ARTIFACTS_FLAG_HELP)
 
     d = sub.add_parser("diagnose", help="find the missing physical effect, add it, report before/after")
-    d.add_argument("--test", type=int, default=6)
+    d.add_argument("--test", type=int, default=None, help="the reference test (default 6)")
+    d.add_argument("--tests", metavar="SPEC", default=None, help="campaign diagnose on these tests: all, 1-20, 1-5,11-15")
+    d.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5)")
+    d.add_argument("--candidates", metavar="E1,E2", default=None, help="candidate effects of --tests (default: the library's)")
+    d.add_argument("--study", metavar="NAME", help="study name prefix of --tests (default diagnose-tests-SPEC)")
     _common(d)
     d.add_argument("--storage", metavar="URL")
     d.add_argument("--report", metavar="FILE.json", default=None)
@@ -128,6 +132,16 @@ def _dispatch(a: argparse.Namespace) -> int:
 
         return fit_command(a)
     if a.command == "diagnose":
+        if a.tests is not None:
+            if a.test is not None:
+                raise InputError("give either --test N (one reference test) or --tests SPEC (the campaign), not both", key="--tests")
+            from capper_tune.identify.campaign_diagnose import campaign_diagnose_command
+
+            return campaign_diagnose_command(a)
+        for flag, v in (("--folds", a.folds), ("--candidates", a.candidates), ("--study", a.study)):
+            if v is not None:
+                raise InputError("only with --tests SPEC", key=flag)
+        a.test = 6 if a.test is None else a.test
         from capper_tune.identify.diagnose.run import diagnose_command
 
         return diagnose_command(a)

@@ -83,6 +83,7 @@ from capper_tune.twin.sim import SimResult, simulate_batch
 __all__ = [
     "ALPHA_BOUNDS", "DEFAULT_CAMPAIGN_TRIALS", "DEFAULT_FOLDS", "SHARED_PARAMS", "CampaignFit", "FitOutcome",
     "assign_folds", "dispersion", "fast_loss_metrics", "fit_campaign", "joint_value", "population_em", "profile_intervals",
+    "space_for", "split_params",
 ]
 
 #: the shared (machine) parameters and their search ranges: those of ``fit --test``
@@ -105,12 +106,57 @@ COARSE_POINTS = 12
 BRACKET_POINTS = 7
 #: most extensions of a sample's points per trial
 MAX_ROUNDS = 3
+#: the local alpha grid of :meth:`CampaignFit.profile_local`: points and relative half-span
+LOCAL_POINTS = 7
+LOCAL_SPAN = 0.15
 #: probabilities of the population at which a held-out test is run for its 90 % interval
 INTERVAL_PROBS = (0.05, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95)
 #: chi-square (1 dof) 95 % quantile, for the profile-likelihood intervals
 CHI2_95 = 3.841
 #: a 95 % interval that comes this close to a search bound (fraction of the range) reaches it
 BOUND_MARGIN = 0.02
+
+
+# --------------------------------------------------------------------------------------
+# the search space: the shared base parameters and effect parameters
+# --------------------------------------------------------------------------------------
+
+#: a search space: name -> (low, high) or (low, high, log); effect parameters are named
+#: ``"<effect>.<param>"`` (the names of :data:`capper_tune.twin.effects.EFFECTS`)
+Space = Mapping[str, tuple]
+
+
+def space_for(effects: Sequence[str]) -> dict[str, tuple[float, float, bool]]:
+    """The shared base parameters plus the searched parameters of ``effects``."""
+    from capper_tune.twin.effects import EFFECTS
+
+    out: dict[str, tuple[float, float, bool]] = {k: (lo, hi, False) for k, (lo, hi) in SHARED_PARAMS.items()}
+    for e in effects:
+        if e not in EFFECTS:
+            raise InputError(f"unknown effect; known: {', '.join(EFFECTS)}", key="--candidates")
+        for p in EFFECTS[e].params:
+            if p.searched:
+                out[f"{e}.{p.name}"] = (float(p.low), float(p.high), bool(p.log))
+    return out
+
+
+def _dims(space: Space) -> list[tuple[str, float, float, bool]]:
+    return [(k, float(v[0]), float(v[1]), bool(v[2]) if len(v) > 2 else False) for k, v in space.items()]
+
+
+def split_params(params: Mapping[str, float], fixed_effects: Mapping[str, Mapping[str, float]] | None = None
+                 ) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """Split a flat parameter dict into the base parameters and ``{effect: {param: value}}``
+    (``fixed_effects`` underneath the searched ones)."""
+    base: dict[str, float] = {}
+    eff: dict[str, dict[str, float]] = {k: dict(v) for k, v in (fixed_effects or {}).items()}
+    for k, v in params.items():
+        if "." in k:
+            e, p = k.split(".", 1)
+            eff.setdefault(e, {})[p] = float(v)
+        else:
+            base[k] = float(v)
+    return base, eff
 
 
 # --------------------------------------------------------------------------------------
@@ -260,6 +306,11 @@ class CampaignFit:
     fidelity: str = "averaged"
     threads: int | None = None
     meas: list[_Measured] = field(default_factory=list)
+    #: effect parameters held fixed (``{effect: {param: value}}``), merged under the searched ones
+    fixed_effects: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    #: per-test alpha centres: when given, each test's alpha is profiled on a local grid
+    #: around its centre (:meth:`profile_local`) instead of the coarse-then-fine grid
+    centers: Sequence[float] | None = None
 
     def __post_init__(self) -> None:
         self.meas = [_measured(c) for c in self.cases]
@@ -267,9 +318,11 @@ class CampaignFit:
     def losses(self, shared: Mapping[str, float], points: Sequence[Sequence[float]]) -> list[list[float]]:
         """The fit loss of each test at each of its alphas (one batch of the core)."""
         cfgs, owner = [], []
+        base, eff = split_params(shared, self.fixed_effects)
+        extra = {"effects": eff} if eff else {}
         for i, (c, al) in enumerate(zip(self.cases, points, strict=True)):
             for a in al:
-                cfgs.append(c.config.replace(**shared, alpha=float(a)))
+                cfgs.append(c.config.replace(**base, **extra, alpha=float(a)))
                 owner.append(i)
         end = 0.03 + 2.0 * self.cases[0].config.model.out_dt_s + 1e-3 if cfgs else 0.0
         res = simulate_batch(cfgs, self.fidelity, threads=self.threads, return_exceptions=True, end_after_stop_s=end)
@@ -282,6 +335,8 @@ class CampaignFit:
         return out
 
     def profile(self, shared: Mapping[str, float]) -> Profile:
+        if self.centers is not None:
+            return self.profile_local(shared)
         n = len(self.cases)
         lo_b, hi_b = ALPHA_BOUNDS
         # a coarse grid over the bounds finds each test's basin (the loss in alpha can have
@@ -328,6 +383,47 @@ class CampaignFit:
                 y = np.concatenate([vals[i], got[i]])
                 o = np.argsort(x)
                 pts[i], vals[i] = x[o], y[o]
+        mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
+        value = joint_value(lmin, alpha, mean, sd, prior_abs)
+        return Profile(mean, sd, alpha, var, lmin, value, runs)
+
+
+    def profile_local(self, shared: Mapping[str, float]) -> Profile:
+        """The population on a local grid around each test's alpha centre: LOCAL_POINTS
+        points spanning +-LOCAL_SPAN (relative), extended by LOCAL_POINTS // 2 points past
+        an edge where a test's minimum sits at it (up to MAX_ROUNDS + 1 times), then the EM
+        as in :meth:`profile`. Cheaper than the coarse grid (one basin only: the one around
+        the centre, which a previous fit of the campaign found); the grid depends on the
+        centres and the shared parameters only."""
+        assert self.centers is not None
+        n = len(self.cases)
+        lo_b, hi_b = ALPHA_BOUNDS
+        rel = np.linspace(-LOCAL_SPAN, LOCAL_SPAN, LOCAL_POINTS)
+        step = rel[1] - rel[0]
+        pts = [np.unique(np.clip(float(c) * (1.0 + rel), lo_b, hi_b)) for c in self.centers]
+        vals = [np.asarray(v) for v in self.losses(shared, pts)]
+        runs = sum(len(x) for x in pts)
+        for _ in range(MAX_ROUNDS + 1):
+            more: list[Sequence[float]] = [[] for _ in range(n)]
+            for i, (x, y) in enumerate(zip(pts, vals, strict=True)):
+                k = int(np.argmin(y))
+                c = float(self.centers[i])
+                half = LOCAL_POINTS // 2
+                if k == 0 and x[0] > lo_b * 1.0001:
+                    more[i] = np.setdiff1d(np.unique(np.clip(x[0] - c * step * np.arange(1, half + 1), lo_b, hi_b)), x)
+                elif k == len(x) - 1 and x[-1] < hi_b * 0.9999:
+                    more[i] = np.setdiff1d(np.unique(np.clip(x[-1] + c * step * np.arange(1, half + 1), lo_b, hi_b)), x)
+            if not any(len(m) for m in more):
+                break
+            got = self.losses(shared, more)
+            runs += sum(len(m) for m in more)
+            for i in range(n):
+                if len(more[i]):
+                    x = np.concatenate([pts[i], more[i]])
+                    y = np.concatenate([vals[i], got[i]])
+                    o = np.argsort(x)
+                    pts[i], vals[i] = x[o], y[o]
+        prior_abs = self.prior_cv * float(np.median(self.centers))
         mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
         value = joint_value(lmin, alpha, mean, sd, prior_abs)
         return Profile(mean, sd, alpha, var, lmin, value, runs)
@@ -391,19 +487,31 @@ class FitOutcome:
 
 
 def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: float, storage: str | None, study_name: str,
-                 seed: int = 0, fidelity: str = "averaged", progress: bool = True, desc: str = "") -> FitOutcome:
-    """Fit the shared parameters and the population on ``cases`` (see the module docstring)."""
-    settings = campaign_settings(lab, cases)
+                 seed: int = 0, fidelity: str = "averaged", progress: bool = True, desc: str = "", space: Space | None = None,
+                 warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None,
+                 explore: int | None = None, kind: str = "fit-tests", settings: Mapping[str, float] | None = None) -> FitOutcome:
+    """Fit the shared parameters and the population on ``cases`` (see the module docstring).
+
+    ``space``: the searched parameters (default :data:`SHARED_PARAMS`; effect parameters as
+    ``"<effect>.<param>"``, see :func:`space_for`); ``warm``: points enqueued as the first
+    trials (a previous fit's optimum); ``centers``: each case's alpha centre for the local
+    profile (:meth:`CampaignFit.profile_local`); ``explore``: trials of the Sobol stage;
+    ``settings``: the measured settings (default: read off ``cases``)."""
+    settings = dict(settings) if settings is not None else campaign_settings(lab, cases)
     cs = _with_settings(cases, settings)
-    cf = CampaignFit(cs, prior_cv, fidelity)
+    dims = _dims(space if space is not None else SHARED_PARAMS)
+    cf = CampaignFit(cs, prior_cv, fidelity, centers=centers)
     study = open_study(storage, check_study_name(study_name), _sobol(seed))
-    study.set_user_attr("kind", "fit-tests")
+    study.set_user_attr("kind", kind)
     study.set_user_attr("tests", [c.test for c in cases])
     study.set_user_attr("measured_settings", settings)
+    if count_trials(study) == 0:
+        for w in warm:
+            study.enqueue_trial({k: float(np.clip(w[k], lo, hi)) for k, lo, hi, _ in dims if k in w}, skip_if_exists=False)
 
     def objective(trial: optuna.Trial) -> float:
         tag_trial(trial)
-        sh = {k: trial.suggest_float(k, lo, hi) for k, (lo, hi) in SHARED_PARAMS.items()}
+        sh = {k: trial.suggest_float(k, lo, hi, log=lg) for k, lo, hi, lg in dims}
         p = cf.profile(sh)
         trial.set_user_attr("alpha_mean", p.mean)
         trial.set_user_attr("alpha_sd", p.sd)
@@ -414,35 +522,45 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     if done < trials:
         bar = tqdm(total=trials, initial=done, desc=desc or f"fit {study_name}", unit="trial", disable=not progress, leave=False)
         try:
-            n_explore = min(EXPLORE_TRIALS, max(trials // 3, 1))
+            n_explore = explore if explore is not None else min(EXPLORE_TRIALS, max(trials // 3, 1))
+            n_explore = min(max(n_explore + len(warm) if done == 0 else n_explore, 1), trials)
             if done < n_explore:
                 study.optimize(objective, n_trials=n_explore - done, callbacks=[TrialCounter(n_explore, bar)])
             if count_trials(study) < trials:
-                _nelder_mead(study, objective, trials, bar)
+                _nelder_mead(study, objective, trials, bar, dims)
         finally:
             bar.close()
     best = study.best_trial
-    shared = {k: float(best.params[k]) for k in SHARED_PARAMS}
+    shared = {k: float(best.params[k]) for k, *_ in dims}
     prof = cf.profile(shared)  # the best point's alphas (the bracket centred on them)
-    hist = [({k: float(t.params[k]) for k in SHARED_PARAMS}, float(t.value)) for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
+    hist = [({k: float(t.params[k]) for k, *_ in dims}, float(t.value))
+            for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)) if all(k in t.params for k, *_ in dims)]
     return FitOutcome(shared, prof, study, settings, cs, hist)
 
 
-def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any) -> None:
-    """The second stage: Nelder-Mead (scipy, bounded, on the box scaled to [0, 1]) from the
-    best trial, each evaluation an enqueued trial of the study, until it holds ``trials``."""
+def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any, dims: Sequence[tuple[str, float, float, bool]] | None = None) -> None:
+    """The second stage: Nelder-Mead (scipy, bounded, on the box scaled to [0, 1], log
+    parameters on their log) from the best trial, each evaluation an enqueued trial of the
+    study, until it holds ``trials``."""
     from scipy.optimize import minimize
 
-    names = list(SHARED_PARAMS)
-    lo = np.array([SHARED_PARAMS[k][0] for k in names])
-    span = np.array([SHARED_PARAMS[k][1] for k in names]) - lo
-    x0 = (np.array([study.best_trial.params[k] for k in names]) - lo) / span
+    dims = list(dims if dims is not None else _dims(SHARED_PARAMS))
+    names = [d[0] for d in dims]
+    logs = np.array([d[3] for d in dims])
+    lo = np.array([math.log(d[1]) if d[3] else d[1] for d in dims])
+    span = np.array([math.log(d[2]) if d[3] else d[2] for d in dims]) - lo
+    b0 = np.array([study.best_trial.params[k] for k in names], dtype=np.float64)
+    x0 = (np.where(logs, np.log(np.maximum(b0, 1e-300)), b0) - lo) / span
     budget = trials - count_trials(study)
+
+    def to_param(u: np.ndarray) -> np.ndarray:
+        v = lo + span * np.clip(u, 0.0, 1.0)
+        return np.where(logs, np.exp(v), v)
 
     def f(u: np.ndarray) -> float:
         if count_trials(study) >= trials:
             raise _Budget
-        study.enqueue_trial({k: float(v) for k, v in zip(names, lo + span * np.clip(u, 0.0, 1.0), strict=True)}, skip_if_exists=False)
+        study.enqueue_trial({k: float(v) for k, v in zip(names, to_param(u), strict=True)}, skip_if_exists=False)
         study.optimize(objective, n_trials=1, callbacks=[TrialCounter(trials, bar)])
         return float(study.trials[-1].value) if study.trials[-1].value is not None else math.inf
 
@@ -468,17 +586,25 @@ def dispersion(losses: Sequence[float], n_shared: int = len(SHARED_PARAMS)) -> f
     return max(1.0, float(np.sum(losses)) / dof)
 
 
-def profile_intervals(trials: Sequence[tuple[Mapping[str, float], float]], best: Mapping[str, float], kappa: float = 1.0) -> dict[str, dict[str, Any]]:
-    """95 % profile-likelihood intervals of the shared parameters from a study's trials:
+def profile_intervals(trials: Sequence[tuple[Mapping[str, float], float]], best: Mapping[str, float], kappa: float = 1.0,
+                      space: Space | None = None) -> dict[str, dict[str, Any]]:
+    """95 % profile-likelihood intervals of the searched parameters from a study's trials:
     the range of each over the trials within CHI2_95 x ``kappa`` (:func:`dispersion`) of
-    the best value (see the module docstring)."""
+    the best value (see the module docstring). Base parameters are keyed ``base.<name>``,
+    effect parameters ``<effect>.<param>``; a log parameter's bound margin is on its log."""
     vmin = min(v for _, v in trials)
     ok = [p for p, v in trials if v <= vmin + CHI2_95 * kappa]
     out = {}
-    for k, (lo, hi) in SHARED_PARAMS.items():
+    for k, lo, hi, lg in _dims(space if space is not None else SHARED_PARAMS):
         xs = [p[k] for p in ok]
         l95, h95 = min(xs), max(xs)
-        margin = BOUND_MARGIN * (hi - lo)
-        out[f"base.{k}"] = {"value": best[k], "lo95": l95, "hi95": h95, "identifiable": bool(l95 > lo + margin and h95 < hi - margin),
+        if lg:
+            m = BOUND_MARGIN * math.log(hi / lo)
+            inside = math.log(l95 / lo) > m and math.log(hi / h95) > m
+        else:
+            margin = BOUND_MARGIN * (hi - lo)
+            inside = l95 > lo + margin and h95 < hi - margin
+        key = k if "." in k else f"base.{k}"
+        out[key] = {"value": best[k], "lo95": l95, "hi95": h95, "identifiable": bool(inside),
                             "method": f"profile likelihood over the study's trials, threshold 3.84 x dispersion {kappa:.3g}", "trials_within": len(ok)}
     return out

@@ -1,0 +1,522 @@
+"""``capper-tune diagnose --tests SPEC``: the campaign diagnose. Which physical effects does
+the whole campaign show, held out test by test?
+
+The model is the campaign fit of :mod:`capper_tune.identify.campaign` (the slowing torque,
+the engagement offset and every effect shared by all the tests; each cap sample its own
+alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
+(:data:`capper_tune.twin.effects.EFFECTS`) added one at a time, greedily:
+
+1. **The base fit**: no effects, the coarse-then-fine alpha profile
+   (:meth:`~capper_tune.identify.campaign.CampaignFit.profile`). Its alpha_i are the
+   centres of every later fit's local alpha grid
+   (:meth:`~capper_tune.identify.campaign.CampaignFit.profile_local`; a model that adds an
+   effect moves each alpha_i, the grid follows it past its edges).
+2. **Screening** (each round): every candidate effect not yet in the model (and whose
+   ``requires`` are) is fitted on all the tests together with the model's effects, warm
+   started from the model's optimum (the candidate's parameters at three points of their
+   range, then a Sobol stage and Nelder-Mead). Its score is the BIC over all tests:
+   Delta BIC = (V_cand - V_model) / kappa + p ln(3 n), V the joint -2 log posterior at the
+   optimum (the loss's scales taken as standard deviations), kappa the model's
+   overdispersion (:func:`~capper_tune.identify.campaign.dispersion`), p the candidate's
+   parameters, 3 n the loss terms.
+3. **Acceptance by cross-validation over tests**: the candidates with Delta BIC < 0, best
+   first (at most :data:`CV_TRIES` a round), are refitted in K folds by test, each fold
+   without its own tests (warm started from the full fit, local alpha grids around the
+   training tests' alpha_i). Each held-out test is predicted at its fold's alpha_mean,
+   never its own alpha_i. A candidate is accepted when its typical held-out loss is lower
+   than the model's, and every one of its parameters is identifiable.
+4. **Uncertainty of every parameter**: a delete-a-fold jackknife over tests. The K fold
+   refits of the cross-validation are K estimates theta_k, each without one fold's
+   tests; var = (K - 1) / K sum (theta_k - mean)^2, the 95 % interval theta_hat +-
+   t(0.975, K - 1) sd (log parameters on their log), and the correlation matrix from the
+   same covariance. A parameter whose interval reaches its search bound (within 2 % of the
+   range) is not identifiable, and its effect is not accepted on its strength. The fold
+   refits are warm started at the full fit's optimum with a small budget, so the spread
+   can be too small when a fold's optimum lies far away.
+5. **The predictions with intervals**: each held-out test's 90 % interval of the final
+   wrap angle and the closure time is the 5-95 % range of :data:`N_DRAWS` Monte Carlo
+   runs drawing alpha from its fold's population N(alpha_mean, alpha_sd) and the shared
+   parameters from N(fold optimum, jackknife covariance), clipped to the search bounds:
+   the population and the parameter uncertainty together.
+
+The greedy search is the method; its cost is about ``(1 + rounds x candidates + (rounds + 1)
+x folds)`` campaign fits of a few dozen trials, each trial one batch of the core over all
+the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capper_tune.errors import InputError
+from capper_tune.identify.campaign import (
+    ALPHA_BOUNDS,
+    BOUND_MARGIN,
+    DEFAULT_FOLDS,
+    PRIOR_NU,
+    FitOutcome,
+    _with_settings,
+    assign_folds,
+    dispersion,
+    fit_campaign,
+    space_for,
+    split_params,
+)
+from capper_tune.identify.campaign_run import (
+    _clean,
+    _full_runs,
+    _inside,
+    _metrics,
+    _print_table,
+    campaign_plots,
+)
+from capper_tune.identify.cases import Case, fit_loss, prepare_cases, series_summary
+from capper_tune.identify.testspec import parse_tests, spec_label
+from capper_tune.io.campaign import Lab, load_lab
+from capper_tune.paths import check_output, check_study_name, write_text
+from capper_tune.publish import artifact_dir
+
+__all__ = ["DEFAULT_CANDIDATES", "run_campaign_diagnose", "campaign_diagnose_command"]
+
+#: the candidates, in the order they are tried (those of the library that exist)
+DEFAULT_CANDIDATES = (
+    "axial_load", "top_load_friction", "viscous_friction", "engaged_viscous_friction", "coulomb_friction", "engaged_friction",
+    "angle_periodic_torque", "engagement_periodic_torque", "slowing_latency", "torque_constant_scale", "inertia_scale",
+)
+#: trials of the base fit; of a fit with effects: BASE + PER_DIM per effect parameter
+BASE_TRIALS = 30
+TRIALS_BASE = 14
+TRIALS_PER_DIM = 8
+#: trials of a fold's refit (warm started): FOLD_BASE + FOLD_PER_DIM per effect parameter
+FOLD_BASE = 8
+FOLD_PER_DIM = 4
+#: rounds of the greedy search, candidates cross-validated per round at most
+DEFAULT_ROUNDS = 2
+CV_TRIES = 2
+#: Monte Carlo draws per held-out test for its 90 % intervals
+N_DRAWS = 40
+
+
+def _typical(ms: Sequence[Mapping[str, float]]) -> float:
+    """The typical fit loss of a set of tests: geometric mean of (1 + L) minus 1 (one test
+    far off, or a failed run, does not swamp the rest)."""
+    return float(np.expm1(np.mean([np.log1p(min(fit_loss(m), 1e8)) if all(math.isfinite(v) for v in m.values()) else math.log1p(1e8)
+                                   for m in ms])))
+
+
+def _n_effect_dims(space: Mapping[str, Any]) -> int:
+    return sum(1 for k in space if "." in k)
+
+
+def _changes(params: Mapping[str, float], alpha: float) -> dict[str, Any]:
+    base, eff = split_params(params)
+    return {**base, "effects": eff, "alpha": float(alpha)}
+
+
+def _candidates(names: Sequence[str] | None) -> list[str]:
+    from capper_tune.twin.effects import EFFECTS
+
+    if names is None:
+        return [c for c in DEFAULT_CANDIDATES if c in EFFECTS]
+    bad = [c for c in names if c not in EFFECTS or c == "data_driven_term"]
+    if bad:
+        raise InputError(f"unknown effect(s) {', '.join(bad)}; known: {', '.join(e for e in EFFECTS if e != 'data_driven_term')}", key="--candidates")
+    return list(names)
+
+
+def _requires(name: str) -> tuple[str, ...]:
+    from capper_tune.twin.effects import EFFECTS
+
+    return tuple(getattr(EFFECTS[name], "requires", ()) or ())
+
+
+def _warm_points(best: Mapping[str, float], space: Mapping[str, tuple]) -> list[dict[str, float]]:
+    """The model's optimum with the new parameters at 10 %, 35 % and 65 % of their ranges
+    (on the log for log parameters)."""
+    out = []
+    for u in (0.1, 0.35, 0.65):
+        p = dict(best)
+        for k, v in space.items():
+            if k not in best:
+                lo, hi = float(v[0]), float(v[1])
+                lg = bool(v[2]) if len(v) > 2 else False
+                p[k] = math.exp(math.log(lo) + u * math.log(hi / lo)) if lg else lo + u * (hi - lo)
+        out.append(p)
+    return out
+
+
+@dataclass
+class Jackknife:
+    """The delete-a-fold jackknife of a model's parameters (module docstring, item 4):
+    in the searched coordinates (the log of a log parameter)."""
+
+    names: list[str]
+    logs: np.ndarray
+    center: np.ndarray  # the full fit's optimum, searched coordinates
+    cov: np.ndarray
+    k: int
+
+    @classmethod
+    def of(cls, full: FitOutcome, folds: Sequence[FitOutcome], space: Mapping[str, tuple]) -> Jackknife:
+        names = list(full.shared)
+        logs = np.array([bool(space[n][2]) if len(space[n]) > 2 else False for n in names])
+
+        def coords(p: Mapping[str, float]) -> np.ndarray:
+            x = np.array([p[n] for n in names], dtype=np.float64)
+            return np.where(logs, np.log(np.maximum(x, 1e-300)), x)
+
+        th = np.array([coords(f.shared) for f in folds])
+        k = len(folds)
+        d = th - th.mean(axis=0)
+        cov = (k - 1) / k * d.T @ d
+        return cls(names, logs, coords(full.shared), cov, k)
+
+    def intervals(self, space: Mapping[str, tuple]) -> dict[str, dict[str, Any]]:
+        from scipy.stats import t as student
+
+        q = float(student.ppf(0.975, self.k - 1))
+        out = {}
+        for j, n in enumerate(self.names):
+            lo_b, hi_b = float(space[n][0]), float(space[n][1])
+            sd = math.sqrt(max(self.cov[j, j], 0.0))
+            lo, hi = self.center[j] - q * sd, self.center[j] + q * sd
+            if self.logs[j]:
+                m = BOUND_MARGIN * math.log(hi_b / lo_b)
+                inside = lo > math.log(lo_b) + m and hi < math.log(hi_b) - m
+                lo, hi, val = math.exp(lo), math.exp(hi), math.exp(self.center[j])
+            else:
+                m = BOUND_MARGIN * (hi_b - lo_b)
+                inside = lo > lo_b + m and hi < hi_b - m
+                val = self.center[j]
+            key = n if "." in n else f"base.{n}"
+            out[key] = {"value": val, "lo95": lo, "hi95": hi, "identifiable": bool(inside),
+                        "method": f"delete-a-fold jackknife over tests ({self.k} folds), t(0.975, {self.k - 1}) = {q:.3g}"
+                                  + (", on the log" if self.logs[j] else "")}
+        return out
+
+    def correlation(self) -> dict[str, Any]:
+        sd = np.sqrt(np.maximum(np.diag(self.cov), 0.0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = self.cov / np.outer(sd, sd)
+        return {"names": self.names, "matrix": [[float(c) if math.isfinite(c) else None for c in row] for row in corr],
+                "method": f"delete-a-fold jackknife covariance over {self.k} folds (log parameters on their log)"}
+
+    def draw(self, center: Mapping[str, float], space: Mapping[str, tuple], n: int, rng: np.random.Generator) -> list[dict[str, float]]:
+        """``n`` parameter sets from N(center, cov) in the searched coordinates, clipped to the bounds."""
+        c = np.array([center[nm] for nm in self.names], dtype=np.float64)
+        c = np.where(self.logs, np.log(np.maximum(c, 1e-300)), c)
+        x = rng.multivariate_normal(c, self.cov, size=n, method="eigh")
+        x = np.where(self.logs, np.exp(x), x)
+        lo = np.array([float(space[nm][0]) for nm in self.names])
+        hi = np.array([float(space[nm][1]) for nm in self.names])
+        x = np.clip(x, lo, hi)
+        return [dict(zip(self.names, map(float, row), strict=True)) for row in x]
+
+
+def predict_with_draws(held: Sequence[Case], fo: FitOutcome, jk: Jackknife, space: Mapping[str, tuple], fidelity: str, n_draws: int,
+                       seed: int) -> list[dict[str, Any]]:
+    """Per held-out case: the metrics at the fold's optimum and alpha_mean, and the 90 %
+    intervals (5-95 % of ``n_draws`` runs over the population and the parameter draws)."""
+    pf = fo.profile
+    rng = np.random.default_rng(seed)
+    out = []
+    cases: list[Case] = []
+    changes: list[dict[str, Any]] = []
+    for c in held:
+        draws = jk.draw(fo.shared, space, n_draws, rng)
+        alphas = np.clip(rng.normal(pf.mean, pf.sd, n_draws), *ALPHA_BOUNDS)
+        cases += [c] * (1 + n_draws)
+        changes.append(_changes(fo.shared, pf.mean))
+        changes += [_changes(d, a) for d, a in zip(draws, alphas, strict=True)]
+    res = _full_runs(cases, changes, fidelity)
+    w = 1 + n_draws
+    for j, c in enumerate(held):
+        chunk = res[j * w : (j + 1) * w]
+        after = _metrics(c, chunk[0])
+        iv: dict[str, list[float | None]] = {}
+        for key in ("final_wrap_angle_deg", "closure_time_ms"):
+            v = np.array([r.summary[key] for r in chunk[1:] if not isinstance(r, Exception)], dtype=np.float64)
+            v = v[np.isfinite(v)]
+            iv[key] = [float(np.quantile(v, 0.05)), float(np.quantile(v, 0.95))] if len(v) >= 5 else [None, None]
+        out.append({"after": after, "interval90": iv})
+    return out
+
+
+class _Search:
+    """The state of one campaign diagnose: the cases, the folds, the fits."""
+
+    def __init__(self, lab: Lab, cases: list[Case], folds: int, prior_cv: float, storage: str | None, name: str, seed: int,
+                 fidelity: str, progress: bool, trials: int | None, log: Any) -> None:
+        self.lab, self.cases, self.folds, self.prior_cv = lab, cases, folds, prior_cv
+        self.storage, self.name, self.seed, self.fidelity, self.progress, self.log = storage, name, seed, fidelity, progress, log
+        self.trials = trials
+        self.fold_of = assign_folds(cases, folds)
+        self.n_obs = 3 * len(cases)
+
+    def _budget(self, space: Mapping[str, Any], fold: bool = False) -> int:
+        d = _n_effect_dims(space)
+        if fold:
+            return FOLD_BASE + FOLD_PER_DIM * d
+        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE)
+        return base + TRIALS_PER_DIM * d
+
+    def label(self, model: Sequence[str]) -> str:
+        return "+".join(model) if model else "base"
+
+    def fit_full(self, model: Sequence[str], warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None) -> FitOutcome:
+        space = space_for(model)
+        return fit_campaign(self.lab, self.cases, trials=self._budget(space), prior_cv=self.prior_cv, storage=self.storage,
+                            study_name=check_study_name(f"{self.name}-{self.label(model)}"), seed=self.seed, fidelity=self.fidelity,
+                            progress=self.progress, desc=f"fit {self.label(model)}", space=space, warm=warm, centers=centers,
+                            explore=4 if warm else None, kind="diagnose-tests")
+
+    def cv(self, model: Sequence[str], full: FitOutcome) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
+        """K-fold predictions of ``model`` at each fold's alpha_mean, warm started from its
+        full fit; also the per-fold rows and the fold fits."""
+        space = space_for(model)
+        alpha_of = {c.test: float(a) for c, a in zip(self.cases, full.profile.alpha, strict=True)}
+        pred: dict[int, dict[str, Any]] = {}
+        per_fold = []
+        fits: list[FitOutcome] = []
+        for k in range(self.folds):
+            train = [c for c in self.cases if self.fold_of[c.test] != k]
+            held = [c for c in self.cases if self.fold_of[c.test] == k]
+            fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
+                              study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
+                              fidelity=self.fidelity, progress=self.progress, desc=f"{self.label(model)} fold {k + 1}/{self.folds}",
+                              space=space, warm=[full.shared], centers=[alpha_of[c.test] for c in train], explore=1, kind="diagnose-tests")
+            held_s = _with_settings(held, fo.settings)
+            res = _full_runs(held_s, [_changes(fo.shared, fo.profile.mean) for _ in held_s], self.fidelity)
+            for c, r in zip(held, res, strict=True):
+                pred[c.test] = {"after": _metrics(c, r)}
+            per_fold.append({"fold": k + 1, "held_out": [c.test for c in held], **fo.shared, "alpha_mean": fo.profile.mean,
+                             "alpha_sd": fo.profile.sd})
+            fits.append(fo)
+        return pred, per_fold, fits
+
+    def intervals(self, model: Sequence[str], full: FitOutcome, fits: Sequence[FitOutcome], pred: dict[int, dict[str, Any]]) -> Jackknife:
+        """Add each held-out test's 90 % intervals to ``pred`` (module docstring, item 5)."""
+        space = space_for(model)
+        jk = Jackknife.of(full, fits, space)
+        for k, fo in enumerate(fits):
+            held = _with_settings([c for c in self.cases if self.fold_of[c.test] == k], fo.settings)
+            for c, p in zip(held, predict_with_draws(held, fo, jk, space, self.fidelity, N_DRAWS, self.seed + k), strict=True):
+                pred[c.test]["interval90"] = p["interval90"]
+        return jk
+
+    def heldout(self, pred: Mapping[int, Mapping[str, Any]]) -> float:
+        return _typical([pred[c.test]["after"] for c in self.cases])
+
+
+def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | None = None, trials: int | None = None, folds: int = DEFAULT_FOLDS,
+                          rounds: int = DEFAULT_ROUNDS, storage: str | None = None, study: str | None = None, seed: int = 0,
+                          fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
+    """The campaign diagnose (see the module docstring); returns the report."""
+    from capper_tune.twin.config import characteristic_for_lab
+
+    t0 = time.perf_counter()
+    tests = parse_tests(spec, lab.plan.tests)
+    cands = _candidates(candidates)
+    if trials is not None and trials < 2:
+        raise InputError("must be >= 2", key="--trials")
+    if rounds < 0:
+        raise InputError("must be >= 0", key="--rounds")
+    name = check_study_name(study or f"diagnose-tests-{spec_label(spec)}")
+    if folds < 2 or folds > len(tests):
+        raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
+    left_out: dict[int, str] = {}
+    cases = prepare_cases(lab, tests, progress=progress, left_out=left_out)
+    for n, why in left_out.items():
+        log(f"test {n} left out (cannot be aligned): {why}")
+    if len(cases) < max(3, folds):
+        raise InputError(f"{len(cases)} alignable tests; the campaign diagnose needs at least {max(3, folds)}", key="--tests")
+    ch = characteristic_for_lab(lab)
+    alphas = np.array(list(ch.alphas.values()), dtype=np.float64)
+    prior_cv = float(ch.alpha_std / np.mean(alphas)) if len(alphas) > 1 else 0.03
+    s = _Search(lab, cases, folds, prior_cv, storage, name, seed, fidelity, progress, trials, log)
+    log(f"campaign diagnose of {len(cases)} tests, {folds} folds, up to {rounds} effects from: {', '.join(cands)}")
+
+    model: list[str] = []
+    full = s.fit_full(model)
+    kappa = dispersion(full.profile.loss, len(full.shared))
+    base_full = full
+    pred_base, folds_base, fits_base = s.cv(model, full)
+    cur_cv = s.heldout(pred_base)
+    centers = list(full.profile.alpha)
+    # the model's value on the local grids the candidates are profiled on
+    from capper_tune.identify.campaign import CampaignFit
+
+    def local_value(fo: FitOutcome, cen: Sequence[float]) -> float:
+        return CampaignFit(fo.cases, prior_cv, fidelity, centers=cen).profile(fo.shared).value
+
+    cur_value = local_value(full, centers)
+    log(f"base: value {cur_value:.4g}, dispersion {kappa:.3g}, typical held-out loss {cur_cv:.4g}")
+    history: list[dict[str, Any]] = []
+    pred, per_fold, fits = pred_base, folds_base, fits_base
+    for rnd in range(rounds):
+        open_c = [c for c in cands if c not in model and all(r in model for r in _requires(c))]
+        if not open_c:
+            break
+        screened = []
+        for c in open_c:
+            fo = s.fit_full(model + [c], warm=_warm_points(full.shared, space_for(model + [c])), centers=centers)
+            p_new = _n_effect_dims(space_for([c]))
+            dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)
+            row = {"round": rnd + 1, "effect": c, "value": fo.profile.value, "delta_bic": dbic, "identifiable": None,
+                   "params": {k.split(".", 1)[1]: v for k, v in fo.shared.items() if k.startswith(f"{c}.")},
+                   "alpha_mean": fo.profile.mean, "alpha_sd": fo.profile.sd, "heldout_loss": None, "accepted": False}
+            screened.append((dbic, c, fo, row))
+            history.append(row)
+            log(f"round {rnd + 1}: {c}: Delta BIC {dbic:+.2f}, params " + ", ".join(f"{k} = {v:.4g}" for k, v in row["params"].items()))
+        screened.sort(key=lambda x: x[0])
+        accepted = None
+        for _dbic, c, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
+            p_c, f_c, fits_c = s.cv(model + [c], fo)
+            h = s.heldout(p_c)
+            unc = Jackknife.of(fo, fits_c, space_for(model + [c])).intervals(space_for(model + [c]))
+            row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.startswith(f"{c}."))
+            row["intervals"] = {k.split(".", 1)[1]: [u["lo95"], u["hi95"]] for k, u in unc.items() if k.startswith(f"{c}.")}
+            row["heldout_loss"] = h
+            ok = h < cur_cv and row["identifiable"]
+            log(f"round {rnd + 1}: {c}: typical held-out loss {h:.4g} against {cur_cv:.4g}"
+                + ("" if row["identifiable"] else ", not identifiable") + ": " + ("accepted" if ok else "rejected"))
+            if ok:
+                row["accepted"] = True
+                accepted = (c, fo, p_c, f_c, fits_c, h)
+                break
+        if accepted is None:
+            break
+        c, full, pred, per_fold, fits, cur_cv = accepted
+        model.append(c)
+        kappa = dispersion(full.profile.loss, len(full.shared))
+        centers = list(full.profile.alpha)
+        cur_value = full.profile.value
+
+    log("the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters)")
+    jk_base = s.intervals([], base_full, fits_base, pred_base)
+    jk = jk_base if not model else s.intervals(model, full, fits, pred)
+    return _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
+
+
+def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackknife, pred: Mapping[int, Any], per_fold: list[dict[str, Any]],
+            pred_base: Mapping[int, Any], history: list[dict[str, Any]], cv_after: float, cv_before: float, t0: float,
+            left_out: Mapping[int, str], cands: Sequence[str], rounds: int) -> dict[str, Any]:
+    pf = full.profile
+    cs = full.cases
+    space = space_for(model)
+    kappa = dispersion(pf.loss, len(full.shared))
+    nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
+    own = [_changes(full.shared, a) for a in pf.alpha]
+    res = _full_runs(cs + cs, nominal + own, s.fidelity)
+    nom = [_metrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)]
+    fitted = [_metrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)]
+    rows = []
+    for i, c in enumerate(cs):
+        p = pred[c.test]
+        _, em = c.measured
+        meas = {"final_wrap_angle_deg": em.final_wrap_deg, "closure_time_ms": em.closure_time_ms}
+        rows.append({
+            "test": c.test, "series": c.series, "fold": s.fold_of[c.test] + 1,
+            "engagement_angle_deg": math.degrees(c.alignment.engagement_angle_rad),
+            "nominal": nom[i], "before": pred_base[c.test]["after"], "after": p["after"], "fitted": fitted[i],
+            "measured": meas, "interval90": p["interval90"],
+            "interval90_before": pred_base[c.test]["interval90"],
+            "inside90": {k: _inside(meas[k], p["interval90"][k]) for k in meas},
+            "alpha": float(pf.alpha[i]),
+        })  # fmt: skip
+    sb, sa, sf = series_summary(rows, "before"), series_summary(rows, "after"), series_summary(rows, "fitted")
+    summary = {k: {"before": sb[k], "after": sa[k], "fitted": sf[k]} for k in sb}
+    cover: dict[str, Any] = {}
+    for key in ("final_wrap_angle_deg", "closure_time_ms"):
+        ins = [r["inside90"][key] for r in rows if r["inside90"][key] is not None]
+        widths = [r["interval90"][key][1] - r["interval90"][key][0] for r in rows if r["interval90"][key][0] is not None]
+        cover[key] = {"coverage": float(np.mean(ins)) if ins else None, "n": len(ins), "mean_width": float(np.mean(widths)) if widths else None}
+    unc = jk.intervals(space)
+    se_mean = float(math.sqrt(kappa * (pf.sd**2 + float(np.mean(pf.alpha_var))) / len(pf.alpha)))
+    unc["population.alpha_mean"] = {"value": pf.mean, "lo95": pf.mean - 1.96 * se_mean, "hi95": pf.mean + 1.96 * se_mean, "identifiable": True,
+                                    "method": "normal: sqrt((alpha_sd^2 + mean posterior variance) / n)"}
+    base, eff = split_params(full.shared)
+    return {
+        "kind": "diagnose-tests",
+        "tests_spec": spec,
+        "tests_fitted": [c.test for c in cs],
+        "accepted": list(model),
+        "final_model": {
+            "base": base,
+            "effects": eff,
+            "population": {"alpha_mean": pf.mean, "alpha_sd": pf.sd},
+            "samples": {str(c.test): {"alpha": float(a), "alpha_sd_posterior": float(math.sqrt(v)),
+                                      "at_bound": bool(a <= ALPHA_BOUNDS[0] * 1.001 or a >= ALPHA_BOUNDS[1] * 0.999)}
+                        for c, a, v in zip(cs, pf.alpha, pf.alpha_var, strict=True)},
+        },
+        "uncertainty": unc,
+        "correlation": jk.correlation(),
+        "candidates": history,
+        "tests": rows,
+        "summary": summary,
+        "interval_coverage": cover,
+        "cv": {
+            "folds": s.folds,
+            "assignment": {str(t): f + 1 for t, f in s.fold_of.items()},
+            "heldout_loss_before": cv_before,
+            "heldout_loss_after": cv_after,
+            "heldout_loss_note": "typical fit loss over the tests, geometric mean of (1 + L) minus 1; before: the base model (no effects), "
+                                 "after: the final model, each test predicted by the fold that did not see it, at its alpha_mean",
+            "per_fold": per_fold,
+        },
+        "prior": {"alpha_sd_relative_tester": s.prior_cv, "pseudo_tests": PRIOR_NU},
+        "measured_settings": full.settings,
+        "study": {"storage": s.storage or "sqlite:///studies/capper.db", "name": s.name, "seed": s.seed,
+                  "candidates": list(cands), "rounds": rounds},
+        "method": {
+            "acceptance": "greedy: Delta BIC over all tests < 0 (quasi-likelihood, the model's dispersion), then a lower typical "
+                          "held-out loss over K folds by test and every parameter identifiable",
+            "intervals_shared": f"delete-a-fold jackknife over tests ({s.folds} folds), t quantile with {s.folds - 1} dof",
+            "interval90": f"5-95 % of {N_DRAWS} Monte Carlo runs per held-out test: alpha from its fold's population, the shared "
+                          "parameters from N(fold optimum, jackknife covariance) clipped to the bounds",
+        },
+        "left_out": {str(n): why for n, why in left_out.items()},
+        "wall_time_s": time.perf_counter() - t0,
+    }
+
+
+def campaign_diagnose_command(a: argparse.Namespace) -> int:
+    """``capper-tune diagnose --tests SPEC``."""
+    lab = load_lab(a.data)
+    label = spec_label(a.tests)
+    name = check_study_name(getattr(a, "study", None) or f"diagnose-tests-{label}")
+    report_path = check_output(a.report or f"out/diagnose-tests-{label}/report.json", [lab.root], "--report")
+    plots_dir = Path(a.plots or report_path.parent / "plots")
+    check_output(plots_dir / "x.png", [lab.root], "--plots")
+    artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
+    check_output(artifacts / "x", [lab.root], "--artifacts")
+    cands = [c.strip() for c in a.candidates.split(",") if c.strip()] if getattr(a, "candidates", None) else None
+    rep = run_campaign_diagnose(lab, a.tests, candidates=cands, trials=a.trials, folds=a.folds if a.folds is not None else DEFAULT_FOLDS,
+                                rounds=a.max_effects, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity)
+    _print_table(rep)
+    print("candidates (Delta BIC over all tests; held-out loss where cross-validated):")
+    for r in rep["candidates"]:
+        h = "" if r["heldout_loss"] is None else f", held-out {r['heldout_loss']:.4g}"
+        print(f"  round {r['round']}: {r['effect']:28s} Delta BIC {r['delta_bic']:+9.2f}{h}{'' if r['identifiable'] else ', not identifiable'}"
+              f"{'  ACCEPTED' if r['accepted'] else ''}")
+    print("accepted: " + (", ".join(rep["accepted"]) or "nothing"))
+    for k, u in rep["uncertainty"].items():
+        print(f"  {k}: {u['value']:.5g}, 95 % [{u['lo95']:.5g}, {u['hi95']:.5g}]" + ("" if u["identifiable"] else "  not identifiable (reaches its search bound)"))
+    print(f"cv: {rep['cv']['folds']} folds, typical held-out loss before {rep['cv']['heldout_loss_before']:.4g}, after {rep['cv']['heldout_loss_after']:.4g}")
+    report_path.parent.mkdir(parents=True, exist_ok=True)
+    plots = campaign_plots(rep, plots_dir)
+    for p in plots:
+        print(f"wrote plot: {p}")
+    write_text(report_path, json.dumps(_clean(rep), indent=2))
+    print(f"wrote report: {report_path} ({rep['wall_time_s']:.0f} s)")
+    print(f"studies '{name}-*' in {a.storage or 'sqlite:///studies/capper.db'}")
+    return 0
