@@ -66,7 +66,6 @@ from typing import Any
 
 import numpy as np
 import optuna
-from tqdm import tqdm
 
 from capper_tune.errors import InputError
 from capper_tune.identify.cases import (
@@ -77,6 +76,7 @@ from capper_tune.identify.drive import measured_settings
 from capper_tune.identify.metrics import BIN_DEG, torque_angle_curve
 from capper_tune.io.campaign import Lab
 from capper_tune.paths import check_study_name
+from capper_tune.progress import progress_bar
 from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
 from capper_tune.twin.sim import SimResult, simulate_batch
 
@@ -520,7 +520,7 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
 
     done = count_trials(study)
     if done < trials:
-        bar = tqdm(total=trials, initial=done, desc=desc or f"fit {study_name}", unit="trial", disable=not progress, leave=False)
+        bar = progress_bar(total=trials, initial=done, desc=desc or f"fit {study_name}", unit="trial", enabled=progress, leave=False)
         try:
             n_explore = explore if explore is not None else min(EXPLORE_TRIALS, max(trials // 3, 1))
             n_explore = min(max(n_explore + len(warm) if done == 0 else n_explore, 1), trials)

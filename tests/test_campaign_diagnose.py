@@ -1,0 +1,170 @@
+"""The campaign diagnose (``capper-tune diagnose --tests SPEC``).
+
+Fast: the delete-a-fold jackknife against its formula (covariance, t intervals, the log
+parameters, the bound rule, the draws' moments); the search space and the flat parameter
+split; the CLI's exit-2 errors naming their flag.
+
+Slow: small own-model campaigns (the project's generator, so they show the machinery,
+not the method on foreign data; tests/test_campaign_misspecified.py and the README's
+shared campaigns do that): a planted dry friction is named, and its size recovered; the
+report holds the issue's contract keys.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from capper_tune.cli import main
+from capper_tune.errors import InputError
+from capper_tune.identify import campaign as camp
+from capper_tune.identify import campaign_diagnose as cd
+from scipy.stats import t as student
+
+SPACE = {"slowing_torque_Nm": (0.2, 1.6, False), "coulomb_friction.torque_Nm": (0.0, 0.5, False),
+         "top_load_friction.mu_r_m": (1e-4, 2e-2, True)}  # fmt: skip
+
+
+def _fo(**shared: float) -> SimpleNamespace:
+    return SimpleNamespace(shared=dict(shared))
+
+
+def _folds(rows: list[tuple[float, float, float]]) -> list[SimpleNamespace]:
+    return [_fo(**{"slowing_torque_Nm": a, "coulomb_friction.torque_Nm": b, "top_load_friction.mu_r_m": c}) for a, b, c in rows]
+
+
+ROWS = [(0.50, 0.080, 2e-3), (0.52, 0.075, 2.2e-3), (0.49, 0.085, 1.8e-3), (0.51, 0.079, 2.1e-3), (0.48, 0.081, 1.9e-3)]
+FULL = {"slowing_torque_Nm": 0.50, "coulomb_friction.torque_Nm": 0.080, "top_load_friction.mu_r_m": 2e-3}
+
+
+def test_jackknife_covariance_and_intervals_follow_the_formula() -> None:
+    jk = cd.Jackknife.of(_fo(**FULL), _folds(ROWS), SPACE)
+    th = np.array([[a, b, math.log(c)] for a, b, c in ROWS])
+    k = len(ROWS)
+    want = (k - 1) / k * (th - th.mean(0)).T @ (th - th.mean(0))
+    np.testing.assert_allclose(jk.cov, want, rtol=1e-12, atol=0)
+    iv = jk.intervals(SPACE)
+    q = student.ppf(0.975, k - 1)
+    sd = math.sqrt(want[1, 1])
+    u = iv["coulomb_friction.torque_Nm"]
+    assert u["lo95"] == pytest.approx(0.080 - q * sd, rel=1e-12) and u["hi95"] == pytest.approx(0.080 + q * sd, rel=1e-12)
+    assert u["identifiable"] is True
+    # a log parameter: symmetric on the log, so the interval is geometric about the value
+    m = iv["top_load_friction.mu_r_m"]
+    assert m["lo95"] * m["hi95"] == pytest.approx(2e-3**2, rel=1e-9)
+    assert m["hi95"] / 2e-3 == pytest.approx(math.exp(q * math.sqrt(want[2, 2])), rel=1e-9)
+    # base parameters are keyed base.<name>
+    assert "base.slowing_torque_Nm" in iv
+    corr = jk.correlation()
+    c = np.array(corr["matrix"], dtype=float)
+    np.testing.assert_allclose(np.diag(c), 1.0, atol=1e-12)
+    np.testing.assert_allclose(c, c.T, atol=1e-12)
+
+
+def test_an_interval_that_reaches_its_bound_is_not_identifiable() -> None:
+    # the friction's folds spread over 0 (its bound and "off"): not identifiable
+    rows = [(0.50, 0.004, 2e-3), (0.52, 0.0, 2.2e-3), (0.49, 0.010, 1.8e-3), (0.51, 0.001, 2.1e-3), (0.48, 0.006, 1.9e-3)]
+    full = dict(FULL, **{"coulomb_friction.torque_Nm": 0.004})
+    iv = cd.Jackknife.of(_fo(**full), _folds(rows), SPACE).intervals(SPACE)
+    assert iv["coulomb_friction.torque_Nm"]["identifiable"] is False
+    assert iv["base.slowing_torque_Nm"]["identifiable"] is True
+
+
+def test_jackknife_draws_have_its_moments_and_stay_in_bounds() -> None:
+    jk = cd.Jackknife.of(_fo(**FULL), _folds(ROWS), SPACE)
+    rng = np.random.default_rng(0)
+    n = 4000
+    d = jk.draw(FULL, SPACE, n, rng)
+    x = np.array([[p["slowing_torque_Nm"], p["coulomb_friction.torque_Nm"], math.log(p["top_load_friction.mu_r_m"])] for p in d])
+    se = np.sqrt(np.diag(jk.cov) / n)
+    assert np.all(np.abs(x.mean(0) - jk.center) < 4 * se)
+    np.testing.assert_allclose(np.cov(x.T, bias=True), jk.cov, rtol=0.15, atol=1e-12)
+    for p in d:
+        for k, (lo, hi, _) in SPACE.items():
+            assert lo <= p[k] <= hi
+
+
+def test_space_and_split() -> None:
+    sp = camp.space_for(["coulomb_friction"])
+    assert set(sp) == {"slowing_torque_Nm", "engagement_offset_deg", "coulomb_friction.torque_Nm"}
+    assert sp["coulomb_friction.torque_Nm"][:2] == (0.0, 0.5)
+    base, eff = camp.split_params({"slowing_torque_Nm": 0.5, "coulomb_friction.torque_Nm": 0.08}, {"viscous_friction": {"b_Nms_per_rad": 1e-3}})
+    assert base == {"slowing_torque_Nm": 0.5}
+    assert eff == {"coulomb_friction": {"torque_Nm": 0.08}, "viscous_friction": {"b_Nms_per_rad": 1e-3}}
+    with pytest.raises(InputError) as e:
+        camp.space_for(["no_such_effect"])
+    assert e.value.key == "--candidates"
+    with pytest.raises(InputError) as e:
+        cd._candidates(["coulomb_friction", "bogus"])
+    assert "bogus" in str(e.value) and e.value.key == "--candidates"
+
+
+def test_warm_points_put_new_parameters_inside_their_range() -> None:
+    sp = camp.space_for(["coulomb_friction"])
+    pts = cd._warm_points({"slowing_torque_Nm": 0.6, "engagement_offset_deg": 3.0}, sp)
+    assert [p["coulomb_friction.torque_Nm"] for p in pts] == pytest.approx([0.05, 0.175, 0.325])
+    assert all(p["slowing_torque_Nm"] == 0.6 and p["engagement_offset_deg"] == 3.0 for p in pts)
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["diagnose", "--test", "6", "--tests", "1-20"], "--tests"),
+        (["diagnose", "--folds", "3"], "--folds"),
+        (["diagnose", "--candidates", "coulomb_friction"], "--candidates"),
+        (["diagnose", "--tests", "1-99"], "--tests"),
+        (["diagnose", "--tests", "1-20", "--candidates", "coulomb_friction,warp_drive"], "--candidates"),
+        (["diagnose", "--tests", "1-20", "--folds", "1"], "--folds"),
+    ],
+)
+def test_cli_errors_exit_2_naming_the_flag(argv: list[str], flag: str, capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    lab = Path(__file__).resolve().parents[1] / ".." / "shared" / "lab"
+    assert main([*argv, "--data", str(lab), "--storage", f"sqlite:///{tmp_path / 's.db'}"]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and "Traceback" not in err
+
+
+# --------------------------------------------------------------------------------------
+# slow: an own-model campaign end to end
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Eight tests (four per series) of a machine with an extra dry friction of 0.08 Nm
+    whenever the spindle turns (the library's coulomb_friction form, made by the
+    project's own model). Candidates: the friction and its rival at one speed, a viscous
+    drag. The friction is accepted (lower held-out loss, identifiable), its fitted torque
+    within 20 % of the planted one and inside its interval; the report has the contract's
+    keys, every held-out test a 90 % interval and a fold."""
+    from capper_tune.io.campaign import load_lab
+    from capper_tune.twin.synthetic import generate_campaign
+
+    monkeypatch.chdir(tmp_path)
+    generate_campaign(tmp_path / "c", effect="coulomb_friction", effect_params={"torque_Nm": 0.08}, n_low=4, n_high=4, seed=3)
+    lab = load_lab(tmp_path / "c")
+    rep = cd.run_campaign_diagnose(lab, "all", candidates=["coulomb_friction", "viscous_friction"], folds=4, rounds=1,
+                                   storage=f"sqlite:///{tmp_path / 's.db'}", progress=False, log=lambda *_: None)
+    assert rep["accepted"] == ["coulomb_friction"], rep["candidates"]
+    got = rep["final_model"]["effects"]["coulomb_friction"]["torque_Nm"]
+    assert got == pytest.approx(0.08, rel=0.20)
+    u = rep["uncertainty"]["coulomb_friction.torque_Nm"]
+    assert u["lo95"] <= got <= u["hi95"] and u["identifiable"]
+    assert rep["cv"]["heldout_loss_after"] < rep["cv"]["heldout_loss_before"]
+    fm = rep["final_model"]
+    assert set(fm) >= {"base", "effects", "population", "samples"}
+    assert set(fm["population"]) == {"alpha_mean", "alpha_sd"}
+    assert set(fm["samples"]) == {str(t) for t in rep["tests_fitted"]}
+    for r in rep["tests"]:
+        assert 1 <= r["fold"] <= 4
+        assert set(r["before"]) == set(r["after"]) and len(r["after"]) == 5
+        for k in ("final_wrap_angle_deg", "closure_time_ms"):
+            lo, hi = r["interval90"][k]
+            assert lo is not None and lo <= hi
+            assert k in r["measured"]
+    assert set(rep["cv"]) >= {"folds", "heldout_loss_before", "heldout_loss_after"}
