@@ -22,6 +22,7 @@ from capper_tune.cli import main
 from capper_tune.errors import InputError
 from capper_tune.identify import campaign as camp
 from capper_tune.identify import campaign_diagnose as cd
+from capper_tune.identify.metrics import METRICS
 from scipy.stats import t as student
 
 SPACE = {"slowing_torque_Nm": (0.2, 1.6, False), "coulomb_friction.torque_Nm": (0.0, 0.5, False),
@@ -162,9 +163,29 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
     assert set(fm["samples"]) == {str(t) for t in rep["tests_fitted"]}
     for r in rep["tests"]:
         assert 1 <= r["fold"] <= 4
-        assert set(r["before"]) == set(r["after"]) and len(r["after"]) == 5
+        assert set(r["before"]) == set(r["after"]) >= {*METRICS, "vert_torque_rms_Nm"}
         for k in ("final_wrap_angle_deg", "closure_time_ms"):
             lo, hi = r["interval90"][k]
             assert lo is not None and lo <= hi
             assert k in r["measured"]
     assert set(rep["cv"]) >= {"folds", "heldout_loss_before", "heldout_loss_after"}
+
+
+def test_fast_vertical_rms_equals_the_diagnose_residual() -> None:
+    """The campaign loss's vertical term (numpy) is the single-test diagnose's residual RMS,
+    on lab test 6 with an axial load that moves it (and without)."""
+    from capper_tune.identify.cases import prepare_cases
+    from capper_tune.identify.diagnose.scoring import vert_torque_rms
+    from capper_tune.io.campaign import load_lab
+    from capper_tune.twin.sim import simulate_batch
+
+    lab = load_lab(Path(__file__).resolve().parents[1] / ".." / "shared" / "lab")
+    (case,) = prepare_cases(lab, [6])
+    eff = {"top_load_friction": {"stiffness_N_per_m": 2e4, "preload_N": 60.0, "mu_r_m": 1e-3}}
+    runs = simulate_batch([case.config, case.config.replace(effects=eff)])
+    meas = camp._measured(case)
+    got = [camp.fast_vert_rms(meas, r) for r in runs]
+    want = [vert_torque_rms(case, r) for r in runs]
+    assert got == pytest.approx(want, rel=1e-12)
+    assert abs(want[1] - want[0]) > 0.01  # the axial load shows on the channel
+    assert camp.vert_term(0.03) == pytest.approx(1.0) and camp.vert_term(float("nan")) == 1e4

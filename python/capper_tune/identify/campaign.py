@@ -106,6 +106,9 @@ COARSE_POINTS = 12
 BRACKET_POINTS = 7
 #: most extensions of a sample's points per trial
 MAX_ROUNDS = 3
+#: scale of the vertical torque residual in the campaign diagnose's loss [Nm] (that of
+#: the single-test diagnose, :data:`capper_tune.identify.diagnose.scoring.DIAG_SCALES`)
+VERT_SCALE = 0.03
 #: the local alpha grid of :meth:`CampaignFit.profile_local`: points and relative half-span
 LOCAL_POINTS = 7
 LOCAL_SPAN = 0.15
@@ -241,12 +244,37 @@ class _Measured:
     closure_ms: float
     bins: np.ndarray  # the measured torque-angle curve's bins
     curve: np.ndarray  # its mean torque per bin
+    vt_t: np.ndarray | None = None  # the vertical channel's times, 50 ms before contact to the stop [s]
+    vt_y: np.ndarray | None = None  # its measured vertical torque there [Nm]
+    vt_pre: np.ndarray | None = None  # the 50 ms before contact (the reference level)
+    vt_win: np.ndarray | None = None  # contact to the stop
 
 
 def _measured(case: Case) -> _Measured:
     cm, em = case.measured
     cb = torque_angle_curve(cm, em)
-    return _Measured(em.final_wrap_deg, em.closure_time_ms, cb.index.to_numpy(dtype=np.int64), cb.to_numpy(dtype=np.float64))
+    t = cm["t_s"].to_numpy()
+    keep = (t >= em.t_contact_s - 0.05) & (t <= em.t_stop_s)
+    tk = t[keep]
+    return _Measured(em.final_wrap_deg, em.closure_time_ms, cb.index.to_numpy(dtype=np.int64), cb.to_numpy(dtype=np.float64),
+                     tk, cm["vert_torque_Nm"].to_numpy()[keep], tk < em.t_contact_s, tk >= em.t_contact_s)
+
+
+def fast_vert_rms(meas: _Measured, res: SimResult) -> float:
+    """RMS of :func:`capper_tune.identify.diagnose.scoring.vert_residual` with numpy only
+    [Nm]: the vertical torque's residual over contact to the measured stop, relative to its
+    mean over the 50 ms before contact (the channel that shows an axial force)."""
+    assert meas.vt_t is not None and meas.vt_y is not None and meas.vt_pre is not None and meas.vt_win is not None
+    if not meas.vt_win.any():
+        return float("nan")
+    d = np.interp(meas.vt_t, res.si("time_s"), res.si("vert_torque_Nm")) - meas.vt_y
+    r = d[meas.vt_win] - (d[meas.vt_pre].mean() if meas.vt_pre.any() else 0.0)
+    return float(np.sqrt(np.mean(r * r)))
+
+
+def vert_term(v: float) -> float:
+    """The vertical channel's term of the diagnose loss: (rms / VERT_SCALE)^2, 1e4 when missing."""
+    return 1e4 if not math.isfinite(v) else (v / VERT_SCALE) ** 2
 
 
 def fast_loss_metrics(meas: _Measured, res: SimResult) -> dict[str, float]:
@@ -308,6 +336,9 @@ class CampaignFit:
     meas: list[_Measured] = field(default_factory=list)
     #: effect parameters held fixed (``{effect: {param: value}}``), merged under the searched ones
     fixed_effects: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    #: add the vertical channel's term (:func:`vert_term`) to each test's loss (the
+    #: campaign diagnose: an axial force shows there, not in the three fit terms)
+    vert: bool = False
     #: per-test alpha centres: when given, each test's alpha is profiled on a local grid
     #: around its centre (:meth:`profile_local`) instead of the coarse-then-fine grid
     centers: Sequence[float] | None = None
@@ -331,7 +362,8 @@ class CampaignFit:
             if isinstance(r, Exception):
                 out[i].append(3e4)
             else:
-                out[i].append(fit_loss(fast_loss_metrics(self.meas[i], r)))
+                v = fit_loss(fast_loss_metrics(self.meas[i], r))
+                out[i].append(v + vert_term(fast_vert_rms(self.meas[i], r)) if self.vert else v)
         return out
 
     def profile(self, shared: Mapping[str, float]) -> Profile:
@@ -489,7 +521,8 @@ class FitOutcome:
 def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: float, storage: str | None, study_name: str,
                  seed: int = 0, fidelity: str = "averaged", progress: bool = True, desc: str = "", space: Space | None = None,
                  warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None,
-                 explore: int | None = None, kind: str = "fit-tests", settings: Mapping[str, float] | None = None) -> FitOutcome:
+                 explore: int | None = None, kind: str = "fit-tests", settings: Mapping[str, float] | None = None,
+                 vert: bool = False) -> FitOutcome:
     """Fit the shared parameters and the population on ``cases`` (see the module docstring).
 
     ``space``: the searched parameters (default :data:`SHARED_PARAMS`; effect parameters as
@@ -500,7 +533,7 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     settings = dict(settings) if settings is not None else campaign_settings(lab, cases)
     cs = _with_settings(cases, settings)
     dims = _dims(space if space is not None else SHARED_PARAMS)
-    cf = CampaignFit(cs, prior_cv, fidelity, centers=centers)
+    cf = CampaignFit(cs, prior_cv, fidelity, centers=centers, vert=vert)
     study = open_study(storage, check_study_name(study_name), _sobol(seed))
     study.set_user_attr("kind", kind)
     study.set_user_attr("tests", [c.test for c in cases])
@@ -576,13 +609,13 @@ class _Budget(Exception):
     """The study holds its trials."""
 
 
-def dispersion(losses: Sequence[float], n_shared: int = len(SHARED_PARAMS)) -> float:
+def dispersion(losses: Sequence[float], n_shared: int = len(SHARED_PARAMS), terms: int = 3) -> float:
     """The loss's overdispersion: its sum at the fit over the residual degrees of freedom
     (3 loss terms per test, less one alpha per test and the shared parameters), at least
     1. A loss whose scales were the errors' standard deviations would give 1; a larger
     value widens the intervals by that factor (a quasi-likelihood)."""
     n = len(losses)
-    dof = max(3 * n - n - n_shared, 1)
+    dof = max(terms * n - n - n_shared, 1)
     return max(1.0, float(np.sum(losses)) / dof)
 
 

@@ -15,10 +15,13 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    ``requires`` are) is fitted on all the tests together with the model's effects, warm
    started from the model's optimum (the candidate's parameters at three points of their
    range, then a Sobol stage and Nelder-Mead). Its score is the BIC over all tests:
-   Delta BIC = (V_cand - V_model) / kappa + p ln(3 n), V the joint -2 log posterior at the
+   Delta BIC = (V_cand - V_model) / kappa + p ln(4 n), V the joint -2 log posterior at the
    optimum (the loss's scales taken as standard deviations), kappa the model's
    overdispersion (:func:`~capper_tune.identify.campaign.dispersion`), p the candidate's
-   parameters, 3 n the loss terms.
+   parameters, 4 n the loss terms. The loss of a test is the fit's three terms (final
+   angle, closure time, torque-angle RMS over 2 deg, 5 ms, 0.05 Nm) plus the vertical
+   torque residual's RMS over 0.03 Nm: the channel where an axial force shows
+   (:func:`diagnose_loss`).
 3. **Acceptance by cross-validation over tests**: the candidates with Delta BIC < 0, best
    first (at most :data:`CV_TRIES` a round), are refitted in K folds by test, each fold
    without its own tests (warm started from the full fit, local alpha grids around the
@@ -70,6 +73,7 @@ from capper_tune.identify.campaign import (
     fit_campaign,
     space_for,
     split_params,
+    vert_term,
 )
 from capper_tune.identify.campaign_run import (
     _clean,
@@ -106,11 +110,25 @@ CV_TRIES = 2
 N_DRAWS = 40
 
 
+def diagnose_loss(m: Mapping[str, float]) -> float:
+    """One test's diagnose loss: the fit loss's three terms plus the vertical channel's
+    (:func:`~capper_tune.identify.campaign.vert_term`)."""
+    return fit_loss(m) + vert_term(m.get("vert_torque_rms_Nm", float("nan")))
+
+
 def _typical(ms: Sequence[Mapping[str, float]]) -> float:
-    """The typical fit loss of a set of tests: geometric mean of (1 + L) minus 1 (one test
-    far off, or a failed run, does not swamp the rest)."""
-    return float(np.expm1(np.mean([np.log1p(min(fit_loss(m), 1e8)) if all(math.isfinite(v) for v in m.values()) else math.log1p(1e8)
-                                   for m in ms])))
+    """The typical diagnose loss of a set of tests: geometric mean of (1 + L) minus 1 (one
+    test far off, or a failed run, does not swamp the rest)."""
+    return float(np.expm1(np.mean([math.log1p(min(diagnose_loss(m), 1e8)) for m in ms])))
+
+
+def _dmetrics(case: Case, r: Any) -> dict[str, float]:
+    """The five comparison metrics and the vertical torque residual's RMS of one run."""
+    from capper_tune.identify.diagnose.scoring import vert_torque_rms
+
+    m = _metrics(case, r)
+    m["vert_torque_rms_Nm"] = float("nan") if isinstance(r, Exception) else vert_torque_rms(case, r)
+    return m
 
 
 def _n_effect_dims(space: Mapping[str, Any]) -> int:
@@ -241,7 +259,7 @@ def predict_with_draws(held: Sequence[Case], fo: FitOutcome, jk: Jackknife, spac
     w = 1 + n_draws
     for j, c in enumerate(held):
         chunk = res[j * w : (j + 1) * w]
-        after = _metrics(c, chunk[0])
+        after = _dmetrics(c, chunk[0])
         iv: dict[str, list[float | None]] = {}
         for key in ("final_wrap_angle_deg", "closure_time_ms"):
             v = np.array([r.summary[key] for r in chunk[1:] if not isinstance(r, Exception)], dtype=np.float64)
@@ -260,7 +278,7 @@ class _Search:
         self.storage, self.name, self.seed, self.fidelity, self.progress, self.log = storage, name, seed, fidelity, progress, log
         self.trials = trials
         self.fold_of = assign_folds(cases, folds)
-        self.n_obs = 3 * len(cases)
+        self.n_obs = 4 * len(cases)
 
     def _budget(self, space: Mapping[str, Any], fold: bool = False) -> int:
         d = _n_effect_dims(space)
@@ -277,7 +295,7 @@ class _Search:
         return fit_campaign(self.lab, self.cases, trials=self._budget(space), prior_cv=self.prior_cv, storage=self.storage,
                             study_name=check_study_name(f"{self.name}-{self.label(model)}"), seed=self.seed, fidelity=self.fidelity,
                             progress=self.progress, desc=f"fit {self.label(model)}", space=space, warm=warm, centers=centers,
-                            explore=4 if warm else None, kind="diagnose-tests")
+                            explore=4 if warm else None, kind="diagnose-tests", vert=True)
 
     def cv(self, model: Sequence[str], full: FitOutcome) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
         """K-fold predictions of ``model`` at each fold's alpha_mean, warm started from its
@@ -293,11 +311,11 @@ class _Search:
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{self.label(model)} fold {k + 1}/{self.folds}",
-                              space=space, warm=[full.shared], centers=[alpha_of[c.test] for c in train], explore=1, kind="diagnose-tests")
+                              space=space, warm=[full.shared], centers=[alpha_of[c.test] for c in train], explore=1, kind="diagnose-tests", vert=True)
             held_s = _with_settings(held, fo.settings)
             res = _full_runs(held_s, [_changes(fo.shared, fo.profile.mean) for _ in held_s], self.fidelity)
             for c, r in zip(held, res, strict=True):
-                pred[c.test] = {"after": _metrics(c, r)}
+                pred[c.test] = {"after": _dmetrics(c, r)}
             per_fold.append({"fold": k + 1, "held_out": [c.test for c in held], **fo.shared, "alpha_mean": fo.profile.mean,
                              "alpha_sd": fo.profile.sd})
             fits.append(fo)
@@ -347,7 +365,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
 
     model: list[str] = []
     full = s.fit_full(model)
-    kappa = dispersion(full.profile.loss, len(full.shared))
+    kappa = dispersion(full.profile.loss, len(full.shared), terms=4)
     base_full = full
     pred_base, folds_base, fits_base = s.cv(model, full)
     cur_cv = s.heldout(pred_base)
@@ -356,7 +374,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     from capper_tune.identify.campaign import CampaignFit
 
     def local_value(fo: FitOutcome, cen: Sequence[float]) -> float:
-        return CampaignFit(fo.cases, prior_cv, fidelity, centers=cen).profile(fo.shared).value
+        return CampaignFit(fo.cases, prior_cv, fidelity, centers=cen, vert=True).profile(fo.shared).value
 
     cur_value = local_value(full, centers)
     log(f"base: value {cur_value:.4g}, dispersion {kappa:.3g}, typical held-out loss {cur_cv:.4g}")
@@ -397,7 +415,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
             break
         c, full, pred, per_fold, fits, cur_cv = accepted
         model.append(c)
-        kappa = dispersion(full.profile.loss, len(full.shared))
+        kappa = dispersion(full.profile.loss, len(full.shared), terms=4)
         centers = list(full.profile.alpha)
         cur_value = full.profile.value
 
@@ -413,12 +431,12 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
     pf = full.profile
     cs = full.cases
     space = space_for(model)
-    kappa = dispersion(pf.loss, len(full.shared))
+    kappa = dispersion(pf.loss, len(full.shared), terms=4)
     nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
     own = [_changes(full.shared, a) for a in pf.alpha]
     res = _full_runs(cs + cs, nominal + own, s.fidelity)
-    nom = [_metrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)]
-    fitted = [_metrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)]
+    nom = [_dmetrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)]
+    fitted = [_dmetrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)]
     rows = []
     for i, c in enumerate(cs):
         p = pred[c.test]
