@@ -188,6 +188,7 @@ def test_pareto_mask_ties_and_duplicates_by_hand():
 
 def _result(rec: pd.DataFrame, frame: pd.DataFrame, spec: SweepSpec) -> SimpleNamespace:
     twin = SimpleNamespace(describe=lambda: {"test": 6}, alpha=1.15, alpha_std_rel=0.03,
+                           alpha_draws=lambda scale=1.0: {"from": "tester spread", "sd": 1.15 * 0.03 * scale},
                            config=SimpleNamespace(machine=SimpleNamespace(container=SimpleNamespace(thread_starts=2))))
     return SimpleNamespace(recipes=rec, spec=spec, frame=frame, key="k", twin=twin, study=SimpleNamespace(study_name="s"),
                            runs_simulated=len(frame), runs_reused=0, where="local", timings={"total_s": 2.0})

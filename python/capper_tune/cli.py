@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = sub.add_parser("sweep", help="sweep capping recipes over many parallel runs")
     w.add_argument("--spec", metavar="FILE.toml")
+    w.add_argument("--twin", metavar="REPORT.json",
+                   help="sweep the twin of a campaign report (fit --tests / diagnose --tests): its model on the spec's "
+                        "twin.test, alpha drawn from its population; wins over the spec's twin.diagnose_report, no fit study")
     _common(w)
     w.add_argument("--runs", type=int, default=None, help="number of recipes")
     w.add_argument("--samples", type=int, default=None, help="Monte Carlo draws per recipe")

@@ -218,6 +218,9 @@ def sweep_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
     doc.p(f"Twin from reference test **{tw.get('test', '-')}** ({tw.get('source', '')}). {c['recipes']} recipes x "
           f"{c['samples']} draws = {c['runs']} runs, {c['failed_runs']} failed. Objectives (all minimised): "
           + "; ".join(f"`{k}`: {v}" for k, v in rep["objectives"].items()) + ".")
+    ad = rep.get("draws", {}).get("alpha")
+    if ad:
+        doc.p(f"Alpha draws ({ad.get('from', '')}): {ad.get('distribution', '')}.")
     rb = rep["robust_best"]
     doc.h("robust best recipe")
     if rb["count"]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from capper_tune.errors import InputError
@@ -16,6 +17,7 @@ from capper_tune.sweep.plots import sweep_plots
 from capper_tune.sweep.report import _clean, sweep_report
 from capper_tune.sweep.run import run_sweep
 from capper_tune.sweep.spec import load_spec
+from capper_tune.sweep.twin import campaign_twin
 
 __all__ = ["sweep_command"]
 
@@ -36,7 +38,16 @@ def sweep_command(a: argparse.Namespace) -> int:
     spec = spec.with_overrides(recipes=a.runs, samples=a.samples, seed=a.seed or None)
     lab = load_lab(a.data)
     inputs = [Path(spec.source)] if spec.source else []
-    if spec.diagnose_report:
+    twin_report = getattr(a, "twin", None)
+    twin = None
+    t_twin = time.perf_counter()
+    if twin_report is not None:
+        # the command line wins over the spec's own twin settings (twin.diagnose_report)
+        ignored = f"; the spec's twin.diagnose_report = {spec.diagnose_report!r} is not used" if spec.diagnose_report is not None else ""
+        print(f"twin: --twin {twin_report} (campaign report) on the spec's twin.test = {spec.test}{ignored}")
+        twin = campaign_twin(lab, spec.test, twin_report)
+        inputs.append(Path(twin_report))
+    elif spec.diagnose_report:
         rp = Path(spec.diagnose_report)
         inputs.append(rp if rp.is_absolute() or not spec.source else Path(spec.source).parent / rp)
     outdir = Path(f"out/sweep-{spec.name}")
@@ -46,11 +57,16 @@ def sweep_command(a: argparse.Namespace) -> int:
     artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
     check_output(artifacts / "x", [lab.root, *inputs], "--artifacts")
     res = run_sweep(spec, lab, storage=a.storage, study_name=a.study, out=a.out or outdir / "runs.parquet",
-                    jobs=a.jobs, scheduler=a.scheduler, inputs=inputs)
+                    jobs=a.jobs, scheduler=a.scheduler, inputs=inputs, twin=twin)
+    if twin is not None:  # resolved here, before run_sweep's clock
+        dt = time.perf_counter() - t_twin - res.timings["total_s"]
+        res.timings["twin_s"] += dt
+        res.timings["total_s"] += dt
     tw = res.twin
     print(f"twin: test {tw.test}, {tw.source}")
-    print(f"      alpha = {tw.alpha:.4f} (draw sd {spec.alpha_std_scale * tw.alpha_std_rel * tw.alpha:.4f}), "
-          f"slowing threshold = {tw.slowing_scale:.4f} x setting" + (" (scaled)" if spec.slowing_torque == "scaled" else " (unused: 'model')"))
+    print(f"      alpha = {tw.alpha:.4f}, slowing threshold = {tw.slowing_scale:.4f} x setting"
+          + (" (scaled)" if spec.slowing_torque == "scaled" else " (unused: 'model')"))
+    print(f"      alpha draws: {tw.alpha_draws(spec.alpha_std_scale)['distribution']}")
     n = len(res.frame)
     tt = res.timings
     print(f"{len(res.recipes)} recipes x {spec.samples} draws = {n} runs [{spec.sampler}, {spec.fidelity}, {res.where}]: "

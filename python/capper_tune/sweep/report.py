@@ -52,6 +52,7 @@ def sweep_report(res: SweepResult, top: int = 10) -> dict[str, Any]:
         "key": res.key,
         "twin": res.twin.describe(),
         "draws": {"alpha_sd": float(spec.alpha_std_scale * res.twin.alpha_std_rel * res.twin.alpha),
+                  "alpha": res.twin.alpha_draws(spec.alpha_std_scale),
                   "engagement_deg": list(spec.engagement_deg or (0.0, 360.0 / res.twin.config.machine.container.thread_starts)),
                   "common_random_numbers": True},
         "objectives": {o: OBJECTIVES[o] for o in spec.objectives},

@@ -99,7 +99,7 @@ def sweep_key(spec: SweepSpec, twin: Twin) -> str:
     h.update(json.dumps(base["params"], sort_keys=True).encode())
     for k in ("cam_angle", "cam_height", "poly", "dd_coeffs"):
         h.update(np.ascontiguousarray(base[k], dtype=np.float64).tobytes())
-    h.update(json.dumps([twin.set_slowing_torque_Nm, twin.alpha_std_rel]).encode())
+    h.update(json.dumps([twin.set_slowing_torque_Nm, twin.alpha_std_rel, *twin.draw_key()]).encode())
     return h.hexdigest()[:16]
 
 

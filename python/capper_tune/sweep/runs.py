@@ -101,13 +101,13 @@ def design(spec: SweepSpec) -> np.ndarray:
 
 
 def draws(spec: SweepSpec, twin: Twin) -> pd.DataFrame:
-    """The Monte Carlo draws every recipe runs on: ``alpha`` (normal around the fitted
-    alpha, sd = scale x tester relative spread x fitted alpha, kept > 0) and
-    ``engagement_angle_deg`` (uniform over ``engagement_deg`` or one thread turn)."""
+    """The Monte Carlo draws every recipe runs on: ``alpha`` (:meth:`Twin.draw_alpha`: a
+    campaign twin's fitted population, else normal around the fitted alpha with sd = scale
+    x tester relative spread x fitted alpha; kept > 0) and ``engagement_angle_deg``
+    (uniform over ``engagement_deg`` or one thread turn)."""
     rng = np.random.default_rng([spec.seed, 20])
     m = spec.samples
-    sd = spec.alpha_std_scale * twin.alpha_std_rel * twin.alpha
-    alpha = np.maximum(twin.alpha + sd * rng.standard_normal(m), 1e-3 * twin.alpha)
+    alpha = twin.draw_alpha(rng, m, spec.alpha_std_scale)
     lo, hi = spec.engagement_deg or (0.0, 360.0 / twin.config.machine.container.thread_starts)
     eng = lo + (hi - lo) * rng.random(m)
     return pd.DataFrame({"alpha": alpha, "engagement_angle_deg": eng})

@@ -1,15 +1,18 @@
 """The twin a sweep runs on: the reference test's config with the stored fit and the
-accepted effects of a diagnose report (:func:`fitted_twin`).
+accepted effects of a diagnose report (:func:`fitted_twin`), or with the model of a
+campaign report, ``fit --tests`` / ``diagnose --tests`` (:func:`campaign_twin`).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import optuna
 
 from capper_tune.errors import InputError
@@ -17,7 +20,7 @@ from capper_tune.io.campaign import Lab
 from capper_tune.studies import make_storage
 from capper_tune.twin.config import Config, characteristic_for_lab, config_for_test
 
-__all__ = ["Twin", "fitted_twin"]
+__all__ = ["Twin", "campaign_twin", "fitted_twin"]
 
 
 
@@ -37,8 +40,14 @@ class Twin:
     base : the fitted base parameters applied (``slowing_torque_Nm``, ``alpha``)
     effects : the accepted effects (empty for the base fit only)
     source : where the parameters came from, for the report
-    alpha_std_rel : the tester's alpha spread relative to its mean [-]
+    alpha_std_rel : the relative spread of the alpha draws [-]: the tester's alpha spread
+        relative to its mean, or for a campaign twin alpha_sd / alpha_mean
     set_slowing_torque_Nm : the reference test's slowing torque as set on the machine [Nm]
+    population : a campaign twin's fitted population of cap samples, ``{"alpha_mean",
+        "alpha_sd"}``, that the draws come from (None: the tester spread around the fitted
+        alpha); see :meth:`draw_alpha`
+    campaign : a campaign twin's bookkeeping from its report (``report``, ``tests_fitted``,
+        ``measured_settings``, ``uncertainty``), for the report
     """
 
     config: Config
@@ -48,6 +57,8 @@ class Twin:
     source: str
     alpha_std_rel: float
     set_slowing_torque_Nm: float
+    population: dict[str, float] | None = None
+    campaign: dict[str, Any] | None = None
 
     @property
     def alpha(self) -> float:
@@ -65,11 +76,63 @@ class Twin:
                 "closure_speed_rpm": r.closure_speed_rpm, "slowing_torque_Nm": self.set_slowing_torque_Nm,
                 "current_limit_rot_A": r.current_limit_rot_A, "rotation_start_cam_deg": r.rotation_start_cam_deg}
 
+    def alpha_draw_sd(self, scale: float = 1.0) -> float:
+        """The sd of the alpha draws before truncation (``scale``: the spec's
+        ``spread.alpha_std_scale``)."""
+        if self.population is not None:
+            return float(scale * self.population["alpha_sd"])
+        return float(scale * self.alpha_std_rel * self.alpha)
+
+    def draw_alpha(self, rng: np.random.Generator, m: int, scale: float = 1.0) -> np.ndarray:
+        """``m`` Monte Carlo draws of alpha.
+
+        - A campaign twin: the fitted population N(alpha_mean, scale x alpha_sd), truncated
+          to alpha > 0 (a draw at or below 0 is drawn again from the same generator).
+        - Otherwise: normal around the fitted alpha, sd = scale x tester relative spread x
+          alpha, clipped at 0.001 x alpha (as before campaign twins).
+        """
+        sd = self.alpha_draw_sd(scale)
+        if self.population is None:
+            return np.maximum(self.alpha + sd * rng.standard_normal(m), 1e-3 * self.alpha)
+        mean = float(self.population["alpha_mean"])
+        a = mean + sd * rng.standard_normal(m)
+        bad = np.flatnonzero(a <= 0.0)
+        while len(bad):  # mean > 0: each pass keeps at least half of them, on average
+            a[bad] = mean + sd * rng.standard_normal(len(bad))
+            bad = bad[a[bad] <= 0.0]
+        return a
+
+    def alpha_draws(self, scale: float = 1.0) -> dict[str, Any]:
+        """What the alpha draws are, for the report and the notes."""
+        sd = self.alpha_draw_sd(scale)
+        if self.population is not None:
+            mean = float(self.population["alpha_mean"])
+            return {"from": "campaign population", "mean": mean, "sd": sd, "bounds": "truncated to alpha > 0 (redrawn)",
+                    "distribution": f"N({mean:.4g}, {sd:.4g}), the fitted population of cap samples"
+                                    + (f" (alpha_sd x spread.alpha_std_scale {scale:g})" if scale != 1.0 else "")
+                                    + ", truncated to alpha > 0"}
+        return {"from": "tester spread", "mean": self.alpha, "sd": sd, "bounds": "clipped at 0.001 x alpha",
+                "distribution": f"N({self.alpha:.4g}, {sd:.4g}) around the fitted alpha, the tester's relative spread "
+                                f"{100 * self.alpha_std_rel:.2f} % x spread.alpha_std_scale {scale:g}, clipped at 0.001 x alpha"}
+
+    def draw_key(self) -> tuple[Any, ...]:
+        """What the draws depend on besides the spec and the run dict (the checkpoint key;
+        empty for the tester spread, so those keys are as before campaign twins)."""
+        if self.population is None:
+            return ()
+        return ("population", "truncated>0", float(self.population["alpha_mean"]), float(self.population["alpha_sd"]))
+
     def describe(self) -> dict[str, Any]:
-        return {"test": self.test, "source": self.source, "base": self.base, "effects": self.effects,
-                "alpha": self.alpha, "alpha_std_rel": self.alpha_std_rel,
-                "slowing_torque_set_Nm": self.set_slowing_torque_Nm,
-                "slowing_torque_model_Nm": self.config.recipe.slowing_torque_Nm}
+        d = {"test": self.test, "source": self.source, "base": self.base, "effects": self.effects,
+             "alpha": self.alpha, "alpha_std_rel": self.alpha_std_rel,
+             "slowing_torque_set_Nm": self.set_slowing_torque_Nm,
+             "slowing_torque_model_Nm": self.config.recipe.slowing_torque_Nm,
+             "alpha_draws": self.alpha_draws()}
+        if self.population is not None:
+            d["population"] = dict(self.population)
+        if self.campaign is not None:
+            d["campaign"] = dict(self.campaign)
+        return d
 
 
 def make_twin(lab: Lab, test: int, base: Mapping[str, float], effects: Mapping[str, Any] | None = None,
@@ -146,3 +209,149 @@ def fitted_twin(lab: Lab, test: int, *, storage: str | None = None, diagnose_rep
         names = ", ".join(effects) or "none accepted"
         source += f" + diagnose report {report} (effects: {names})"
     return make_twin(lab, test, base, effects, reference=fr.reference.config, source=source)
+
+
+# --------------------------------------------------------------------------------------
+# the campaign twin (sweep --twin REPORT.json)
+# --------------------------------------------------------------------------------------
+
+
+_SINGLE_TEST = "not a campaign report (no final_model.population); use the sweep spec's twin.diagnose_report for single-test reports"
+
+
+def _number(v: Any, path: Path, key: str, *, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise InputError(f"expected a number, got {v!r}", path=path, key=key)
+    x = float(v)
+    if not math.isfinite(x):
+        raise InputError(f"must be finite, got {v!r}", path=path, key=key)
+    if positive and x <= 0.0:
+        raise InputError(f"must be > 0, got {v!r}", path=path, key=key)
+    return x
+
+
+def _table(d: Mapping[str, Any], name: str, path: Path, key: str, *, required: bool = True) -> dict[str, Any] | None:
+    v = d.get(name)
+    if v is None and not required:
+        return None
+    if v is None:
+        raise InputError("missing", path=path, key=key)
+    if not isinstance(v, dict):
+        raise InputError(f"expected an object, got {type(v).__name__}", path=path, key=key)
+    return v
+
+
+def read_campaign_report(path: str | Path) -> dict[str, Any]:
+    """The twin's part of a campaign report, checked: ``base``, ``effects``,
+    ``population``, ``measured_settings``, ``tests_fitted``, ``uncertainty`` and the number
+    of ``samples``. Bad input raises InputError naming the file and the key; the file is
+    only read."""
+    p = Path(path)
+    try:
+        rep = json.loads(p.read_bytes().decode("utf-8"))
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", path=p, key="--twin") from None
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path=p, key="--twin") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"not JSON: {e}", path=p, key="--twin") from None
+    if not isinstance(rep, dict):
+        raise InputError(f"expected a JSON object (a campaign report), got {type(rep).__name__}", path=p, key="--twin")
+    fm = _table(rep, "final_model", p, "final_model")
+    assert fm is not None
+    pop = fm.get("population")
+    if pop is None:
+        raise InputError(_SINGLE_TEST, path=p, key="final_model.population")
+    pop = _table(fm, "population", p, "final_model.population")
+    base = _table(fm, "base", p, "final_model.base")
+    assert pop is not None and base is not None
+    out_pop = {"alpha_mean": _number(pop.get("alpha_mean"), p, "final_model.population.alpha_mean", positive=True),
+               "alpha_sd": _number(pop.get("alpha_sd"), p, "final_model.population.alpha_sd")}
+    if out_pop["alpha_sd"] < 0.0:
+        raise InputError(f"must be >= 0, got {pop['alpha_sd']!r}", path=p, key="final_model.population.alpha_sd")
+    out_base: dict[str, float] = {}
+    for k in ("slowing_torque_Nm", "engagement_offset_deg"):
+        if k not in base:
+            raise InputError("missing", path=p, key=f"final_model.base.{k}")
+    for k, v in base.items():
+        if k == "alpha":
+            raise InputError("a campaign's alpha is final_model.population.alpha_mean, not a base parameter", path=p, key="final_model.base.alpha")
+        out_base[k] = _number(v, p, f"final_model.base.{k}", positive=k == "slowing_torque_Nm")
+    effects = _table(fm, "effects", p, "final_model.effects", required=False) or {}
+    settings = _table(rep, "measured_settings", p, "measured_settings")
+    assert settings is not None
+    out_settings = {k: _number(v, p, f"measured_settings.{k}") for k, v in settings.items()}
+    tests = rep.get("tests_fitted")
+    if not isinstance(tests, list) or not tests or any(isinstance(t, bool) or not isinstance(t, int) for t in tests):
+        raise InputError(f"expected a non-empty list of test numbers, got {tests!r}", path=p, key="tests_fitted")
+    unc = _table(rep, "uncertainty", p, "uncertainty", required=False) or {}
+    for k, u in unc.items():
+        if not isinstance(u, dict):
+            raise InputError(f"expected an object {{value, lo95, hi95, identifiable}}, got {u!r}", path=p, key=f"uncertainty.{k}")
+    samples = _table(fm, "samples", p, "final_model.samples", required=False) or {}
+    for k, smp in samples.items():
+        if not isinstance(smp, dict) or "alpha" not in smp:
+            raise InputError("expected an object {alpha, ...}", path=p, key=f"final_model.samples.{k}")
+        _number(smp["alpha"], p, f"final_model.samples.{k}.alpha")
+    return {"base": out_base, "effects": effects, "population": out_pop, "measured_settings": out_settings,
+            "tests_fitted": [int(t) for t in tests], "uncertainty": unc, "samples": len(samples)}
+
+
+def campaign_twin(lab: Lab, test: int, report: str | Path, *, log: Callable[[str], None] = print) -> Twin:
+    """The twin of a campaign report (``fit --tests`` / ``diagnose --tests``): the nominal
+    config of reference test ``test`` with the report's measured settings, its shared base
+    (slowing torque, engagement offset), its effects and alpha = alpha_mean. No fit study
+    is looked up or run.
+
+    The fitted slowing torque is the model's threshold shared by every test of the
+    campaign, so the twin's slowing scale is fitted / the reference test's set value (as
+    :attr:`Twin.slowing_scale` reads it). The Monte Carlo draws take alpha from the fitted
+    population (:meth:`Twin.draw_alpha`), not from the tester spread.
+    """
+    p = Path(report)
+    m = read_campaign_report(p)
+    if test not in lab.plan.tests:
+        raise InputError(f"test {test} is not in the lab's test plan (tests {min(lab.plan.tests)}-{max(lab.plan.tests)})", key="twin.test")
+    missing = [t for t in m["tests_fitted"] if t not in lab.plan.tests]
+    if missing:
+        log(f"note: {p} fitted tests {missing} that this lab ({lab.root}) does not have: is it the campaign of another machine?")
+    if test not in m["tests_fitted"]:
+        log(f"note: reference test {test} is not among the campaign's fitted tests; its recipe is the twin's reference, "
+            "the machine parameters are the campaign's")
+    cfg = config_for_test(lab, test)
+    try:
+        cfg = cfg.replace(**m["measured_settings"])
+    except InputError as e:
+        raise InputError(e.message, path=p, key=f"measured_settings.{e.key}" if e.key else "measured_settings") from None
+    try:
+        cfg = cfg.replace(effects=m["effects"])
+    except InputError as e:
+        raise InputError(e.message, path=p, key=f"final_model.{e.key}" if e.key else "final_model.effects") from None
+    base = {**m["base"], "alpha": m["population"]["alpha_mean"]}
+    try:
+        cfg = cfg.replace(**base)
+    except InputError as e:
+        raise InputError(e.message, path=p, key=f"final_model.base.{e.key}" if e.key else "final_model.base") from None
+    names = ", ".join(cfg.effects) or "none"
+    tf = m["tests_fitted"]
+    source = (f"campaign report {p} (tests {_ranges(tf)}; effects: {names}; alpha from the population "
+              f"N({m['population']['alpha_mean']:.4g}, {m['population']['alpha_sd']:.4g}))")
+    pop = m["population"]
+    campaign = {"report": str(p), "tests_fitted": tf, "measured_settings": m["measured_settings"],
+                "uncertainty": m["uncertainty"], "samples": m["samples"]}
+    return Twin(cfg, test, base, dict(cfg.effects), source, pop["alpha_sd"] / pop["alpha_mean"],
+                float(lab.plan.row(test).slowing_torque_Nm), population=dict(pop), campaign=campaign)
+
+
+def _ranges(tests: list[int]) -> str:
+    """1,2,3,5 -> '1-3,5'."""
+    out: list[str] = []
+    ts = sorted(set(tests))
+    i = 0
+    while i < len(ts):
+        j = i
+        while j + 1 < len(ts) and ts[j + 1] == ts[j] + 1:
+            j += 1
+        out.append(str(ts[i]) if i == j else f"{ts[i]}-{ts[j]}")
+        i = j + 1
+    return ",".join(out)
