@@ -5,13 +5,16 @@ number of recipes and of Monte Carlo draws per recipe, objectives and a seed.
 
 - **The twin.** The reference test's config with the parameters of the stored ``fit``
   study (``fit-test-N``, run if absent) and the accepted effects of a ``diagnose`` report
-  when there is one (:func:`fitted_twin`).
+  when there is one (:func:`fitted_twin`); or, with ``--twin REPORT.json``, the model of a
+  campaign report (``fit --tests`` / ``diagnose --tests``) on the reference test, with no
+  fit study (:func:`campaign_twin`).
 - **Recipes.** ``grid`` and ``sobol`` (scrambled, scipy.stats.qmc) lay the recipes out in
   advance; ``tpe``, ``nsga2`` and ``random`` ask optuna for them one batch at a time.
 - **Draws.** Each recipe runs on the same ``samples`` draws of the sample spread (common
   random numbers, so recipes differ by their settings, not by their luck): alpha ~ normal
-  around the fitted alpha with the tester's relative spread, the thread-engagement angle
-  uniform over one thread turn.
+  around the fitted alpha with the tester's relative spread (a campaign twin: the fitted
+  population N(alpha_mean, alpha_sd), truncated to alpha > 0), the thread-engagement
+  angle uniform over one thread turn.
 - **Runs.** Batches of about ``batch_runs`` runs go through the core's
   ``simulate_overrides`` without traces, on all local cores or, with ``--scheduler``, as
   tasks of a Dask cluster: the twin's one ``to_core()`` dict and a matrix of the few recipe
@@ -70,7 +73,9 @@ _EXPORTS = {
     "draw_overrides": "capper_tune.sweep.runs",
     "draws": "capper_tune.sweep.runs",
     "early_end_s": "capper_tune.sweep.runs",
+    "campaign_twin": "capper_tune.sweep.twin",
     "fitted_twin": "capper_tune.sweep.twin",
+    "read_campaign_report": "capper_tune.sweep.twin",
     "load_spec": "capper_tune.sweep.spec",
     "pareto_mask": "capper_tune.sweep.stats",
     "recipe_stats": "capper_tune.sweep.stats",

@@ -20,7 +20,7 @@ from capper_tune.io.campaign import Lab
 from capper_tune.studies import make_storage
 from capper_tune.twin.config import Config, characteristic_for_lab, config_for_test
 
-__all__ = ["Twin", "campaign_twin", "fitted_twin"]
+__all__ = ["Twin", "campaign_twin", "fitted_twin", "read_campaign_report"]
 
 
 
