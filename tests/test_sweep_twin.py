@@ -23,6 +23,7 @@ from capper_tune.twin.config import config_for_test
 SETTINGS = {"speed_dist_amp_rpm": 11.5, "speed_dist_per_rev": 2.0, "speed_dist_phase_rad": 0.25,
             "rot_ref_ramp_rpm_per_s": 28000.0, "stall_release_s": 0.115, "rot_kp": 0.0178, "rot_ki": 1.12}
 REPORT = {
+    "kind": "diagnose-tests",
     "tests_spec": "1-3,11-13",
     "tests_fitted": [1, 2, 3, 11, 12, 13],
     "accepted": ["viscous_friction"],
@@ -102,7 +103,7 @@ def test_campaign_twin_has_the_reports_values(tmp_path, lab):
     got_core, want_core = c.to_core(), want.to_core()
     assert got_core["params"] == want_core["params"] and got_core["params"]["viscous_b"] == 0.004
     d = tw.describe()
-    assert str(p) in d["source"] and "1-3,11-13" in d["source"]
+    assert str(p) in d["source"] and "1-3,11-13" in d["source"] and "diagnose-tests" in d["source"]
     assert d["alpha_draws"]["from"] == "campaign population" and d["population"] == tw.population
     assert d["campaign"]["tests_fitted"] == REPORT["tests_fitted"]
     assert d["campaign"]["uncertainty"] == REPORT["uncertainty"]

@@ -40,12 +40,14 @@ def sweep_command(a: argparse.Namespace) -> int:
     inputs = [Path(spec.source)] if spec.source else []
     twin_report = getattr(a, "twin", None)
     twin = None
-    t_twin = time.perf_counter()
+    twin_s = 0.0
     if twin_report is not None:
         # the command line wins over the spec's own twin settings (twin.diagnose_report)
         ignored = f"; the spec's twin.diagnose_report = {spec.diagnose_report!r} is not used" if spec.diagnose_report is not None else ""
         print(f"twin: --twin {twin_report} (campaign report) on the spec's twin.test = {spec.test}{ignored}")
+        t0 = time.perf_counter()
         twin = campaign_twin(lab, spec.test, twin_report)
+        twin_s = time.perf_counter() - t0
         inputs.append(Path(twin_report))
     elif spec.diagnose_report:
         rp = Path(spec.diagnose_report)
@@ -58,10 +60,8 @@ def sweep_command(a: argparse.Namespace) -> int:
     check_output(artifacts / "x", [lab.root, *inputs], "--artifacts")
     res = run_sweep(spec, lab, storage=a.storage, study_name=a.study, out=a.out or outdir / "runs.parquet",
                     jobs=a.jobs, scheduler=a.scheduler, inputs=inputs, twin=twin)
-    if twin is not None:  # resolved here, before run_sweep's clock
-        dt = time.perf_counter() - t_twin - res.timings["total_s"]
-        res.timings["twin_s"] += dt
-        res.timings["total_s"] += dt
+    res.timings["twin_s"] += twin_s  # the campaign twin is resolved here, before run_sweep's clock
+    res.timings["total_s"] += twin_s
     tw = res.twin
     print(f"twin: test {tw.test}, {tw.source}")
     print(f"      alpha = {tw.alpha:.4f}, slowing threshold = {tw.slowing_scale:.4f} x setting"

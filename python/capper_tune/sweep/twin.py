@@ -293,8 +293,10 @@ def read_campaign_report(path: str | Path) -> dict[str, Any]:
         if not isinstance(smp, dict) or "alpha" not in smp:
             raise InputError("expected an object {alpha, ...}", path=p, key=f"final_model.samples.{k}")
         _number(smp["alpha"], p, f"final_model.samples.{k}.alpha")
+    kind = rep.get("kind")
     return {"base": out_base, "effects": effects, "population": out_pop, "measured_settings": out_settings,
-            "tests_fitted": [int(t) for t in tests], "uncertainty": unc, "samples": len(samples)}
+            "tests_fitted": [int(t) for t in tests], "uncertainty": unc, "samples": len(samples),
+            "kind": kind if isinstance(kind, str) else None}
 
 
 def campaign_twin(lab: Lab, test: int, report: str | Path, *, log: Callable[[str], None] = print) -> Twin:
@@ -334,10 +336,11 @@ def campaign_twin(lab: Lab, test: int, report: str | Path, *, log: Callable[[str
         raise InputError(e.message, path=p, key=f"final_model.base.{e.key}" if e.key else "final_model.base") from None
     names = ", ".join(cfg.effects) or "none"
     tf = m["tests_fitted"]
-    source = (f"campaign report {p} (tests {_ranges(tf)}; effects: {names}; alpha from the population "
+    kind = f"{m['kind']}, " if m["kind"] else ""
+    source = (f"campaign report {p} ({kind}tests {_ranges(tf)}; effects: {names}; alpha from the population "
               f"N({m['population']['alpha_mean']:.4g}, {m['population']['alpha_sd']:.4g}))")
     pop = m["population"]
-    campaign = {"report": str(p), "tests_fitted": tf, "measured_settings": m["measured_settings"],
+    campaign = {"report": str(p), "kind": m["kind"], "tests_fitted": tf, "measured_settings": m["measured_settings"],
                 "uncertainty": m["uncertainty"], "samples": m["samples"]}
     return Twin(cfg, test, base, dict(cfg.effects), source, pop["alpha_sd"] / pop["alpha_mean"],
                 float(lab.plan.row(test).slowing_torque_Nm), population=dict(pop), campaign=campaign)
