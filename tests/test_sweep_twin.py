@@ -63,11 +63,13 @@ def lab():
 def no_fit_study(monkeypatch):
     """A campaign twin needs no fit study: looking one up or running it fails the test."""
     from capper_tune.identify import fit
+    from capper_tune.sweep import run
 
     def refuse(*a, **k):
-        raise AssertionError("run_fit called for a campaign twin")
+        raise AssertionError("a fit study looked up or run for a campaign twin")
 
     monkeypatch.setattr(fit, "run_fit", refuse)
+    monkeypatch.setattr(run, "fitted_twin", refuse)
 
 
 def write_report(tmp: Path, rep: dict | str, name: str = "report.json") -> Path:
