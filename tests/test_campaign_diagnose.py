@@ -149,7 +149,7 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
     monkeypatch.chdir(tmp_path)
     generate_campaign(tmp_path / "c", effect="coulomb_friction", effect_params={"torque_Nm": 0.08}, n_low=4, n_high=4, seed=3)
     lab = load_lab(tmp_path / "c")
-    rep = cd.run_campaign_diagnose(lab, "all", candidates=["coulomb_friction", "viscous_friction"], folds=4, rounds=1,
+    rep = cd.run_campaign_diagnose(lab, "all", candidates=["coulomb_friction", "viscous_friction"], folds=4, rounds=2,
                                    storage=f"sqlite:///{tmp_path / 's.db'}", progress=False, log=lambda *_: None)
     assert rep["accepted"] == ["coulomb_friction"], rep["candidates"]
     got = rep["final_model"]["effects"]["coulomb_friction"]["torque_Nm"]

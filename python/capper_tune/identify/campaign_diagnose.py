@@ -50,6 +50,7 @@ the tests.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import time
@@ -106,6 +107,8 @@ FOLD_PER_DIM = 4
 #: rounds of the greedy search, candidates cross-validated per round at most
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
+#: the version of the diagnose loss (part of every study's key)
+LOSS_VERSION = "fit3+vert"
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
 
@@ -279,6 +282,12 @@ class _Search:
         self.trials = trials
         self.fold_of = assign_folds(cases, folds)
         self.n_obs = 4 * len(cases)
+        # the studies are keyed by what defines them (the tests as measured and aligned, the
+        # budget, the loss), so a stored one is resumed only by the same search, never
+        # reused for another campaign in the same storage
+        key = json.dumps([LOSS_VERSION, str(lab.root.resolve()), [(c.test, c.alignment.engagement_angle_rad, c.measured[1].final_wrap_deg)
+                          for c in cases], folds, seed, fidelity, trials], default=str)
+        self.key = hashlib.sha1(key.encode()).hexdigest()[:8]
 
     def _budget(self, space: Mapping[str, Any], fold: bool = False) -> int:
         d = _n_effect_dims(space)
@@ -288,13 +297,13 @@ class _Search:
         return base + TRIALS_PER_DIM * d
 
     def label(self, model: Sequence[str]) -> str:
-        return "+".join(model) if model else "base"
+        return ("__".join(model) if model else "base") + f"-{self.key}"
 
     def fit_full(self, model: Sequence[str], warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None) -> FitOutcome:
         space = space_for(model)
         return fit_campaign(self.lab, self.cases, trials=self._budget(space), prior_cv=self.prior_cv, storage=self.storage,
                             study_name=check_study_name(f"{self.name}-{self.label(model)}"), seed=self.seed, fidelity=self.fidelity,
-                            progress=self.progress, desc=f"fit {self.label(model)}", space=space, warm=warm, centers=centers,
+                            progress=self.progress, desc=f"fit {'+'.join(model) or 'base'}", space=space, warm=warm, centers=centers,
                             explore=4 if warm else None, kind="diagnose-tests", vert=True)
 
     def cv(self, model: Sequence[str], full: FitOutcome) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
@@ -310,7 +319,7 @@ class _Search:
             held = [c for c in self.cases if self.fold_of[c.test] == k]
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
-                              fidelity=self.fidelity, progress=self.progress, desc=f"{self.label(model)} fold {k + 1}/{self.folds}",
+                              fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
                               space=space, warm=[full.shared], centers=[alpha_of[c.test] for c in train], explore=1, kind="diagnose-tests", vert=True)
             held_s = _with_settings(held, fo.settings)
             res = _full_runs(held_s, [_changes(fo.shared, fo.profile.mean) for _ in held_s], self.fidelity)
