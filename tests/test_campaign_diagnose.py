@@ -189,3 +189,28 @@ def test_fast_vertical_rms_equals_the_diagnose_residual() -> None:
     assert got == pytest.approx(want, rel=1e-12)
     assert abs(want[1] - want[0]) > 0.01  # the axial load shows on the channel
     assert camp.vert_term(0.03) == pytest.approx(1.0) and camp.vert_term(float("nan")) == 1e4
+
+
+def test_free_spin_term_sees_a_friction_whenever_turning() -> None:
+    """At steady speed before contact a dry friction T_c adds T_c to the drive's torque
+    (J domega/dt = 0 there): the free-spin error moves by T_c; a friction only while the
+    thread is engaged does not move it (the window ends before contact)."""
+    from capper_tune.identify.cases import prepare_cases
+    from capper_tune.io.campaign import load_lab
+    from capper_tune.twin.effects import EFFECTS
+    from capper_tune.twin.sim import simulate_batch
+
+    lab = load_lab(Path(__file__).resolve().parents[1] / ".." / "shared" / "lab")
+    cases = prepare_cases(lab, [6, 16])
+    for case in cases:
+        meas = camp._measured(case)
+        lo, hi = meas.fs_window
+        assert hi - lo > 0.05 and hi < case.measured[1].t_contact_s
+        cfgs = [case.config, case.config.replace(effects={"coulomb_friction": {"torque_Nm": 0.08}})]
+        if "engaged_friction" in EFFECTS:
+            cfgs.append(case.config.replace(effects={"engaged_friction": {"torque_Nm": 0.08}}))
+        e = [camp.fast_free_spin_error(meas, r) for r in simulate_batch(cfgs)]
+        assert e[1] - e[0] == pytest.approx(0.08, abs=2e-3)
+        if len(e) > 2:
+            assert e[2] == pytest.approx(e[0], abs=1e-9)
+    assert camp.spin_term(0.01) == pytest.approx(1.0)

@@ -109,6 +109,11 @@ MAX_ROUNDS = 3
 #: scale of the vertical torque residual in the campaign diagnose's loss [Nm] (that of
 #: the single-test diagnose, :data:`capper_tune.identify.diagnose.scoring.DIAG_SCALES`)
 VERT_SCALE = 0.03
+#: scale of the free-spin torque error [Nm] (the measured mean over the window has a
+#: standard error of about 0.003 Nm on 120-160 samples of 0.02-0.04 Nm noise), and the window
+SPIN_SCALE = 0.01
+FREE_SPIN_FRACTION = 0.4
+FREE_SPIN_GUARD_S = 0.005
 #: the local alpha grid of :meth:`CampaignFit.profile_local`: points and relative half-span
 LOCAL_POINTS = 7
 LOCAL_SPAN = 0.15
@@ -248,6 +253,8 @@ class _Measured:
     vt_y: np.ndarray | None = None  # its measured vertical torque there [Nm]
     vt_pre: np.ndarray | None = None  # the 50 ms before contact (the reference level)
     vt_win: np.ndarray | None = None  # contact to the stop
+    fs_window: tuple[float, float] | None = None  # the free spin before contact [s]
+    fs_torque: float = float("nan")  # the measured mean torque there [Nm]
 
 
 def _measured(case: Case) -> _Measured:
@@ -256,8 +263,38 @@ def _measured(case: Case) -> _Measured:
     t = cm["t_s"].to_numpy()
     keep = (t >= em.t_contact_s - 0.05) & (t <= em.t_stop_s)
     tk = t[keep]
+    win = free_spin_window(case)
+    fs = (t >= win[0]) & (t <= win[1])
+    fs_tq = float(cm["torque_Nm"].to_numpy()[fs].mean()) if fs.any() else float("nan")
     return _Measured(em.final_wrap_deg, em.closure_time_ms, cb.index.to_numpy(dtype=np.int64), cb.to_numpy(dtype=np.float64),
-                     tk, cm["vert_torque_Nm"].to_numpy()[keep], tk < em.t_contact_s, tk >= em.t_contact_s)
+                     tk, cm["vert_torque_Nm"].to_numpy()[keep], tk < em.t_contact_s, tk >= em.t_contact_s, win, fs_tq)
+
+
+def free_spin_window(case: Case) -> tuple[float, float]:
+    """The spindle's free spin before contact [s]: the last :data:`FREE_SPIN_FRACTION` of
+    the time from the rotation start to the measured contact, ending
+    :data:`FREE_SPIN_GUARD_S` before contact (past the spin-up ramp: the head turns at its
+    speed, no cap on it). Its mean torque is the spindle's friction whenever it turns (and
+    a torque-constant or inertia error shows differently there than under load)."""
+    _, em = case.measured
+    t_rot = case.config.recipe.rotation_start_cam_deg / case.config.recipe.cam_speed_deg_s
+    t1 = em.t_contact_s - FREE_SPIN_GUARD_S
+    return (t1 - FREE_SPIN_FRACTION * (em.t_contact_s - t_rot), t1)
+
+
+def fast_free_spin_error(meas: _Measured, res: SimResult) -> float:
+    """Mean rotational torque over the measured free-spin window, sim minus meas [Nm]."""
+    assert meas.fs_window is not None
+    t = res.si("time_s")
+    m = (t >= meas.fs_window[0]) & (t <= meas.fs_window[1])
+    if not m.any():
+        return float("nan")
+    return float(res.si("rot_torque_Nm")[m].mean()) - meas.fs_torque
+
+
+def spin_term(v: float) -> float:
+    """The free-spin torque's term of the diagnose loss: (error / SPIN_SCALE)^2, 1e4 when missing."""
+    return 1e4 if not math.isfinite(v) else (v / SPIN_SCALE) ** 2
 
 
 def fast_vert_rms(meas: _Measured, res: SimResult) -> float:
@@ -336,8 +373,10 @@ class CampaignFit:
     meas: list[_Measured] = field(default_factory=list)
     #: effect parameters held fixed (``{effect: {param: value}}``), merged under the searched ones
     fixed_effects: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
-    #: add the vertical channel's term (:func:`vert_term`) to each test's loss (the
-    #: campaign diagnose: an axial force shows there, not in the three fit terms)
+    #: add the vertical channel's term (:func:`vert_term`) and the free spin's
+    #: (:func:`spin_term`) to each test's loss (the campaign diagnose: an axial force shows
+    #: on the vertical channel, a friction whenever the spindle turns before contact, and
+    #: neither in the three fit terms)
     vert: bool = False
     #: per-test alpha centres: when given, each test's alpha is profiled on a local grid
     #: around its centre (:meth:`profile_local`) instead of the coarse-then-fine grid
@@ -363,7 +402,9 @@ class CampaignFit:
                 out[i].append(3e4)
             else:
                 v = fit_loss(fast_loss_metrics(self.meas[i], r))
-                out[i].append(v + vert_term(fast_vert_rms(self.meas[i], r)) if self.vert else v)
+                if self.vert:
+                    v += vert_term(fast_vert_rms(self.meas[i], r)) + spin_term(fast_free_spin_error(self.meas[i], r))
+                out[i].append(v)
         return out
 
     def profile(self, shared: Mapping[str, float]) -> Profile:

@@ -15,12 +15,14 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    ``requires`` are) is fitted on all the tests together with the model's effects, warm
    started from the model's optimum (the candidate's parameters at three points of their
    range, then a Sobol stage and Nelder-Mead). Its score is the BIC over all tests:
-   Delta BIC = (V_cand - V_model) / kappa + p ln(4 n), V the joint -2 log posterior at the
+   Delta BIC = (V_cand - V_model) / kappa + p ln(5 n), V the joint -2 log posterior at the
    optimum (the loss's scales taken as standard deviations), kappa the model's
    overdispersion (:func:`~capper_tune.identify.campaign.dispersion`), p the candidate's
-   parameters, 4 n the loss terms. The loss of a test is the fit's three terms (final
+   parameters, 5 n the loss terms. The loss of a test is the fit's three terms (final
    angle, closure time, torque-angle RMS over 2 deg, 5 ms, 0.05 Nm) plus the vertical
-   torque residual's RMS over 0.03 Nm: the channel where an axial force shows
+   torque residual's RMS over 0.03 Nm (where an axial force shows) and the mean torque
+   error of the free spin before contact over 0.01 Nm (where a friction whenever the
+   spindle turns shows, apart from the load, at each series' own speed)
    (:func:`diagnose_loss`).
 3. **Acceptance by cross-validation over tests**: the candidates with Delta BIC < 0, best
    first (at most :data:`CV_TRIES` a round), are refitted in K folds by test, each fold
@@ -68,11 +70,14 @@ from capper_tune.identify.campaign import (
     DEFAULT_FOLDS,
     PRIOR_NU,
     FitOutcome,
+    _measured,
     _with_settings,
     assign_folds,
     dispersion,
+    fast_free_spin_error,
     fit_campaign,
     space_for,
+    spin_term,
     split_params,
     vert_term,
 )
@@ -108,15 +113,16 @@ FOLD_PER_DIM = 4
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
-LOSS_VERSION = "fit3+vert"
+LOSS_VERSION = "fit3+vert+spin"
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
 
 
 def diagnose_loss(m: Mapping[str, float]) -> float:
     """One test's diagnose loss: the fit loss's three terms plus the vertical channel's
-    (:func:`~capper_tune.identify.campaign.vert_term`)."""
-    return fit_loss(m) + vert_term(m.get("vert_torque_rms_Nm", float("nan")))
+    (:func:`~capper_tune.identify.campaign.vert_term`) and the free spin's
+    (:func:`~capper_tune.identify.campaign.spin_term`)."""
+    return fit_loss(m) + vert_term(m.get("vert_torque_rms_Nm", float("nan"))) + spin_term(m.get("free_spin_torque_error_Nm", float("nan")))
 
 
 def _typical(ms: Sequence[Mapping[str, float]]) -> float:
@@ -126,11 +132,13 @@ def _typical(ms: Sequence[Mapping[str, float]]) -> float:
 
 
 def _dmetrics(case: Case, r: Any) -> dict[str, float]:
-    """The five comparison metrics and the vertical torque residual's RMS of one run."""
+    """The five comparison metrics, the vertical torque residual's RMS and the free-spin
+    torque error of one run."""
     from capper_tune.identify.diagnose.scoring import vert_torque_rms
 
     m = _metrics(case, r)
     m["vert_torque_rms_Nm"] = float("nan") if isinstance(r, Exception) else vert_torque_rms(case, r)
+    m["free_spin_torque_error_Nm"] = float("nan") if isinstance(r, Exception) else fast_free_spin_error(_measured(case), r)
     return m
 
 
@@ -281,7 +289,7 @@ class _Search:
         self.storage, self.name, self.seed, self.fidelity, self.progress, self.log = storage, name, seed, fidelity, progress, log
         self.trials = trials
         self.fold_of = assign_folds(cases, folds)
-        self.n_obs = 4 * len(cases)
+        self.n_obs = 5 * len(cases)
         # the studies are keyed by what defines them (the tests as measured and aligned, the
         # budget, the loss), so a stored one is resumed only by the same search, never
         # reused for another campaign in the same storage
@@ -374,7 +382,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
 
     model: list[str] = []
     full = s.fit_full(model)
-    kappa = dispersion(full.profile.loss, len(full.shared), terms=4)
+    kappa = dispersion(full.profile.loss, len(full.shared), terms=5)
     base_full = full
     pred_base, folds_base, fits_base = s.cv(model, full)
     cur_cv = s.heldout(pred_base)
@@ -424,7 +432,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
             break
         c, full, pred, per_fold, fits, cur_cv = accepted
         model.append(c)
-        kappa = dispersion(full.profile.loss, len(full.shared), terms=4)
+        kappa = dispersion(full.profile.loss, len(full.shared), terms=5)
         centers = list(full.profile.alpha)
         cur_value = full.profile.value
 
@@ -440,7 +448,7 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
     pf = full.profile
     cs = full.cases
     space = space_for(model)
-    kappa = dispersion(pf.loss, len(full.shared), terms=4)
+    kappa = dispersion(pf.loss, len(full.shared), terms=5)
     nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
     own = [_changes(full.shared, a) for a in pf.alpha]
     res = _full_runs(cs + cs, nominal + own, s.fidelity)
@@ -533,7 +541,7 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
     print("candidates (Delta BIC over all tests; held-out loss where cross-validated):")
     for r in rep["candidates"]:
         h = "" if r["heldout_loss"] is None else f", held-out {r['heldout_loss']:.4g}"
-        print(f"  round {r['round']}: {r['effect']:28s} Delta BIC {r['delta_bic']:+9.2f}{h}{'' if r['identifiable'] else ', not identifiable'}"
+        print(f"  round {r['round']}: {r['effect']:28s} Delta BIC {r['delta_bic']:+9.2f}{h}{', not identifiable' if r['identifiable'] is False else ''}"
               f"{'  ACCEPTED' if r['accepted'] else ''}")
     print("accepted: " + (", ".join(rep["accepted"]) or "nothing"))
     for k, u in rep["uncertainty"].items():
