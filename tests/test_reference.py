@@ -149,3 +149,27 @@ def test_reference_is_the_switching_spec_not_a_copy_of_outputs(lab):
     j = OUTPUT_NAMES.index("iq_rot_A")
     assert np.abs(ref[:, j] - core[:, j]).max() > 1e3 * TOL * np.abs(core[:, j]).max()
     assert math.isfinite(ref[-1, j])
+
+
+def test_extra_torque_hook_adds_a_foreign_torque(lab):
+    """``extra_torque`` joins the library's spindle torque before the clamp: a constant
+    torque while the spindle turns is the core's Coulomb friction, bit for bit, and it
+    moves the output by far more than the tolerance."""
+    c = 0.05
+    cfg = _window_config(lab, out_dt_s=5e-5)
+    run = cfg.to_core("averaged")
+    seen = []
+
+    def extra(omega, theta_wrap, theta_eng, f_axial, contact, engaged, rotating):
+        seen.append((contact, engaged, rotating))
+        return c if rotating else 0.0
+
+    ref = simulate_reference(run, T_END, "averaged", extra_torque=extra)
+    with_coulomb = {**run, "params": {**run["params"], "coulomb_T": c}}
+    core = _core.simulate(with_coulomb, "averaged", True)["data"]
+    _check_close(ref, core)
+    plain = _core.simulate(run, "averaged", True)["data"]
+    j = OUTPUT_NAMES.index("head_speed_rad_s")
+    assert np.abs(plain[:, j] - core[:, j]).max() > 1e3 * TOL * np.abs(core[:, j]).max()
+    assert any(s[2] for s in seen) and not all(s[2] for s in seen)
+    assert any(s[1] for s in seen), "the thread engaged inside the window"

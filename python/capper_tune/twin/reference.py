@@ -30,7 +30,7 @@ columns of ``capper_tune._core.OUTPUT_NAMES``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -429,7 +429,8 @@ _DEFAULTS = {
 # --- the time loop (model.rs: run) --------------------------------------------------------
 
 
-def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "switching") -> np.ndarray:
+def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "switching",
+                       extra_torque: Callable[..., float] | None = None) -> np.ndarray:
     """Integrate one run in plain Python; rows as the core's output table.
 
     Parameters
@@ -438,6 +439,9 @@ def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "sw
         ``cam_angle``, ``cam_height``, ``poly``, ``dd_coeffs``
     t_end : end time [s]; replaces ``params["t_end"]``
     fidelity : "switching" (the spec) or "averaged"
+    extra_torque : a foreign torque form, ``extra_torque(omega, theta_wrap, theta_eng,
+        f_axial, contact, engaged, rotating) -> float`` [Nm], added to the effect
+        library's spindle torque (before the clamp at zero); None adds nothing
 
     Returns
     -------
@@ -569,6 +573,8 @@ def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "sw
             tau_res = p["alpha"] * f_theta + _spindle_effects(
                 p, dd, om_r, theta_wrap, f_theta, compression, contact, engaged, rotating, f_ax
             )
+            if extra_torque is not None:
+                tau_res += extra_torque(om_r, theta_wrap, p["theta_eng"], f_ax, contact, engaged, rotating)
             if rotating and not slowed:
                 tau_res += p["rot_T_noload"]
             tau_res = _fmax(tau_res, 0.0)
