@@ -3,7 +3,12 @@
 //! outputs.
 //!
 //! Spindle torques from here join the resistant torque and obey its resistive-only hold
-//! logic. `top_load_friction` also loads the vertical axis with the axial force.
+//! logic. `axial_load` makes the axial force of the head on the cap, which loads the
+//! vertical axis and makes no spindle torque by itself; `top_load_friction` is the
+//! friction mu_r F that this force causes on the engaged thread (so it needs
+//! `axial_load`: without it F = 0). `engaged_viscous_friction`, `engaged_friction` and
+//! `engagement_periodic_torque` act only while the thread is engaged; the last is locked
+//! to the engagement angle, where `angle_periodic_torque` is locked to contact.
 //! `slowing_latency`, `torque_constant_scale` and `inertia_scale` act inside the model
 //! loop (reference generator, motor torque, inertia).
 
@@ -56,6 +61,13 @@ pub struct Effects {
     periodic_amp: f64,
     periodic_k: f64,
     periodic_phase: f64,
+    engaged_viscous_b: f64,
+    engaged_coulomb_t: f64,
+    eng_periodic_amp: f64,
+    eng_periodic_k: f64,
+    eng_periodic_phase: f64,
+    eng_periodic_mean: f64,
+    theta_eng: f64,
     dd: Vec<f64>,
     any_dd: bool,
 }
@@ -78,6 +90,13 @@ impl Effects {
             periodic_amp: p.periodic_amp,
             periodic_k: p.periodic_harmonic,
             periodic_phase: p.periodic_phase,
+            engaged_viscous_b: p.engaged_viscous_b,
+            engaged_coulomb_t: p.engaged_coulomb_t,
+            eng_periodic_amp: p.eng_periodic_amp,
+            eng_periodic_k: p.eng_periodic_harmonic,
+            eng_periodic_phase: p.eng_periodic_phase,
+            eng_periodic_mean: p.eng_periodic_mean,
+            theta_eng: p.theta_eng,
             dd,
             any_dd,
         }
@@ -93,10 +112,24 @@ impl Effects {
             && self.coulomb_t == 0.0
             && self.stribeck_t == 0.0
             && self.periodic_amp == 0.0
+            && !self.engaged_friction_on()
+            && !self.eng_periodic_on()
             && !self.any_dd
     }
 
-    /// Axial force of the head on the cap [N] (top_load_friction): the head spring's
+    /// `engaged_viscous_friction` or `engaged_friction` is on.
+    #[inline(always)]
+    fn engaged_friction_on(&self) -> bool {
+        self.engaged_viscous_b != 0.0 || self.engaged_coulomb_t != 0.0
+    }
+
+    /// `engagement_periodic_torque` is on (its amplitude or its mean part).
+    #[inline(always)]
+    fn eng_periodic_on(&self) -> bool {
+        self.eng_periodic_amp != 0.0 || self.eng_periodic_mean != 0.0
+    }
+
+    /// Axial force of the head on the cap [N] (axial_load): the head spring's
     /// preload once the head touches the cap, plus its stiffness times the compression.
     #[inline(always)]
     pub fn axial_force(&self, compression: f64, contact: bool) -> f64 {
@@ -122,8 +155,21 @@ impl Effects {
         }
         if s.contact {
             if s.engaged {
-                // The axial force loads the engaged thread flanks.
+                // The axial force loads the engaged thread flanks (top_load_friction).
                 tau += self.top_load_mu_r * f_axial;
+                if self.engaged_friction_on() {
+                    // T_e + b_e omega [Nm]: friction of the engaged thread.
+                    tau += self.engaged_coulomb_t + self.engaged_viscous_b * s.omega;
+                }
+                if self.eng_periodic_on() {
+                    // m + A sin(k (theta_wrap - theta_eng) + phi) [Nm], locked to the
+                    // engagement.
+                    tau += self.eng_periodic_mean
+                        + self.eng_periodic_amp
+                            * (self.eng_periodic_k * (s.theta_wrap - self.theta_eng)
+                                + self.eng_periodic_phase)
+                                .sin();
+                }
             }
             if self.periodic_amp != 0.0 {
                 tau += self.periodic_amp

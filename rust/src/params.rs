@@ -152,15 +152,16 @@ params! {
     /// `t_end`. It must be 0 or at least 0.03 s + 2 out_dt, so that the closure-torque
     /// plateau and the stall test of the summary see the same rows as a full run. Only
     /// the averaged fidelity settles, and only without the speed disturbance and with
-    /// the spindle independent of the vertical axis (no top_load_friction, no
+    /// the spindle independent of the vertical axis (no axial_load, no
     /// data-driven compression term); otherwise the run goes to `t_end`. What an ended
     /// run's summary covers is documented on [`crate::model::Summary`].
     end_after_stop_s: "end_after_stop_s" = 0.0, NonNeg;
-    /// Effect top_load_friction: axial stiffness of the head-cap compliance [N/m].
+    /// Effect axial_load: axial stiffness of the head-cap compliance [N/m].
     top_load_k: "top_load_k" = 0.0, NonNeg;
-    /// Effect top_load_friction: friction coefficient times effective radius [m].
+    /// Effect top_load_friction (needs axial_load): friction coefficient times effective
+    /// radius [m]; mu_r F on the spindle while the thread is engaged.
     top_load_mu_r: "top_load_mu_r" = 0.0, NonNeg;
-    /// Effect top_load_friction: preload of the head spring, acting from contact [N].
+    /// Effect axial_load: preload of the head spring, acting from contact [N].
     top_load_preload: "top_load_preload" = 0.0, NonNeg;
     /// Effect viscous_friction: b [Nm s/rad].
     viscous_b: "viscous_b" = 0.0, NonNeg;
@@ -177,6 +178,21 @@ params! {
     periodic_harmonic: "periodic_harmonic" = 1.0, Pos;
     /// Effect angle_periodic_torque: phase [rad].
     periodic_phase: "periodic_phase" = 0.0, Fin;
+    /// Effect engaged_viscous_friction: b_e [Nm s/rad], b_e omega while the thread is
+    /// engaged.
+    engaged_viscous_b: "engaged_viscous_b" = 0.0, NonNeg;
+    /// Effect engaged_friction: dry friction T_e [Nm] while the thread is engaged
+    /// (independent of the axial force).
+    engaged_coulomb_t: "engaged_coulomb_T" = 0.0, NonNeg;
+    /// Effect engagement_periodic_torque: amplitude A [Nm] of
+    /// m + A sin(k (theta_wrap - theta_eng) + phi) while the thread is engaged.
+    eng_periodic_amp: "eng_periodic_amp" = 0.0, NonNeg;
+    /// Effect engagement_periodic_torque: harmonic k [cycles/rev of the head].
+    eng_periodic_harmonic: "eng_periodic_harmonic" = 1.0, Pos;
+    /// Effect engagement_periodic_torque: phase phi [rad] at the engagement.
+    eng_periodic_phase: "eng_periodic_phase" = 0.0, Fin;
+    /// Effect engagement_periodic_torque: mean part m [Nm].
+    eng_periodic_mean: "eng_periodic_mean" = 0.0, NonNeg;
     /// Effect slowing_latency: pure delay between the trigger and the speed change [s].
     slowing_delay: "slowing_delay" = 0.0, NonNeg;
     /// Effect slowing_latency: extra first-order filter on the trigger torque [s].

@@ -170,6 +170,11 @@ struct Steady {
 fn steady_torque(s: &Steps) -> Steady {
     let i0 = s.row_at(T_ROT_START + 0.2);
     let i1 = s.row_at(s.out.summary.t_contact_s - 0.005);
+    steady_over(s, i0, i1)
+}
+
+/// [`Steady`] over the rows [i0, i1).
+fn steady_over(s: &Steps, i0: usize, i1: usize) -> Steady {
     assert!(i1 > i0 + 1000, "a window of at least 50 ms");
     let w = &s.om[i0 - 1..i1];
     let om_spread =
@@ -212,6 +217,11 @@ fn momentum_balance_per_step_with_inertia_scale() {
                 ("top_load_preload", 10.0),
                 ("top_load_mu_r", 0.004),
                 ("periodic_amp", 0.01),
+                ("engaged_viscous_b", 5e-4),
+                ("engaged_coulomb_T", 0.01),
+                ("eng_periodic_amp", 0.01),
+                ("eng_periodic_mean", 0.005),
+                ("theta_eng", 0.5),
             ],
             &LAB_POLY,
             &[],
@@ -641,6 +651,191 @@ fn top_load_case(f0: f64, k_ax: f64, mu_r: f64, theta_eng: f64) {
     let expect = sc * (VERT_MASS * GRAVITY - f_end);
     eprintln!("screw: T_v {tv:.6} Nm vs s (m g - F) {expect:.6} Nm, F {f_end:.3} N");
     assert!((tv - expect).abs() < 1e-6, "T_v {tv} vs {expect}");
+}
+
+// ---------------------------------------------------------------------------------------
+// engaged_viscous_friction, engaged_friction, engagement_periodic_torque
+// ---------------------------------------------------------------------------------------
+
+/// Engagement angle of the engaged-only tests [rad]: the thread engages about 95 ms
+/// after contact (0.557 s) at 300 rpm.
+const ENG: f64 = 3.0;
+
+/// Whether step k is engaged: in contact and the wrap angle it reads >= theta_eng.
+fn engaged(s: &Steps, k: usize, theta_eng: f64) -> bool {
+    s.t[k] >= s.out.summary.t_contact_s && s.wrap[k - 1] >= theta_eng
+}
+
+/// The first row whose step is engaged.
+fn first_engaged(s: &Steps, theta_eng: f64) -> usize {
+    (1..s.n())
+        .find(|&k| engaged(s, k, theta_eng))
+        .expect("the thread engages")
+}
+
+/// T_e + b_e omega while the thread is engaged, nothing before: the law on every step
+/// with the cap load on (alpha 1, theta_eng 0.8 rad); then without a cap load (alpha 0)
+/// and with the slowing torque out of reach the head turns at a steady 300 rpm through
+/// the engagement: before it the drive torque is the base run's, bit for bit (the term
+/// is not evaluated), after it the drive torque rises by T_e + b_e omega at the steady
+/// speed (tolerance [`steady_budget`] over engagement + 50 ms to the end, as for the
+/// viscous test before contact).
+fn engaged_friction_case(t_e: f64, b_e: f64) {
+    let over = [("engaged_coulomb_T", t_e), ("engaged_viscous_b", b_e)];
+    let mut with = over.to_vec();
+    with.push(("theta_eng", 0.8));
+    let s = steps(&with, &LAB_POLY, &[]);
+    let law = |s: &Steps, k: usize| {
+        if engaged(s, k, 0.8) {
+            t_e + b_e * s.om[k - 1]
+        } else {
+            0.0
+        }
+    };
+    let (n, big) = check_load_law(&s, 1.0, 0.8, &LAB_POLY, LAB_THETA_MAX, &law);
+    assert!(n > 10_000 && big >= 0.99 * (t_e + b_e * OMEGA_HEAD));
+
+    let free = [("alpha", 0.0), ("T_slow", 10.0), ("theta_eng", ENG)];
+    let base = steps(&free, &LAB_POLY, &[]);
+    let mut with = free.to_vec();
+    with.extend(over);
+    let s = steps(&with, &LAB_POLY, &[]);
+    let k_eng = first_engaged(&s, ENG);
+    assert!(
+        k_eng > s.row_at(s.out.summary.t_contact_s) + 1000,
+        "engaged well after contact"
+    );
+    assert_eq!(
+        &s.t_sh[..k_eng],
+        &base.t_sh[..k_eng],
+        "nothing before the engagement"
+    );
+    assert_eq!(&s.load[..k_eng], &base.load[..k_eng]);
+    assert!(
+        s.load[k_eng] > base.load[k_eng] + 0.99 * t_e,
+        "on from the engaged step"
+    );
+    let (i0, i1) = (s.row_at(s.t[k_eng] + 0.05), s.n());
+    let (st0, st1) = (steady_over(&base, i0, i1), steady_over(&s, i0, i1));
+    let expect = t_e + b_e * st1.om;
+    let tol = steady_budget(&st0, &st1, b_e);
+    let d_t = st1.t - st0.t;
+    eprintln!("engaged T_e {t_e} b_e {b_e}: dT {d_t:.7} vs {expect:.7} Nm, budget {tol:.2e}");
+    assert!((d_t - expect).abs() < tol, "dT {d_t} vs {expect}");
+    assert!(tol < 1e-3 * expect, "the budget is small: {tol}");
+    assert!(st1.om > 0.99 * OMEGA_HEAD);
+}
+
+#[test]
+fn engaged_viscous_adds_b_e_omega_after_engagement() {
+    engaged_friction_case(0.0, 2.0e-3);
+}
+
+#[test]
+fn engaged_friction_adds_t_e_after_engagement() {
+    engaged_friction_case(0.05, 0.0);
+    // both at once, each acting by itself
+    engaged_friction_case(0.03, 1.0e-3);
+}
+
+/// The load torque of one run without a cap load (alpha 0, slowing out of reach) as a
+/// function of u = wrap - theta_eng, over the engaged steps: (u, load - T_nl) [rad, Nm].
+fn load_vs_u(over: &[(&'static str, f64)], theta_eng: f64) -> Vec<(f64, f64)> {
+    let mut all = vec![("alpha", 0.0), ("T_slow", 10.0), ("theta_eng", theta_eng)];
+    all.extend_from_slice(over);
+    let s = steps(&all, &LAB_POLY, &[]);
+    (1..s.n())
+        .filter(|&k| engaged(&s, k, theta_eng) && s.om[k] > 0.0)
+        .map(|k| (s.wrap[k - 1] - theta_eng, s.load[k] - ROT_T_NL))
+        .collect()
+}
+
+/// Largest |a(u) - b(u)| over a's points in [u0, u1], b linearly interpolated [Nm].
+fn worst_vs_u(a: &[(f64, f64)], b: &[(f64, f64)], u0: f64, u1: f64) -> f64 {
+    let mut worst = 0.0f64;
+    let mut j = 0;
+    for &(u, y) in a.iter().filter(|(u, _)| (u0..=u1).contains(u)) {
+        while j + 2 < b.len() && b[j + 1].0 < u {
+            j += 1;
+        }
+        let (ua, ya) = b[j];
+        let (ub, yb) = b[j + 1];
+        let w = ((u - ua) / (ub - ua)).clamp(0.0, 1.0);
+        worst = worst.max((y - (ya + w * (yb - ya))).abs());
+    }
+    worst
+}
+
+/// m + A sin(k (wrap - theta_eng) + phi) while the thread is engaged: the law on every
+/// step (cap load on, theta_eng 0.8 rad); the mean part m is its mean over whole periods
+/// of the engaged wrap angle (1e-3 of A: the trapezoids' error; measured 1e-6 Nm, 3e-5 A);
+/// and its phase is locked to the engagement: two runs with theta_eng 1.0 and 2.5 rad
+/// give the same load torque as a function of u = wrap - theta_eng, over u in [0, 30] rad
+/// (1e-4 of A: linear interpolation between steps of omega dt = 1.6e-3 rad is off by
+/// A (k du)^2 / 8 = 3e-6 A; measured 2e-6 A). The same two runs with the contact-locked
+/// `angle_periodic_torque` differ by more than A/2 there: the check can fail.
+#[test]
+fn engagement_periodic_torque_locked_to_the_engagement() {
+    let (amp, k_h, phase, m) = (0.03, 3.0, 0.7, 0.02);
+    let over = [
+        ("eng_periodic_amp", amp),
+        ("eng_periodic_harmonic", k_h),
+        ("eng_periodic_phase", phase),
+        ("eng_periodic_mean", m),
+    ];
+    let mut with = over.to_vec();
+    with.push(("theta_eng", 0.8));
+    let s = steps(&with, &LAB_POLY, &[]);
+    let law = |s: &Steps, k: usize| {
+        if engaged(s, k, 0.8) {
+            m + amp * (k_h * (s.wrap[k - 1] - 0.8) + phase).sin()
+        } else {
+            0.0
+        }
+    };
+    let (n, big) = check_load_law(&s, 1.0, 0.8, &LAB_POLY, LAB_THETA_MAX, &law);
+    assert!(n > 10_000 && big > 0.99 * (m + amp));
+    // the mean part alone acts too (amplitude 0)
+    let s0 = steps(
+        &[("eng_periodic_mean", m), ("theta_eng", 0.8)],
+        &LAB_POLY,
+        &[],
+    );
+    let law0 = |s: &Steps, k: usize| if engaged(s, k, 0.8) { m } else { 0.0 };
+    check_load_law(&s0, 1.0, 0.8, &LAB_POLY, LAB_THETA_MAX, &law0);
+
+    let a = load_vs_u(&over, 1.0);
+    let b = load_vs_u(&over, 2.5);
+    // whole periods of the sine in u (the run ends some 40 rad after the engagement)
+    let period = std::f64::consts::TAU / k_h;
+    let u_end = (a[a.len() - 1].0 / period).floor() * period;
+    assert!(u_end > 30.0);
+    // the mean over the angle (trapezoids in u; the steps themselves crowd where the head
+    // is slower, at the sine's crests)
+    let inside: Vec<(f64, f64)> = a.iter().copied().filter(|(u, _)| *u < u_end).collect();
+    let area: f64 = inside
+        .windows(2)
+        .map(|w| 0.5 * (w[0].1 + w[1].1) * (w[1].0 - w[0].0))
+        .sum();
+    let mean_part = area / (inside[inside.len() - 1].0 - inside[0].0);
+    eprintln!("engagement periodic: mean {mean_part:.6} Nm vs m {m}");
+    assert!((mean_part - m).abs() < 1e-3 * amp, "mean {mean_part}");
+    let worst = worst_vs_u(&a, &b, 0.0, 30.0);
+    eprintln!("engagement periodic: worst |T_a(u) - T_b(u)| = {worst:.2e} Nm");
+    assert!(worst < 1e-4 * amp, "not locked to the engagement: {worst}");
+    let contact_locked = [
+        ("periodic_amp", amp),
+        ("periodic_harmonic", k_h),
+        ("periodic_phase", phase),
+    ];
+    let ca = load_vs_u(&contact_locked, 1.0);
+    let cb = load_vs_u(&contact_locked, 2.5);
+    let worst_c = worst_vs_u(&ca, &cb, 0.0, 30.0);
+    eprintln!("contact-locked periodic: worst |T_a(u) - T_b(u)| = {worst_c:.3} Nm");
+    assert!(
+        worst_c > 0.5 * amp,
+        "the contact-locked sine moves with theta_eng"
+    );
 }
 
 // ---------------------------------------------------------------------------------------

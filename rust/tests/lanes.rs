@@ -340,6 +340,42 @@ fn averaged_mixed_batch_is_bit_identical_in_any_lanes() {
     );
 }
 
+/// The engaged-only effects (engaged viscous and dry friction, the engagement-locked
+/// periodic torque and its mean part) each send their run to the scalar path: in a batch
+/// beside plain and engagement-path runs of the same recipe they give the scalar
+/// results bit for bit, and each differs from the run without it (so a lanes kernel that
+/// ignored it would fail the comparison).
+#[test]
+fn engaged_effects_run_alone_as_in_scalar() {
+    let base: Vec<(&'static str, f64)> = vec![("dt", 5e-5), ("theta_eng", 0.3)];
+    let mut runs = vec![inputs(params(&base)), inputs(params(&[("dt", 5e-5)]))];
+    for (name, v) in [
+        ("engaged_viscous_b", 2e-3),
+        ("engaged_coulomb_T", 0.05),
+        ("eng_periodic_amp", 0.03),
+        ("eng_periodic_mean", 0.03),
+    ] {
+        let mut over = base.clone();
+        over.push((name, v));
+        runs.push(inputs(params(&over)));
+    }
+    runs.push(inputs(params(&base)));
+    let fid = Fidelity::Averaged;
+    let scalar: Vec<_> = runs.iter().map(|r| simulate(r, fid)).collect();
+    let plain = scalar[0].as_ref().unwrap();
+    for (i, r) in scalar.iter().enumerate().skip(2).take(4) {
+        let r = r.as_ref().unwrap();
+        assert!(
+            r.data.iter().zip(&plain.data).any(|(a, b)| a != b),
+            "run {i}: the effect changes the output"
+        );
+    }
+    for threads in [1, 2] {
+        let got = simulate_batch_lanes(&runs, fid, Some(threads), None).unwrap();
+        assert_same(&scalar, &got, &format!("threads={threads}"));
+    }
+}
+
 #[test]
 fn switching_mixed_batch_is_bit_identical_in_any_lanes() {
     // Through contact and the slowing (contact near 0.56 s) on a shortened cycle; two

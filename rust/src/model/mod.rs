@@ -2,7 +2,7 @@
 //! mechanics and the resistant torque, integrated with a fixed step.
 //!
 //! Both axes share the time loop. The seed keeps them independent; they couple only
-//! through the `top_load_friction` effect (axial force on cap and screw).
+//! through the `axial_load` effect (axial force on cap and screw).
 //!
 //! Fidelities:
 //! - `Switching`: per-phase hysteresis current control of a two-level inverter, the dq

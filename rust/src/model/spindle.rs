@@ -33,7 +33,7 @@ pub(crate) fn torque_path(p: &Params, effects: &Effects) -> TorquePath {
     }
 }
 
-/// Whether the two axes are independent of each other: no axial force (top_load_friction
+/// Whether the two axes are independent of each other: no axial force (axial_load
 /// off: the force is 0 + 0 x compression = 0) and no data-driven term on the compression
 /// (which reads the head height). Then the spindle's lane never reads the vertical one,
 /// and the vertical lane never reads the spindle's.
