@@ -94,8 +94,18 @@ def test_switching_reference_matches_core(lab, out_steps):
     assert t[-1] == pytest.approx((ref.shape[0] - 1) * out_steps * 1e-6, rel=1e-12)
 
 
-def test_switching_reference_with_effects(lab):
-    """Every effect on, with the speed disturbance and a reference rate limit."""
+#: the engaged-only forms by themselves (the whole library below masks no term of theirs)
+ENGAGED_FORMS = {
+    "engaged_viscous_friction": {"b_Nms_per_rad": 3e-3},
+    "engaged_friction": {"torque_Nm": 0.03},
+    "engagement_periodic_torque": {"amplitude_Nm": 0.04, "harmonic_per_rev": 3.0, "phase_rad": -0.6, "mean_Nm": 0.02},
+}
+
+
+@pytest.mark.parametrize("forms", ["library", "engaged"])
+def test_switching_reference_with_effects(lab, forms):
+    """Every effect on, with the speed disturbance and a reference rate limit; then the
+    engaged-only forms alone."""
     cfg = _window_config(
         lab,
         out_dt_s=5e-6,
@@ -108,22 +118,31 @@ def test_switching_reference_with_effects(lab):
         engagement_angle_deg=2.0,
         stall_release_s=5e-4,
     )
-    cfg = cfg.replace(
-        effects={
-            "top_load_friction": {"stiffness_N_per_m": 2e4, "mu_r_m": 5e-3, "preload_N": 20.0},
-            "viscous_friction": {"b_Nms_per_rad": 2e-3},
-            "coulomb_friction": {"torque_Nm": 0.02, "stribeck_Nm": 0.03, "stribeck_speed_rad_s": 5.0},
-            "angle_periodic_torque": {"amplitude_Nm": 0.05, "harmonic_per_rev": 2.0, "phase_rad": 0.4},
-            "slowing_latency": {"delay_s": 1e-3, "filter_s": 5e-4},
-            "torque_constant_scale": {"scale": 1.05},
-            "inertia_scale": {"scale": 0.9},
-            "data_driven_term": {"coeffs": {"omega": 1e-3, "sin_theta": 0.01, "compression": 5.0}},
-        }
-    )
+    effects = {
+        "axial_load": {"stiffness_N_per_m": 2e4, "preload_N": 20.0},
+        "top_load_friction": {"mu_r_m": 5e-3},
+        "viscous_friction": {"b_Nms_per_rad": 2e-3},
+        "coulomb_friction": {"torque_Nm": 0.02, "stribeck_Nm": 0.03, "stribeck_speed_rad_s": 5.0},
+        "angle_periodic_torque": {"amplitude_Nm": 0.05, "harmonic_per_rev": 2.0, "phase_rad": 0.4},
+        "slowing_latency": {"delay_s": 1e-3, "filter_s": 5e-4},
+        "torque_constant_scale": {"scale": 1.05},
+        "inertia_scale": {"scale": 0.9},
+        "data_driven_term": {"coeffs": {"omega": 1e-3, "sin_theta": 0.01, "compression": 5.0}},
+        **ENGAGED_FORMS,
+    }
+    cfg = cfg.replace(effects=effects if forms == "library" else ENGAGED_FORMS)
     run = cfg.to_core("switching")
     ref, core = _compare(run, "switching")
     _check_close(ref, core)
     col = {n: core[:, j] for j, n in enumerate(OUTPUT_NAMES)}
+    # the engaged forms acted: the run differs from the one without them
+    bare = {**run, "params": {k: v for k, v in run["params"].items() if not k.startswith(("eng_", "engaged_"))}}
+    other = _core.simulate(bare, "switching", True)["data"]
+    j = OUTPUT_NAMES.index("load_torque_Nm")
+    assert np.abs(other[:, j] - core[:, j]).max() > 0.01
+    if forms == "engaged":
+        assert col["axial_force_N"].max() == 0.0
+        return
     assert col["axial_force_N"].max() > 0.0, "the top-load compliance was compressed"
     assert np.any(col["head_speed_meas_rad_s"] != col["head_speed_rad_s"])
     # the drive switched the spindle off after the stall inside the window
@@ -151,25 +170,29 @@ def test_reference_is_the_switching_spec_not_a_copy_of_outputs(lab):
     assert math.isfinite(ref[-1, j])
 
 
-def test_extra_torque_hook_adds_a_foreign_torque(lab):
+@pytest.mark.parametrize(("when", "core_param"), [("rotating", "coulomb_T"), ("engaged", "engaged_coulomb_T")])
+def test_extra_torque_hook_adds_a_foreign_torque(lab, when, core_param):
     """``extra_torque`` joins the library's spindle torque before the clamp: a constant
-    torque while the spindle turns is the core's Coulomb friction, bit for bit, and it
-    moves the output by far more than the tolerance."""
+    torque while the spindle turns is the core's Coulomb friction, while the thread is
+    engaged its engaged friction, bit for bit, and it moves the output by far more than
+    the tolerance."""
     c = 0.05
-    cfg = _window_config(lab, out_dt_s=5e-5)
+    cfg = _window_config(lab, out_dt_s=5e-5, engagement_angle_deg=3.0)
     run = cfg.to_core("averaged")
     seen = []
 
     def extra(omega, theta_wrap, theta_eng, f_axial, contact, engaged, rotating):
-        seen.append((contact, engaged, rotating))
-        return c if rotating else 0.0
+        seen.append((contact, engaged, rotating, theta_eng))
+        return c if {"rotating": rotating, "engaged": engaged}[when] else 0.0
 
     ref = simulate_reference(run, T_END, "averaged", extra_torque=extra)
-    with_coulomb = {**run, "params": {**run["params"], "coulomb_T": c}}
-    core = _core.simulate(with_coulomb, "averaged", True)["data"]
+    with_form = {**run, "params": {**run["params"], core_param: c}}
+    core = _core.simulate(with_form, "averaged", True)["data"]
     _check_close(ref, core)
+    assert np.array_equal(ref, core)
     plain = _core.simulate(run, "averaged", True)["data"]
     j = OUTPUT_NAMES.index("head_speed_rad_s")
     assert np.abs(plain[:, j] - core[:, j]).max() > 1e3 * TOL * np.abs(core[:, j]).max()
     assert any(s[2] for s in seen) and not all(s[2] for s in seen)
-    assert any(s[1] for s in seen), "the thread engaged inside the window"
+    assert any(s[1] for s in seen) and any(s[0] and not s[1] for s in seen), "engaged after contact, in the window"
+    assert {s[3] for s in seen} == {math.radians(3.0)}

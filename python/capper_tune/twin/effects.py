@@ -7,12 +7,12 @@ core's parameter name, gives the search bounds a fit uses, and the value that me
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 from capper_tune.errors import InputError
 
-__all__ = ["EFFECTS", "EffectSpec", "ParamSpec", "effect_core_params", "validate_effects"]
+__all__ = ["EFFECTS", "EffectSpec", "ParamSpec", "effect_core_params", "ready_candidates", "validate_effects"]
 
 
 
@@ -38,25 +38,36 @@ class ParamSpec:
 
 @dataclass(frozen=True)
 class EffectSpec:
+    """One effect: its name in reports, what it does, its parameters, and the effects it
+    needs in the same model (``requires``: without them it does nothing, so a config that
+    has it alone is an error and ``diagnose`` tries it only once they are in the model)."""
+
     name: str
     doc: str
     params: tuple[ParamSpec, ...]
+    requires: tuple[str, ...] = ()
 
 
 EFFECTS: dict[str, EffectSpec] = {
     e.name: e
     for e in (
         EffectSpec(
-            "top_load_friction",
+            "axial_load",
             "Axial force of the head on the cap through a preloaded compliance, from contact: "
             "F = F0 + k (z_cap - y)+, with z_cap descending one pitch per turn once the "
-            "thread engages. It adds mu_r F of friction torque on the spindle while the "
-            "thread is engaged, and loads the vertical screw with its reaction.",
+            "thread engages. It loads the vertical screw with its reaction (the vertical "
+            "channel shows it); it makes no spindle torque by itself (see top_load_friction).",
             (
                 ParamSpec("stiffness_N_per_m", "top_load_k", 5e3, 5e5, 0.0, "N/m", log=True),
-                ParamSpec("mu_r_m", "top_load_mu_r", 1e-4, 2e-2, 0.0, "m", log=True),
                 ParamSpec("preload_N", "top_load_preload", 0.0, 300.0, 0.0, "N"),
             ),
+        ),
+        EffectSpec(
+            "top_load_friction",
+            "The friction mu_r F that the axial force of axial_load causes on the spindle "
+            "while the thread is engaged. Needs axial_load (without it F = 0).",
+            (ParamSpec("mu_r_m", "top_load_mu_r", 1e-4, 2e-2, 0.0, "m", log=True),),
+            requires=("axial_load",),
         ),
         EffectSpec(
             "viscous_friction",
@@ -77,12 +88,36 @@ EFFECTS: dict[str, EffectSpec] = {
             ),
         ),
         EffectSpec(
+            "engaged_viscous_friction",
+            "Viscous friction b_e omega on the spindle only while the thread is engaged.",
+            (ParamSpec("b_Nms_per_rad", "engaged_viscous_b", 0.0, 0.03, 0.0, "Nm s/rad"),),
+        ),
+        EffectSpec(
+            "engaged_friction",
+            "Dry friction T_e on the spindle while the thread is engaged, independent of "
+            "the axial force (at rest it is resisted through the hold logic).",
+            (ParamSpec("torque_Nm", "engaged_coulomb_T", 0.0, 0.5, 0.0, "Nm"),),
+        ),
+        EffectSpec(
             "angle_periodic_torque",
-            "A torque periodic in the wrap angle, A sin(k theta_wrap + phi).",
+            "A torque periodic in the wrap angle, locked to contact, A sin(k theta_wrap + phi), "
+            "from contact (no mean part). The harmonic is searched as a float.",
             (
                 ParamSpec("amplitude_Nm", "periodic_amp", 0.0, 0.3, 0.0, "Nm"),
-                ParamSpec("harmonic_per_rev", "periodic_harmonic", 1.0, 4.0, 1.0, "1/rev"),
+                ParamSpec("harmonic_per_rev", "periodic_harmonic", 1.0, 6.0, 1.0, "1/rev"),
                 ParamSpec("phase_rad", "periodic_phase", -3.14159, 3.14159, 0.0, "rad"),
+            ),
+        ),
+        EffectSpec(
+            "engagement_periodic_torque",
+            "A torque locked to the thread engagement, m + A sin(k (theta_wrap - theta_eng) "
+            "+ phi), while the thread is engaged, with a mean part m. The harmonic is an "
+            "integer physically, searched as a float over 1..6.",
+            (
+                ParamSpec("amplitude_Nm", "eng_periodic_amp", 0.0, 0.3, 0.0, "Nm"),
+                ParamSpec("harmonic_per_rev", "eng_periodic_harmonic", 1.0, 6.0, 1.0, "1/rev"),
+                ParamSpec("phase_rad", "eng_periodic_phase", -3.14159, 3.14159, 0.0, "rad"),
+                ParamSpec("mean_Nm", "eng_periodic_mean", 0.0, 0.3, 0.0, "Nm"),
             ),
         ),
         EffectSpec(
@@ -115,13 +150,25 @@ EFFECTS: dict[str, EffectSpec] = {
 }
 
 
+#: The parameters ``top_load_friction`` had before the axial force became its own effect
+#: (``axial_load``); :func:`validate_effects` moves them there.
+_MOVED_TO_AXIAL_LOAD = ("stiffness_N_per_m", "preload_N")
+
+
 def validate_effects(effects: Mapping[str, Mapping[str, object]], path: object = None) -> dict:
     """Check effect names and parameter names; returns a plain nested dict of floats.
 
     ``data_driven_term`` takes ``{"coeffs": {feature: value}}``.
+
+    Migration: configs and reports written before ``axial_load`` existed put the axial
+    force's ``stiffness_N_per_m`` and ``preload_N`` under ``top_load_friction``; they are
+    moved to ``axial_load`` (placed before it), so old configs and diagnose reports load
+    with the same model. A ``top_load_friction`` left with no parameter is dropped (it was
+    the force alone). An effect whose ``requires`` are missing is an error (exit 2).
     """
     from capper_tune import _core
 
+    effects = _migrate(effects, path)
     out: dict[str, dict] = {}
     for name, params in effects.items():
         if name not in EFFECTS:
@@ -146,7 +193,44 @@ def validate_effects(effects: Mapping[str, Mapping[str, object]], path: object =
                 raise InputError(f"unknown parameter; known: {', '.join(known)}", path=path, key=f"effects.{name}.{k}")
             clean[k] = _num(v, path, f"effects.{name}.{k}")
         out[name] = clean
+    for name in out:
+        missing = [r for r in EFFECTS[name].requires if r not in out]
+        if missing:
+            raise InputError(f"needs {', '.join(missing)} in the same model (without it the effect does nothing)",
+                             path=path, key=f"effects.{name}")
     return out
+
+
+def _migrate(effects: Mapping[str, Mapping[str, object]], path: object) -> Mapping[str, Mapping[str, object]]:
+    """The old three-parameter ``top_load_friction`` as ``axial_load`` + ``top_load_friction``."""
+    old = effects.get("top_load_friction")
+    if not isinstance(old, Mapping) or not any(k in old for k in _MOVED_TO_AXIAL_LOAD):
+        return effects
+    axial = effects.get("axial_load", {})
+    if not isinstance(axial, Mapping):
+        return effects  # reported as "expected a table" by the caller
+    moved = {k: v for k, v in old.items() if k in _MOVED_TO_AXIAL_LOAD}
+    for k in moved:
+        if k in axial:
+            raise InputError("given both here and under axial_load (where it belongs now)", path=path,
+                             key=f"effects.top_load_friction.{k}")
+    rest = {k: v for k, v in old.items() if k not in _MOVED_TO_AXIAL_LOAD}
+    out: dict[str, Mapping[str, object]] = {}
+    for name, params in effects.items():
+        if name == "top_load_friction":
+            out["axial_load"] = {**axial, **moved}
+            if rest:
+                out[name] = rest
+        elif name != "axial_load":
+            out[name] = params
+    return out
+
+
+def ready_candidates(names: Iterable[str], present: Iterable[str]) -> list[str]:
+    """The effects of ``names`` that can be tried on a model holding the effects
+    ``present``: not in it already, and with every effect they require in it."""
+    have = set(present)
+    return [n for n in names if n not in have and all(r in have for r in EFFECTS[n].requires)]
 
 
 def _num(v: object, path: object, key: str) -> float:

@@ -37,8 +37,6 @@ import numpy as np
 
 __all__ = ["OUTPUT_NAMES", "ReferenceDiverged", "simulate_reference"]
 
-
-
 TAU = 2.0 * math.pi
 #: the core's bound on the cam grid (``rust/src/tables.rs``, ``MAX_CAM_POINTS``)
 MAX_CAM_POINTS = 200_001
@@ -385,7 +383,7 @@ def _cap_height(y_contact: float, pitch_per_rad: float, theta_wrap: float, theta
 
 
 def _axial_force(p: Mapping[str, float], compression: float, contact: bool) -> float:
-    """Axial force of the head on the cap [N] (top_load_friction): the head spring's
+    """Axial force of the head on the cap [N] (axial_load): the head spring's
     preload from contact, plus its stiffness times the compression."""
     return p["top_load_preload"] + p["top_load_k"] * compression if contact else 0.0
 
@@ -402,6 +400,11 @@ def _spindle_effects(p: Mapping[str, float], dd: Sequence[float], omega: float, 
     if contact:
         if engaged:  # the axial force loads the engaged thread flanks
             tau += p["top_load_mu_r"] * f_axial
+            if p["engaged_viscous_b"] != 0.0 or p["engaged_coulomb_T"] != 0.0:  # T_e + b_e omega
+                tau += p["engaged_coulomb_T"] + p["engaged_viscous_b"] * omega
+            if p["eng_periodic_amp"] != 0.0 or p["eng_periodic_mean"] != 0.0:  # locked to engagement
+                tau += p["eng_periodic_mean"] + p["eng_periodic_amp"] * math.sin(
+                    p["eng_periodic_harmonic"] * (theta_wrap - p["theta_eng"]) + p["eng_periodic_phase"])
         if p["periodic_amp"] != 0.0:
             tau += p["periodic_amp"] * math.sin(p["periodic_harmonic"] * theta_wrap + p["periodic_phase"])
         if any(c != 0.0 for c in dd):
@@ -422,7 +425,9 @@ _DEFAULTS = {
     "speed_dist_per_rev": 0.0, "speed_dist_phase": 0.0, "top_load_k": 0.0,
     "top_load_mu_r": 0.0, "top_load_preload": 0.0, "viscous_b": 0.0, "coulomb_T": 0.0, "stribeck_T": 0.0, "stribeck_omega": 1.0, "periodic_amp": 0.0,
     "periodic_harmonic": 1.0, "periodic_phase": 0.0, "slowing_delay": 0.0,
-    "slowing_filter": 0.0, "kt_scale": 1.0, "inertia_scale": 1.0,
+    "slowing_filter": 0.0, "kt_scale": 1.0, "inertia_scale": 1.0, "engaged_viscous_b": 0.0,
+    "engaged_coulomb_T": 0.0, "eng_periodic_amp": 0.0, "eng_periodic_harmonic": 1.0,
+    "eng_periodic_phase": 0.0, "eng_periodic_mean": 0.0,
 }  # fmt: skip
 
 

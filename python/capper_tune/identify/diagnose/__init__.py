@@ -11,7 +11,9 @@
    the wrap angle, the axial load seen by the measured vertical torque, the time since
    the slowing, the acceleration).
 3. **Candidates.** Each effect of the library (:mod:`capper_tune.twin.effects`, model code in
-   the Rust core) is fitted *together with the base parameters* on the reference test, in
+   the Rust core; by default :data:`~capper_tune.identify.diagnose.run.SINGLE_TEST_CANDIDATES`,
+   and an effect only once the effects it ``requires`` are in the model:
+   ``top_load_friction`` after ``axial_load``) is fitted *together with the base parameters* on the reference test, in
    its own optuna study, batched through ``simulate_batch``. The loss adds the vertical
    torque to the fit loss, so an effect that couples the axes must also explain the
    vertical channel:
@@ -22,8 +24,8 @@
    its seat; the torque at the slowing is what the slowing logic's threshold and latency
    show. The study starts with the effect off, then the point *traced from the residuals*
    (:func:`initial_guess`: linear least squares of the measured torque on alpha f and the
-   effect's own signature, and for the top load the axial force read off the vertical
-   torque), then Sobol scans (the effect's own parameters around the current and the
+   effect's own signature; for the axial load the force read off the vertical torque),
+   then Sobol scans (the effect's own parameters around the current and the
    nominal base, then everything), then CMA-ES from the best point. With
    ``slowing_latency`` the slowing torque is pinned to the value set on the controller (a
    latency and a lower threshold are the same thing on one test; only the set threshold

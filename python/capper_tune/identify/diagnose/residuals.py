@@ -24,6 +24,9 @@ from capper_tune.twin.sim import SimResult
 # residual analysis and the data-driven term
 # --------------------------------------------------------------------------------------
 
+#: the harmonics per revolution the residual analysis scores (the periodic effects' range)
+HARMONICS = (1, 2, 3, 4, 5, 6)
+
 
 def _features(case: Case, lab: Lab) -> tuple[pd.DataFrame, np.ndarray]:
     """Measured-signal features (as in ``_core.DATA_DRIVEN_FEATURES``) on the moving part of
@@ -112,10 +115,14 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     with T_other what the current model adds to alpha f (the no-load torque before the
     slowing, and the torque of the effects it has already, read off its own run) and phi
     the effect's own signature: omega (viscous), 1 (Coulomb), sin and cos of k theta
-    (periodic), and for the top load the axial force F = F0 + k x, where F0 and k
-    come first from a regression of the force in the vertical torque (see
-    :func:`axial_force_estimate`) on the compression x of the head-cap compliance. Returns
-    the effect's parameters and ``base.alpha``, keyed as the candidate study's space."""
+    (periodic; for the engagement-locked one of k (theta - theta_eng), and 1 for its mean
+    part), each times "engaged" (theta >= theta_eng) for the engaged-only forms, and for
+    the top-load friction the engaged axial force F = F0 + k x. For ``axial_load`` (no
+    spindle torque of its own) F0 and k come from a regression of the force in the
+    vertical torque (see :func:`axial_force_estimate`) on the compression x of the
+    head-cap compliance; ``top_load_friction`` takes them from the current model's
+    ``axial_load``. Returns the effect's parameters and ``base.alpha``, keyed as the
+    candidate study's space."""
     feats, _ = _features(ref, lab)
     cm, em = ref.measured
     t = cm["t_s"].to_numpy()
@@ -138,6 +145,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
         other = other + np.interp(t, ts, np.where(res.si("head_speed_rad_s") > 0.5, extra, 0.0))
     y = cm["torque_Nm"].to_numpy() - other
     f = feats["f_theta"].to_numpy()
+    engaged = th >= math.radians(ref.config.cap.engagement_angle_deg)
     out: dict[str, float] = {}
     if name == "viscous_friction":
         cols, keys = [om], ["b_Nms_per_rad"]
@@ -146,16 +154,31 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     elif name == "angle_periodic_torque":
         k = float(fixed.get("harmonic_per_rev", 1.0))
         cols, keys = [np.sin(k * th), np.cos(k * th)], ["_sin", "_cos"]
-    elif name == "top_load_friction":
-        fv, win = axial_force_estimate(ref, res, lab)
+    elif name in ("axial_load", "top_load_friction"):
         x = feats["compression"].to_numpy()
-        w = win & (t >= em.t_contact_s + 0.005)
-        if w.sum() < 20:
-            return None
-        (f0, kk), *_ = np.linalg.lstsq(np.column_stack([np.ones(w.sum()), x[w]]), fv[w], rcond=None)
-        out["preload_N"], out["stiffness_N_per_m"] = float(f0), float(kk)
-        engaged = th >= math.radians(ref.config.cap.engagement_angle_deg)
-        cols, keys = [np.where(engaged, f0 + kk * x, 0.0)], ["mu_r_m"]
+        ax = res.config.effects.get("axial_load") if name == "top_load_friction" else None
+        if ax:  # the force of the current model's axial load
+            f0, kk = float(ax.get("preload_N", 0.0)), float(ax.get("stiffness_N_per_m", 0.0))
+        else:
+            fv, win = axial_force_estimate(ref, res, lab)
+            w = win & (t >= em.t_contact_s + 0.005)
+            if w.sum() < 20:
+                return None
+            (f0, kk), *_ = np.linalg.lstsq(np.column_stack([np.ones(w.sum()), x[w]]), fv[w], rcond=None)
+        if name == "axial_load":  # no spindle torque of its own: alpha alone below
+            out["preload_N"], out["stiffness_N_per_m"] = float(f0), float(kk)
+            cols, keys = [], []
+        else:
+            cols, keys = [np.where(engaged, f0 + kk * x, 0.0)], ["mu_r_m"]
+    elif name == "engaged_viscous_friction":
+        cols, keys = [np.where(engaged, om, 0.0)], ["b_Nms_per_rad"]
+    elif name == "engaged_friction":
+        cols, keys = [engaged.astype(float)], ["torque_Nm"]
+    elif name == "engagement_periodic_torque":
+        k = float(fixed.get("harmonic_per_rev", 1.0))
+        u = th - math.radians(ref.config.cap.engagement_angle_deg)
+        cols = [np.where(engaged, np.sin(k * u), 0.0), np.where(engaged, np.cos(k * u), 0.0), engaged.astype(float)]
+        keys = ["_sin", "_cos", "mean_Nm"]
     else:
         return None
     # alpha and the effect's coefficients are >= 0 (the periodic term's sin and cos are not)
@@ -165,7 +188,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     out["alpha"] = float(coef[0])
     for key, c in zip(keys, coef[1:], strict=True):
         out[key] = float(c)
-    if name == "angle_periodic_torque":
+    if name in ("angle_periodic_torque", "engagement_periodic_torque"):
         a, b = out.pop("_sin"), out.pop("_cos")
         out["amplitude_Nm"], out["phase_rad"] = math.hypot(a, b), math.atan2(b, a)
     guess = {f"{name}.{k}": v for k, v in out.items() if k != "alpha"}
@@ -192,8 +215,8 @@ def residual_analysis(cases: Sequence[Case], results: Sequence[SimResult | Excep
         reg = {
             "speed": om,
             "sign_speed": feats["sign_omega"].to_numpy(),
-            **{f"sin_{k}theta": np.sin(k * np.radians(cm["wrap_deg"].to_numpy())) for k in (1, 2, 3, 4)},
-            **{f"cos_{k}theta": np.cos(k * np.radians(cm["wrap_deg"].to_numpy())) for k in (1, 2, 3, 4)},
+            **{f"sin_{k}theta": np.sin(k * np.radians(cm["wrap_deg"].to_numpy())) for k in HARMONICS},
+            **{f"cos_{k}theta": np.cos(k * np.radians(cm["wrap_deg"].to_numpy())) for k in HARMONICS},
             "axial_load_from_vertical_torque_N": vres / s,
             "time_since_slowing_s": np.maximum(t - em.t_slowing_s, 0.0),
             "acceleration": acc,
@@ -207,5 +230,5 @@ def residual_analysis(cases: Sequence[Case], results: Sequence[SimResult | Excep
     for k, vs in rows.items():
         x = np.concatenate(vs)
         corr[k] = float(np.corrcoef(x, y)[0, 1]) if len(y) > 2 and np.std(x) > 0 and np.std(y) > 0 else 0.0
-    harm = {k: math.hypot(corr[f"sin_{k}theta"], corr[f"cos_{k}theta"]) for k in (1, 2, 3, 4)}
+    harm = {k: math.hypot(corr[f"sin_{k}theta"], corr[f"cos_{k}theta"]) for k in HARMONICS}
     return {"torque_residual_correlation": corr, "periodic_strength_by_harmonic": harm, "torque_residual_rms_Nm": float(np.sqrt(np.mean(y * y))) if len(y) else float("nan")}

@@ -39,10 +39,18 @@ from capper_tune.identify.reference_check import reference_check, reference_chec
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name, write_text
 from capper_tune.publish import artifact_dir
-from capper_tune.twin.effects import EFFECTS
+from capper_tune.twin.effects import EFFECTS, ready_candidates
 from capper_tune.twin.sim import simulate
 
-__all__ = ["diagnose_command", "run_diagnose"]
+__all__ = ["SINGLE_TEST_CANDIDATES", "diagnose_command", "run_diagnose"]
+
+#: The single-test diagnose's default candidates: the library before the engaged-only
+#: forms (engaged_viscous_friction, engaged_friction, engagement_periodic_torque), which
+#: one test cannot tell from their always-on or contact-locked relatives; they are in the
+#: vocabulary and can be named with ``candidates``. ``top_load_friction`` is tried only
+#: once ``axial_load`` is in the model (its ``requires``).
+SINGLE_TEST_CANDIDATES = tuple(n for n in EFFECTS if n not in (
+    "engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque"))
 
 
 
@@ -84,13 +92,13 @@ def run_diagnose(
     cur_bic = _bic_of(cases, current)
     _, base_results = _losses(cases, current)
     analysis_before = residual_analysis(cases, base_results, lab)
-    names = list(candidates or EFFECTS)
+    names = list(candidates or SINGLE_TEST_CANDIDATES)
     accepted: list[str] = []
     all_cands: list[dict[str, Any]] = []
     rounds = []
     made: list[Any] = []  # the candidate studies, in order, for their notes
     for rnd in range(1, max_effects + 1):
-        pool = [n for n in names if n not in accepted]
+        pool = ready_candidates([n for n in names if n not in accepted], current.effects)
         if not pool:
             break
         # The round's baseline: the current model refitted with the same budget, so that a
@@ -125,7 +133,7 @@ def run_diagnose(
                 cand, ref_loss = fit_candidate(ref, seeded, name, trials=max(trials // 2, 16), seed=seed, storage=storage, study_name=sname, progress=progress, studies=made)
             else:
                 fixed = {}
-                if name == "angle_periodic_torque":
+                if name in ("angle_periodic_torque", "engagement_periodic_torque"):
                     harm = analysis["periodic_strength_by_harmonic"]
                     fixed = {"harmonic_per_rev": float(max(harm, key=harm.get))}
                 guess = initial_guess(ref, ref_res, lab, name, fixed)
