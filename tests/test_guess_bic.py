@@ -71,17 +71,57 @@ def test_initial_guess_recovers_a_periodic_torque(lab, base):
 
 
 def test_initial_guess_recovers_a_planted_top_load(lab, base):
-    """The top load's force is read off the vertical torque (F loads the screw with s F), then
-    mu_r off the spindle torque. Measured: F0 and k within 0.01 %, mu_r -0.3 %, alpha -1.1 %.
-    Tolerances: 1 % on F0 and k (noise-free; the screw's own inertia term is neglected), 5 %
-    on mu_r, ALPHA_REL on alpha."""
+    """The axial load's force is read off the vertical torque (F loads the screw with s F);
+    then, with the axial load in the current model, the friction mu_r off the spindle
+    torque. Measured: F0 and k within 0.01 %, mu_r -0.3 %, alpha -1.1 %. Tolerances: 1 % on
+    F0 and k (noise-free; the screw's own inertia term is neglected), 5 % on mu_r,
+    ALPHA_REL on alpha. The planted effect is the old three-parameter form (migrated)."""
     cfg, res = base
     planted = {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}
-    g = initial_guess(_case(cfg, {"top_load_friction": planted}), res, lab, "top_load_friction", {})
+    case = _case(cfg, {"top_load_friction": planted})
+    g = initial_guess(case, res, lab, "axial_load", {})
     assert g is not None
-    assert g["top_load_friction.preload_N"] == pytest.approx(60.0, rel=0.01)
-    assert g["top_load_friction.stiffness_N_per_m"] == pytest.approx(3.0e4, rel=0.01)
+    assert set(g) == {"axial_load.preload_N", "axial_load.stiffness_N_per_m", "base.alpha"}
+    assert g["axial_load.preload_N"] == pytest.approx(60.0, rel=0.01)
+    assert g["axial_load.stiffness_N_per_m"] == pytest.approx(3.0e4, rel=0.01)
+    # the current model has the axial load (as accepted): the friction is what is left
+    axial = {"stiffness_N_per_m": g["axial_load.stiffness_N_per_m"], "preload_N": g["axial_load.preload_N"]}
+    res_ax = ct.simulate(cfg.replace(effects={"axial_load": axial}), fidelity="averaged")
+    g = initial_guess(case, res_ax, lab, "top_load_friction", {})
+    assert g is not None
+    assert set(g) == {"top_load_friction.mu_r_m", "base.alpha"}
     assert g["top_load_friction.mu_r_m"] == pytest.approx(2.0e-3, rel=0.05)
+    assert g["base.alpha"] == pytest.approx(cfg.cap.alpha, rel=ALPHA_REL)
+
+
+@pytest.mark.parametrize(
+    ("name", "planted", "rel"),
+    [
+        ("engaged_viscous_friction", {"b_Nms_per_rad": 0.006}, 0.05),
+        ("engaged_friction", {"torque_Nm": 0.12}, 0.05),
+        ("engagement_periodic_torque", {"amplitude_Nm": 0.05, "harmonic_per_rev": 2.0, "phase_rad": 0.8, "mean_Nm": 0.04}, 0.05),
+    ],
+)
+def test_initial_guess_recovers_an_engaged_form(lab, base, name, planted, rel):
+    """The engaged-only forms: their signature times "engaged" (wrap >= theta_eng); the
+    engagement-locked sine in wrap - theta_eng. Test 6 with the thread engaging 90 deg
+    after contact (its own angle is 0), in the measurement and the current model alike.
+    Measured: b_e +0.15 %, T_e +0.4 %, mean +0.3 %, amplitude +0.5 %, phase -0.05 rad,
+    alpha -0.7 to -0.8 % (the Coulomb guess on the engaged friction's run reads -17 %:
+    the mask matters)."""
+    cfg = base[0].replace(engagement_angle_deg=90.0)
+    res = ct.simulate(cfg, fidelity="averaged")
+    fixed = {"harmonic_per_rev": 2.0} if "harmonic_per_rev" in planted else {}
+    g = initial_guess(_case(cfg, {name: planted}), res, lab, name, fixed)
+    assert g is not None
+    for k, v in planted.items():
+        if k == "harmonic_per_rev":
+            continue
+        got = g[f"{name}.{k}"]
+        if k == "phase_rad":
+            assert math.remainder(got - v, 2 * math.pi) == pytest.approx(0.0, abs=0.1)
+        else:
+            assert got == pytest.approx(v, rel=rel), k
     assert g["base.alpha"] == pytest.approx(cfg.cap.alpha, rel=ALPHA_REL)
 
 

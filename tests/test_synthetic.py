@@ -250,6 +250,9 @@ def test_bad_inputs_are_refused(tmp_path: Path) -> None:
         generate_campaign(tmp_path / "x", effect="viscous_friction", effect_params={"b": 1.0})
     with pytest.raises(InputError, match="without an effect"):
         generate_campaign(tmp_path / "x", effect_params={"b": 1.0})
+    with pytest.raises(InputError, match="needs axial_load") as e:
+        generate_campaign(tmp_path / "x", effect="top_load_friction", effect_params={"mu_r_m": 2e-3})
+    assert e.value.key == "effects.top_load_friction"
     other = tmp_path / "not_synthetic"
     other.mkdir()
     (other / "notes.txt").write_text("keep me")
@@ -258,6 +261,19 @@ def test_bad_inputs_are_refused(tmp_path: Path) -> None:
     assert (other / "notes.txt").read_text() == "keep me"
     with pytest.raises(InputError, match="template"):
         generate_campaign(bundled_lab_path() / "runs", n_low=1, n_high=0)
+
+
+def test_friction_planted_with_its_axial_load(tmp_path: Path) -> None:
+    """top_load_friction needs axial_load: given with ``also`` they are planted together,
+    as the old three-parameter form plants them (the axial force reaches the traces)."""
+    kw = {"effect": "top_load_friction", "effect_params": {"mu_r_m": 2e-3}, "also": {"axial_load": {"preload_N": 60.0}}}
+    truth = generate_campaign(tmp_path / "a", n_low=1, n_high=0, seed=2, **kw)
+    old = generate_campaign(tmp_path / "b", n_low=1, n_high=0, seed=2, effect="top_load_friction",
+                            effect_params={"mu_r_m": 2e-3, "preload_N": 60.0})
+    assert truth["tests"] == old["tests"]
+    assert _tree(tmp_path / "a" / "runs") == _tree(tmp_path / "b" / "runs")
+    generate_campaign(tmp_path / "c", n_low=1, n_high=0, seed=2)
+    assert _tree(tmp_path / "c" / "runs") != _tree(tmp_path / "a" / "runs")
 
 
 def test_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -95,7 +95,8 @@ def _effect_config(
         return None, {}
     if effect not in EFFECTS:
         raise InputError(f"unknown effect; known: {', '.join(EFFECTS)}", key="effect")
-    validate_effects({effect: params})
+    # names and values; an effect's requires may come with ``also`` (checked together)
+    validate_effects({effect: params, **{r: {} for r in EFFECTS[effect].requires}})
     return effect, params
 
 
@@ -167,6 +168,7 @@ def generate_campaign(
     from capper_tune.io.campaign import bundled_lab_path, load_lab
     from capper_tune.twin.config import FIDELITIES, ModelSettings, characteristic_for_lab
     from capper_tune.twin.config import config_for_test as _config_for_test
+    from capper_tune.twin.effects import validate_effects
     from capper_tune.twin.sim import simulate_batch
 
     if fidelity not in FIDELITIES:
@@ -188,6 +190,8 @@ def generate_campaign(
     also_cfg = dict(_effect_config(n, p) for n, p in (also or {}).items())
     if eff_name is not None and eff_name in also_cfg:
         raise InputError("the same effect given twice", key=f"also.{eff_name}")
+    planted = {**({eff_name: eff_params} if eff_name is not None else {}), **also_cfg}
+    validate_effects(planted)  # together: the requires of each (top_load_friction: axial_load)
     known = {f.name for f in dataclasses.fields(ModelSettings)} - {
         "fidelity",
         "out_dt_s",
@@ -281,10 +285,11 @@ def generate_campaign(
             stall_release_s=SWITCH_OFF_DELAY_S,
             t_end_s=n * SAMPLE_PERIOD_S + 2 * FINE_DT_S,
         )
-        if eff_name is not None:
-            cfg = cfg.with_effect(eff_name, **eff_params)
-        for name, params in also_cfg.items():
-            cfg = cfg.with_effect(name, **params)
+        if planted:  # merged with the template's effects, switched on together
+            eff = {k: dict(v) for k, v in cfg.effects.items()}
+            for name, params in planted.items():
+                eff.setdefault(name, {}).update(params)
+            cfg = cfg.replace(effects=eff)
         cfgs.append(cfg)
     tests: dict[str, dict[str, Any]] = {}
     reopen_lines = ["sample,opening_torque_Nm"]
