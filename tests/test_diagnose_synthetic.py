@@ -23,8 +23,12 @@ CASES = {
     "slowing_latency": ("slowing_latency", {"delay_s": 0.012}),
     "viscous_friction": ("viscous_friction", {"b_Nms_per_rad": 0.006}),
     "coulomb_friction": ("coulomb_friction", {"torque_Nm": 0.12}),
-    "top_load_friction": ("top_load_friction", {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}),
+    "axial_load": ("axial_load", {"stiffness_N_per_m": 3.0e4, "preload_N": 60.0}),
 }
+
+#: the top load with its friction, planted in the old three-parameter form (migrated to
+#: axial_load + top_load_friction); diagnose needs two rounds for it
+TOP_LOAD = {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}
 
 
 #: margins the acceptance rule (evidence >= 0.25, dBIC <= -10) does not imply, each from a
@@ -42,6 +46,8 @@ CASES = {
 #:   load +1.05 %, latency -15.8 % (with an engagement offset of -5.3 deg: alpha and the
 #:   offset trade, ~2.7 %/deg): FAILS; null seeds 3/4/5 +1.2 / +3.5 / +2.2 %: seed 4 FAILS
 #:   (the base fit reads alpha ~2 % high on null campaigns). Slowing torques within 0.014 Nm.
+#: The top load's numbers are of the effect before the split (axial_load + its friction in
+#: one round); the axial_load case and the two-round top load are not measured yet.
 #: The failures are findings reported to the lead, not loosened here.
 EVIDENCE_MARGIN = 0.05
 PARAM_REL = 0.30
@@ -50,11 +56,11 @@ SLOW_ABS = 0.02
 REF = 3  # the reference test
 
 
-def _diagnose(tmp_path, effect, params, seed=3):
+def _diagnose(tmp_path, effect, params, seed=3, max_effects=1):
     d = tmp_path / "lab"
     truth = generate_campaign(d, effect=effect, effect_params=params, seed=seed, n_low=5, n_high=5, model_overrides=LIKE_LAB)
     rep = run_diagnose(
-        load_lab(d), REF, max_effects=1, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False,
+        load_lab(d), REF, max_effects=max_effects, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False,
         log=lambda *a: None,
     )
     return truth, rep
@@ -69,7 +75,8 @@ KNOWN_MISS = {
     "slowing_latency": "alpha -15.8 % (limit 3 %) with the engagement offset at -5.3 deg (they trade, ~2.7 %/deg), "
                        "and the total lag +33 % (limit 30 %): 2.5 ms delay + 13.5 ms filter for 12 ms planted",
     "two effects": "the top load's k -61 % and mu_r +61 % (limit 30 %): the spindle sees mu_r k, the screw k, "
-                   "and one test does not separate them (the axial load and its friction are one effect today)",
+                   "and one test does not separate them (measured before axial_load was split from the friction; "
+                   "not re-measured since: a pass turns this red, remove the mark then)",
 }
 
 
@@ -109,11 +116,11 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
              "vertical_position_rms_mm": 0.1, "speed_rms_rpm": 5.0}
     total = {w: sum(rep["summary"]["all"][w][k] / s for k, s in scale.items()) for w in ("before", "after")}
     assert total["after"] < total["before"], total
-    if effect == "top_load_friction":
+    if effect == "axial_load":
         # the axial reaction on the vertical axis confirms it: that channel's residual drops
         vt = {w: np.mean([r["vert_torque_rms_Nm"][w] for r in rep["tests"]]) for w in ("before", "after")}
         assert vt["after"] < 0.5 * vt["before"], vt
-        # and the force read off that channel pins the top load's own parameters
+        # and the force read off that channel pins the axial load's own parameters
         for k, v in params.items():
             assert abs(acc["params"][k] / v - 1.0) < 0.25, (k, acc["params"][k], v)
     # the fitted effect is of the planted size (same order of magnitude). For the latency
@@ -137,27 +144,53 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
 
 
 @pytest.mark.slow
-@_known_miss("two effects")
-def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
-    """A top load and a 6 ms slowing latency together: the first round names the top load
-    (the larger drop), the second the latency, both of the planted size, and alpha returns
-    to the reference sample's true value. Measured: 333 s."""
-    d = tmp_path / "lab"
-    truth = generate_campaign(d, effect="top_load_friction", effect_params={"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0},
-                      also={"slowing_latency": {"delay_s": 0.006}}, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
-    rep = run_diagnose(
-        load_lab(d), 3, max_effects=2, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
-    )
-    assert rep["accepted"] == ["top_load_friction", "slowing_latency"]
+def test_diagnose_names_the_axial_load_then_its_friction(tmp_path):
+    """The top load with its friction: round 1 names the axial load (top_load_friction is
+    no candidate before it is in the model: it requires axial_load), round 2 its friction
+    on the spindle, each of the planted size. Not measured yet (added with the split,
+    issue 13)."""
+    truth, rep = _diagnose(tmp_path, "top_load_friction", TOP_LOAD, max_effects=2)
+    assert rep["accepted"] == ["axial_load", "top_load_friction"]
+    r1 = {c["name"] for c in rep["candidates"] if c["round"] == 1}
+    r2 = {c["name"] for c in rep["candidates"] if c["round"] == 2}
+    assert "axial_load" in r1 and "top_load_friction" not in r1
+    assert "top_load_friction" in r2 and "axial_load" not in r2
     for rnd in (1, 2):
         acc = next(c for c in rep["candidates"] if c["accepted"] and c["round"] == rnd)
         assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
-    # measured (seed 3): total lag 6.76 ms (+13 %), alpha +0.94 %, top load F0 -4 %, but k -61 %
-    # and mu_r +61 % (they trade: the spindle sees mu_r k, the screw k): k and mu_r FAIL the 30 %
+    eff = rep["final_model"]["effects"]
+    got = {**eff["axial_load"], **eff["top_load_friction"]}
+    for k, v in TOP_LOAD.items():
+        assert abs(got[k] / v - 1.0) <= PARAM_REL, (k, got[k], v)
+    alpha_true = truth["tests"][str(REF)]["alpha"]
+    assert rep["final_model"]["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
+
+
+@pytest.mark.slow
+@_known_miss("two effects")
+def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
+    """A top load (axial load and its friction) and a 6 ms slowing latency together: the
+    rounds name the axial load and its friction (in that order: the friction requires the
+    load) and the latency, all of the planted size, and alpha returns to the reference
+    sample's true value. Measured before the split (two rounds then): 333 s."""
+    d = tmp_path / "lab"
+    truth = generate_campaign(d, effect="top_load_friction", effect_params=TOP_LOAD,
+                      also={"slowing_latency": {"delay_s": 0.006}}, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
+    rep = run_diagnose(
+        load_lab(d), 3, max_effects=3, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
+    )
+    assert set(rep["accepted"]) == {"axial_load", "top_load_friction", "slowing_latency"}
+    assert rep["accepted"].index("axial_load") < rep["accepted"].index("top_load_friction")
+    for rnd in (1, 2, 3):
+        acc = next(c for c in rep["candidates"] if c["accepted"] and c["round"] == rnd)
+        assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
+    # measured (seed 3, before the split): total lag 6.76 ms (+13 %), alpha +0.94 %, top load
+    # F0 -4 %, but k -61 % and mu_r +61 % (they trade: the spindle sees mu_r k, the screw k)
     lat = rep["final_model"]["effects"]["slowing_latency"]
     assert abs((lat["delay_s"] + lat["filter_s"]) / 0.006 - 1.0) <= PARAM_REL, lat
-    top = rep["final_model"]["effects"]["top_load_friction"]
-    for k, v in {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}.items():
+    eff = rep["final_model"]["effects"]
+    top = {**eff["axial_load"], **eff["top_load_friction"]}
+    for k, v in TOP_LOAD.items():
         assert abs(top[k] / v - 1.0) <= PARAM_REL, (k, top[k], v)
     # the reference sample's TRUE alpha (truth.json), not the nominal 1.15
     assert rep["final_model"]["base"]["alpha"] == pytest.approx(truth["tests"][str(REF)]["alpha"], rel=ALPHA_REL)
