@@ -249,7 +249,8 @@ def test_diagnose_command_on_a_small_synthetic_campaign(tmp_path):
     assert [t["test"] for t in rep["tests"]] == [1, 2, 3]
     assert [t["series"] for t in rep["tests"]] == ["low", "low", "high"]
     names = [c["name"] for c in rep["candidates"]]
-    assert len(names) == len(set(names)) >= 7  # every named effect was tried
+    assert len(names) == len(set(names)) >= 7  # every named effect ready in round 1 was tried
+    assert "axial_load" in names and "top_load_friction" not in names  # it requires axial_load
     acc = [c for c in rep["candidates"] if c["accepted"]]
     assert [c["name"] for c in acc] == rep["accepted"] and len(acc) <= 1
     assert set(rep["final_model"]["effects"]) == set(rep["accepted"])
