@@ -249,10 +249,11 @@ def test_diagnose_command_on_a_small_synthetic_campaign(tmp_path):
     assert [t["test"] for t in rep["tests"]] == [1, 2, 3]
     assert [t["series"] for t in rep["tests"]] == ["low", "low", "high"]
     names = [c["name"] for c in rep["candidates"]]
-    assert len(names) == len(set(names)) >= 7  # every named effect ready in round 1 was tried
-    assert "axial_load" in names and "top_load_friction" not in names  # it requires axial_load
+    assert len(names) == len(set(names)) >= 8  # every named effect was tried
+    # top_load_friction requires axial_load: tried with it (also a candidate by itself)
+    assert "axial_load" in names and set(next(c for c in rep["candidates"] if c["name"] == "top_load_friction")["with"]) == {"axial_load"}
     acc = [c for c in rep["candidates"] if c["accepted"]]
-    assert [c["name"] for c in acc] == rep["accepted"] and len(acc) <= 1
+    assert [n for c in acc for n in (*c.get("with", {}), c["name"])] == rep["accepted"] and len(acc) <= 1
     assert set(rep["final_model"]["effects"]) == set(rep["accepted"])
     for c in acc:  # an accepted candidate clears both thresholds and is the best by evidence
         assert c["evidence"] >= rep["thresholds"]["evidence"] and c["delta_bic"] <= rep["thresholds"]["delta_bic"]

@@ -27,7 +27,7 @@ CASES = {
 }
 
 #: the top load with its friction, planted in the old three-parameter form (migrated to
-#: axial_load + top_load_friction); diagnose needs two rounds for it
+#: axial_load + top_load_friction); diagnose tries the friction with the load it requires
 TOP_LOAD = {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}
 
 
@@ -47,7 +47,7 @@ TOP_LOAD = {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}
 #:   offset trade, ~2.7 %/deg): FAILS; null seeds 3/4/5 +1.2 / +3.5 / +2.2 %: seed 4 FAILS
 #:   (the base fit reads alpha ~2 % high on null campaigns). Slowing torques within 0.014 Nm.
 #: The top load's numbers are of the effect before the split (axial_load + its friction in
-#: one round); the axial_load case and the two-round top load are not measured yet.
+#: one effect); the axial_load case is not measured yet.
 #: The failures are findings reported to the lead, not loosened here.
 EVIDENCE_MARGIN = 0.05
 PARAM_REL = 0.30
@@ -144,24 +144,25 @@ def test_diagnose_names_the_planted_effect(tmp_path, case):
 
 
 @pytest.mark.slow
-def test_diagnose_names_the_axial_load_then_its_friction(tmp_path):
-    """The top load with its friction: round 1 names the axial load (top_load_friction is
-    no candidate before it is in the model: it requires axial_load), round 2 its friction
-    on the spindle, each of the planted size. Not measured yet (added with the split,
-    issue 13)."""
-    truth, rep = _diagnose(tmp_path, "top_load_friction", TOP_LOAD, max_effects=2)
+def test_diagnose_names_the_top_load_with_its_axial_load(tmp_path):
+    """The top load with its friction, in one round: top_load_friction requires axial_load,
+    so it is tried with it (fitted and accepted together), and the pair is named, each of
+    the planted size. The axial load alone is a candidate too, and loses: on this campaign
+    it cannot explain the spindle torque (measured, seed 3: evidence -1.46 against a null
+    of held-out loss 57.6, before the pair was tried)."""
+    truth, rep = _diagnose(tmp_path, "top_load_friction", TOP_LOAD)
     assert rep["accepted"] == ["axial_load", "top_load_friction"]
-    r1 = {c["name"] for c in rep["candidates"] if c["round"] == 1}
-    r2 = {c["name"] for c in rep["candidates"] if c["round"] == 2}
-    assert "axial_load" in r1 and "top_load_friction" not in r1
-    assert "top_load_friction" in r2 and "axial_load" not in r2
-    for rnd in (1, 2):
-        acc = next(c for c in rep["candidates"] if c["accepted"] and c["round"] == rnd)
-        assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
+    acc = next(c for c in rep["candidates"] if c["accepted"])
+    assert acc["name"] == "top_load_friction" and set(acc["with"]) == {"axial_load"}
+    assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
+    alone = next(c for c in rep["candidates"] if c["name"] == "axial_load")
+    assert acc["evidence"] - alone["evidence"] >= EVIDENCE_MARGIN
     eff = rep["final_model"]["effects"]
     got = {**eff["axial_load"], **eff["top_load_friction"]}
     for k, v in TOP_LOAD.items():
         assert abs(got[k] / v - 1.0) <= PARAM_REL, (k, got[k], v)
+    vt = {w: np.mean([r["vert_torque_rms_Nm"][w] for r in rep["tests"]]) for w in ("before", "after")}
+    assert vt["after"] < 0.5 * vt["before"], vt
     alpha_true = truth["tests"][str(REF)]["alpha"]
     assert rep["final_model"]["base"]["alpha"] == pytest.approx(alpha_true, rel=ALPHA_REL)
 
@@ -170,18 +171,17 @@ def test_diagnose_names_the_axial_load_then_its_friction(tmp_path):
 @_known_miss("two effects")
 def test_diagnose_names_two_planted_effects_in_turn(tmp_path):
     """A top load (axial load and its friction) and a 6 ms slowing latency together: the
-    rounds name the axial load and its friction (in that order: the friction requires the
-    load) and the latency, all of the planted size, and alpha returns to the reference
-    sample's true value. Measured before the split (two rounds then): 333 s."""
+    first round names the top load (its friction, with the axial load it requires), the
+    second the latency, all of the planted size, and alpha returns to the reference
+    sample's true value. Measured before the split: 333 s."""
     d = tmp_path / "lab"
     truth = generate_campaign(d, effect="top_load_friction", effect_params=TOP_LOAD,
                       also={"slowing_latency": {"delay_s": 0.006}}, seed=3, n_low=5, n_high=5, model_overrides=LIKE_LAB)
     rep = run_diagnose(
-        load_lab(d), 3, max_effects=3, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
+        load_lab(d), 3, max_effects=2, trials=200, storage=f"sqlite:///{tmp_path}/s.db", fit_trials=200, progress=False, log=lambda *a: None
     )
-    assert set(rep["accepted"]) == {"axial_load", "top_load_friction", "slowing_latency"}
-    assert rep["accepted"].index("axial_load") < rep["accepted"].index("top_load_friction")
-    for rnd in (1, 2, 3):
+    assert rep["accepted"] == ["axial_load", "top_load_friction", "slowing_latency"]
+    for rnd in (1, 2):
         acc = next(c for c in rep["candidates"] if c["accepted"] and c["round"] == rnd)
         assert acc["evidence"] >= 0.25 and acc["delta_bic"] <= -10
     # measured (seed 3, before the split): total lag 6.76 ms (+13 %), alpha +0.94 %, top load

@@ -17,7 +17,13 @@ from capper_tune.cli import main
 from capper_tune.errors import InputError
 from capper_tune.identify.diagnose.run import SINGLE_TEST_CANDIDATES
 from capper_tune.io.campaign import bundled_lab_path
-from capper_tune.twin.effects import EFFECTS, effect_core_params, ready_candidates, validate_effects
+from capper_tune.twin.effects import (
+    EFFECTS,
+    effect_core_params,
+    missing_requires,
+    ready_candidates,
+    validate_effects,
+)
 
 OLD = {"top_load_friction": {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}}
 NEW = {"axial_load": {"stiffness_N_per_m": 3.0e4, "preload_N": 60.0}, "top_load_friction": {"mu_r_m": 2.0e-3}}
@@ -93,6 +99,9 @@ def test_config_file_old_form_loads_and_missing_requires_exits_2(tmp_path, monke
 
 
 def test_candidates_honour_requires():
+    assert missing_requires("top_load_friction", []) == ("axial_load",)
+    assert missing_requires("top_load_friction", ["axial_load", "viscous_friction"]) == ()
+    assert missing_requires("viscous_friction", []) == ()
     assert "top_load_friction" not in ready_candidates(EFFECTS, [])
     assert "axial_load" in ready_candidates(EFFECTS, [])
     assert ready_candidates(["top_load_friction", "axial_load"], ["axial_load"]) == ["top_load_friction"]

@@ -79,6 +79,12 @@ def test_initial_guess_recovers_a_planted_top_load(lab, base):
     cfg, res = base
     planted = {"stiffness_N_per_m": 3.0e4, "mu_r_m": 2.0e-3, "preload_N": 60.0}
     case = _case(cfg, {"top_load_friction": planted})
+    # the friction as diagnose first tries it, bringing the axial load along: both traced
+    g = initial_guess(case, res, lab, "top_load_friction", {})
+    assert g is not None
+    assert set(g) == {"axial_load.preload_N", "axial_load.stiffness_N_per_m", "top_load_friction.mu_r_m", "base.alpha"}
+    assert g["axial_load.preload_N"] == pytest.approx(60.0, rel=0.01)
+    assert g["top_load_friction.mu_r_m"] == pytest.approx(2.0e-3, rel=0.05)
     g = initial_guess(case, res, lab, "axial_load", {})
     assert g is not None
     assert set(g) == {"axial_load.preload_N", "axial_load.stiffness_N_per_m", "base.alpha"}

@@ -45,6 +45,7 @@ _EXPORTS = {
     "generate_campaign": "capper_tune.twin.synthetic.campaign",
     "load_config": "capper_tune.twin.config",
     "main": "capper_tune.twin.synthetic.cli",
+    "missing_requires": "capper_tune.twin.effects",
     "ready_candidates": "capper_tune.twin.effects",
     "simulate": "capper_tune.twin.sim",
     "simulate_batch": "capper_tune.twin.sim",

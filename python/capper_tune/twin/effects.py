@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 from capper_tune.errors import InputError
 
-__all__ = ["EFFECTS", "EffectSpec", "ParamSpec", "effect_core_params", "ready_candidates", "validate_effects"]
+__all__ = ["EFFECTS", "EffectSpec", "ParamSpec", "effect_core_params", "missing_requires", "ready_candidates",
+           "validate_effects"]
 
 
 
@@ -40,7 +41,8 @@ class ParamSpec:
 class EffectSpec:
     """One effect: its name in reports, what it does, its parameters, and the effects it
     needs in the same model (``requires``: without them it does nothing, so a config that
-    has it alone is an error and ``diagnose`` tries it only once they are in the model)."""
+    has it alone is an error, and the single-test ``diagnose`` tries it together with those
+    the model lacks)."""
 
     name: str
     doc: str
@@ -224,6 +226,12 @@ def _migrate(effects: Mapping[str, Mapping[str, object]], path: object) -> Mappi
         elif name != "axial_load":
             out[name] = params
     return out
+
+
+def missing_requires(name: str, present: Iterable[str]) -> tuple[str, ...]:
+    """The effects ``name`` requires that ``present`` lacks, in order."""
+    have = set(present)
+    return tuple(r for r in EFFECTS[name].requires if r not in have)
 
 
 def ready_candidates(names: Iterable[str], present: Iterable[str]) -> list[str]:

@@ -12,8 +12,8 @@
    the slowing, the acceleration).
 3. **Candidates.** Each effect of the library (:mod:`capper_tune.twin.effects`, model code in
    the Rust core; by default :data:`~capper_tune.identify.diagnose.run.SINGLE_TEST_CANDIDATES`,
-   and an effect only once the effects it ``requires`` are in the model:
-   ``top_load_friction`` after ``axial_load``) is fitted *together with the base parameters* on the reference test, in
+   and an effect with the effects it ``requires`` that the model lacks, fitted and accepted
+   together: ``top_load_friction`` with ``axial_load``) is fitted *together with the base parameters* on the reference test, in
    its own optuna study, batched through ``simulate_batch``. The loss adds the vertical
    torque to the fit loss, so an effect that couples the axes must also explain the
    vertical channel:

@@ -121,7 +121,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     spindle torque of its own) F0 and k come from a regression of the force in the
     vertical torque (see :func:`axial_force_estimate`) on the compression x of the
     head-cap compliance; ``top_load_friction`` takes them from the current model's
-    ``axial_load``. Returns the effect's parameters and ``base.alpha``, keyed as the
+    ``axial_load`` (without one it traces them too, as ``axial_load.*`` keys). Returns the effect's parameters and ``base.alpha``, keyed as the
     candidate study's space."""
     feats, _ = _features(ref, lab)
     cm, em = ref.measured
@@ -147,6 +147,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     f = feats["f_theta"].to_numpy()
     engaged = th >= math.radians(ref.config.cap.engagement_angle_deg)
     out: dict[str, float] = {}
+    brought: dict[str, float] = {}  # start values of the effects the candidate brings along
     if name == "viscous_friction":
         cols, keys = [om], ["b_Nms_per_rad"]
     elif name == "coulomb_friction":
@@ -170,6 +171,8 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
             cols, keys = [], []
         else:
             cols, keys = [np.where(engaged, f0 + kk * x, 0.0)], ["mu_r_m"]
+            if not ax:  # the axial load comes with the friction (diagnose): its start too
+                brought = {"axial_load.preload_N": float(f0), "axial_load.stiffness_N_per_m": float(kk)}
     elif name == "engaged_viscous_friction":
         cols, keys = [np.where(engaged, om, 0.0)], ["b_Nms_per_rad"]
     elif name == "engaged_friction":
@@ -192,6 +195,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
         a, b = out.pop("_sin"), out.pop("_cos")
         out["amplitude_Nm"], out["phase_rad"] = math.hypot(a, b), math.atan2(b, a)
     guess = {f"{name}.{k}": v for k, v in out.items() if k != "alpha"}
+    guess.update(brought)
     guess["base.alpha"] = out["alpha"]
     return guess
 

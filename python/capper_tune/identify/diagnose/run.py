@@ -39,7 +39,7 @@ from capper_tune.identify.reference_check import reference_check, reference_chec
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name, write_text
 from capper_tune.publish import artifact_dir
-from capper_tune.twin.effects import EFFECTS, ready_candidates
+from capper_tune.twin.effects import EFFECTS, missing_requires
 from capper_tune.twin.sim import simulate
 
 __all__ = ["SINGLE_TEST_CANDIDATES", "diagnose_command", "run_diagnose"]
@@ -47,8 +47,11 @@ __all__ = ["SINGLE_TEST_CANDIDATES", "diagnose_command", "run_diagnose"]
 #: The single-test diagnose's default candidates: the library before the engaged-only
 #: forms (engaged_viscous_friction, engaged_friction, engagement_periodic_torque), which
 #: one test cannot tell from their always-on or contact-locked relatives; they are in the
-#: vocabulary and can be named with ``candidates``. ``top_load_friction`` is tried only
-#: once ``axial_load`` is in the model (its ``requires``).
+#: vocabulary and can be named with ``candidates``. An effect whose ``requires`` are not
+#: in the model yet is tried with them, fitted together and accepted together
+#: (``top_load_friction`` with ``axial_load``: the friction is what shows on the spindle,
+#: and the axial load alone cannot win a round on a campaign that has both; measured on
+#: the planted top load, seed 3: evidence -1.46 for axial_load alone).
 SINGLE_TEST_CANDIDATES = tuple(n for n in EFFECTS if n not in (
     "engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque"))
 
@@ -98,7 +101,7 @@ def run_diagnose(
     rounds = []
     made: list[Any] = []  # the candidate studies, in order, for their notes
     for rnd in range(1, max_effects + 1):
-        pool = ready_candidates([n for n in names if n not in accepted], current.effects)
+        pool = [n for n in names if n not in accepted and set(missing_requires(n, current.effects)) <= set(names)]
         if not pool:
             break
         # The round's baseline: the current model refitted with the same budget, so that a
@@ -125,7 +128,7 @@ def run_diagnose(
             ):
                 log("  data_driven_term          skipped: a named effect clears the threshold")
                 continue
-            eq = None
+            eq, brought = None, ()
             sname = check_study_name(f"diagnose-test-{test}-r{rnd}-{name}")
             if name == "data_driven_term":
                 coeffs, eq = data_driven_coeffs(ref, ref_res, lab)
@@ -136,16 +139,19 @@ def run_diagnose(
                 if name in ("angle_periodic_torque", "engagement_periodic_torque"):
                     harm = analysis["periodic_strength_by_harmonic"]
                     fixed = {"harmonic_per_rev": float(max(harm, key=harm.get))}
+                # the effects it requires that the model lacks come with it (from their "off")
+                brought = missing_requires(name, current.effects)
+                start = Model(dict(current.base), {**current.effects, **{r: {} for r in brought}})
                 guess = initial_guess(ref, ref_res, lab, name, fixed)
-                cand, ref_loss = fit_candidate(ref, current, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, guess=guess, progress=progress, studies=made)
+                cand, ref_loss = fit_candidate(ref, start, name, trials=trials, seed=seed, storage=storage, study_name=sname, fixed=fixed, guess=guess, progress=progress, studies=made)
             hm, _ = _losses(held, cand)
             h = heldout_loss(hm)
             b = _bic_of(cases, cand) - cur_bic  # relative to the current model for now
-            off = Model(dict(cand.base), {k: v for k, v in cand.effects.items() if k != name})
+            off = Model(dict(cand.base), {k: v for k, v in cand.effects.items() if k != name and k not in brought})
             h_off = heldout_loss(_losses(held, off)[0])
             if h_off < null_h:
                 null_h, null_bic, null_from = h_off, _bic_of(cases, off), f"{name} switched off"
-            results.append(CandidateResult(name, cand, ref_loss, h, 0.0, b, equation=eq))
+            results.append(CandidateResult(name, cand, ref_loss, h, 0.0, b, equation=eq, brought=brought))
             log(f"  {name:24s} held-out loss {h:.4g} (its base alone {h_off:.4g})")
         log(f"  null: {null_from}, held-out loss {null_h:.4g}")
         for r in results:
@@ -165,11 +171,12 @@ def run_diagnose(
         if not ok:
             log(f"  best candidate {best.name} does not clear the threshold (evidence >= {ACCEPT_EVIDENCE}, dBIC <= {ACCEPT_DBIC})")
             break
-        accepted.append(best.name)
+        accepted.extend([*best.brought, best.name])
         current = best.model
         cur_held = best.heldout_loss
         cur_bic = _bic_of(cases, current)
-        log(f"  accepted {best.name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in current.effects[best.name].items() if not isinstance(v, dict)))
+        for e in (*best.brought, best.name):
+            log(f"  accepted {e}: " + ", ".join(f"{k} = {v:.4g}" for k, v in current.effects[e].items() if not isinstance(v, dict)))
     if not accepted:
         log("no missing effect found")
         current = base_model  # nothing added: "after" is the base fit

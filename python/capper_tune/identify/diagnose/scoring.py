@@ -158,6 +158,8 @@ class CandidateResult:
     delta_bic: float
     accepted: bool = False
     equation: str | None = None
+    #: effects the candidate requires that the model lacked, fitted with it (accepted with it)
+    brought: tuple[str, ...] = ()
 
     def as_report(self) -> dict[str, Any]:
         d = {
@@ -172,6 +174,8 @@ class CandidateResult:
         }
         if self.equation:
             d["equation"] = self.equation
+        if self.brought:
+            d["with"] = {r: self.model.effects.get(r, {}) for r in self.brought}
         return d
 
 
