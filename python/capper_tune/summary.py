@@ -193,7 +193,8 @@ def diagnose_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
     doc.h("candidates (evidence: drop of the typical held-out loss against the round's null)")
     doc.table(["round", "effect", "accepted", "evidence", "dBIC", "held-out loss", "reference loss", "parameters"],
               [[c["round"], c["name"], c["accepted"], c["evidence"], c["delta_bic"], c["heldout_loss"], c["ref_loss"],
-                ", ".join(f"{k} = {fmt(v)}" for k, v in c["params"].items() if not isinstance(v, dict | list))]
+                ", ".join(f"{k} = {fmt(v)}" for k, v in [*((f"{e}.{k}", v) for e, ps in c.get("with", {}).items() for k, v in ps.items()),
+                                                     *c["params"].items()] if not isinstance(v, dict | list))]
                for c in rep.get("candidates", [])])
     fm = rep["final_model"]
     doc.h("final model")
