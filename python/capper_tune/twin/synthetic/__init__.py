@@ -74,6 +74,9 @@ Command line, for manual inspection::
 
     python -m capper_tune.twin.synthetic OUT_DIR --effect top_load_friction \
         --param stiffness_N_per_m=6e4 --param mu_r_m=2e-3 --seed 1
+
+(the top load's form before the split: it plants ``axial_load`` and its friction; see
+:func:`capper_tune.twin.effects.validate_effects`)
 """
 
 from __future__ import annotations
