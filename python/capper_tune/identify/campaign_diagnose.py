@@ -105,9 +105,9 @@ DEFAULT_CANDIDATES = (
 #: trials of the base fit; of a fit with effects: BASE + PER_DIM per effect parameter
 BASE_TRIALS = 30
 TRIALS_BASE = 14
-TRIALS_PER_DIM = 8
+TRIALS_PER_DIM = 6
 #: trials of a fold's refit (warm started): FOLD_BASE + FOLD_PER_DIM per effect parameter
-FOLD_BASE = 8
+FOLD_BASE = 6
 FOLD_PER_DIM = 4
 #: rounds of the greedy search, candidates cross-validated per round at most
 DEFAULT_ROUNDS = 2
@@ -398,40 +398,45 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     history: list[dict[str, Any]] = []
     pred, per_fold, fits = pred_base, folds_base, fits_base
     for rnd in range(rounds):
-        open_c = [c for c in cands if c not in model and all(r in model for r in _requires(c))]
+        # an effect whose requires the model lacks is tried with them (top_load_friction
+        # with axial_load); the requires alone are candidates of their own, so the effect
+        # must earn its parameters' penalty on top of them
+        open_c = [c for c in cands if c not in model]
         if not open_c:
             break
         screened = []
         for c in open_c:
-            fo = s.fit_full(model + [c], warm=_warm_points(full.shared, space_for(model + [c])), centers=centers)
-            p_new = _n_effect_dims(space_for([c]))
+            group = [r for r in _requires(c) if r not in model] + [c]
+            fo = s.fit_full(model + group, warm=_warm_points(full.shared, space_for(model + group)), centers=centers)
+            p_new = _n_effect_dims(space_for(group))
             dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)
-            row = {"round": rnd + 1, "effect": c, "value": fo.profile.value, "delta_bic": dbic, "identifiable": None,
-                   "params": {k.split(".", 1)[1]: v for k, v in fo.shared.items() if k.startswith(f"{c}.")},
+            row = {"round": rnd + 1, "effect": c, "with": group[:-1], "value": fo.profile.value, "delta_bic": dbic, "identifiable": None,
+                   "params": {k: v for k, v in fo.shared.items() if k.split(".", 1)[0] in group},
                    "alpha_mean": fo.profile.mean, "alpha_sd": fo.profile.sd, "heldout_loss": None, "accepted": False}
-            screened.append((dbic, c, fo, row))
+            screened.append((dbic, group, fo, row))
             history.append(row)
-            log(f"round {rnd + 1}: {c}: Delta BIC {dbic:+.2f}, params " + ", ".join(f"{k} = {v:.4g}" for k, v in row["params"].items()))
+            log(f"round {rnd + 1}: {'+'.join(group)}: Delta BIC {dbic:+.2f}, params " + ", ".join(f"{k} = {v:.4g}" for k, v in row["params"].items()))
         screened.sort(key=lambda x: x[0])
         accepted = None
-        for _dbic, c, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
-            p_c, f_c, fits_c = s.cv(model + [c], fo)
+        for _dbic, group, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
+            c = group[-1]
+            p_c, f_c, fits_c = s.cv(model + group, fo)
             h = s.heldout(p_c)
-            unc = Jackknife.of(fo, fits_c, space_for(model + [c])).intervals(space_for(model + [c]))
-            row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.startswith(f"{c}."))
-            row["intervals"] = {k.split(".", 1)[1]: [u["lo95"], u["hi95"]] for k, u in unc.items() if k.startswith(f"{c}.")}
+            unc = Jackknife.of(fo, fits_c, space_for(model + group)).intervals(space_for(model + group))
+            row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.split(".", 1)[0] in group)
+            row["intervals"] = {k: [u["lo95"], u["hi95"]] for k, u in unc.items() if k.split(".", 1)[0] in group}
             row["heldout_loss"] = h
             ok = h < cur_cv and row["identifiable"]
             log(f"round {rnd + 1}: {c}: typical held-out loss {h:.4g} against {cur_cv:.4g}"
                 + ("" if row["identifiable"] else ", not identifiable") + ": " + ("accepted" if ok else "rejected"))
             if ok:
                 row["accepted"] = True
-                accepted = (c, fo, p_c, f_c, fits_c, h)
+                accepted = (group, fo, p_c, f_c, fits_c, h)
                 break
         if accepted is None:
             break
-        c, full, pred, per_fold, fits, cur_cv = accepted
-        model.append(c)
+        group, full, pred, per_fold, fits, cur_cv = accepted
+        model.extend(group)
         kappa = dispersion(full.profile.loss, len(full.shared), terms=5)
         centers = list(full.profile.alpha)
         cur_value = full.profile.value
@@ -541,7 +546,7 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
     print("candidates (Delta BIC over all tests; held-out loss where cross-validated):")
     for r in rep["candidates"]:
         h = "" if r["heldout_loss"] is None else f", held-out {r['heldout_loss']:.4g}"
-        print(f"  round {r['round']}: {r['effect']:28s} Delta BIC {r['delta_bic']:+9.2f}{h}{', not identifiable' if r['identifiable'] is False else ''}"
+        print(f"  round {r['round']}: {'+'.join([*r['with'], r['effect']]):28s} Delta BIC {r['delta_bic']:+9.2f}{h}{', not identifiable' if r['identifiable'] is False else ''}"
               f"{'  ACCEPTED' if r['accepted'] else ''}")
     print("accepted: " + (", ".join(rep["accepted"]) or "nothing"))
     for k, u in rep["uncertainty"].items():
