@@ -26,8 +26,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    (:func:`diagnose_loss`).
 3. **Acceptance by cross-validation over tests**: the candidates with Delta BIC < 0, best
    first (at most :data:`CV_TRIES` a round), are refitted in K folds by test, each fold
-   without its own tests (warm started from the full fit, local alpha grids around the
-   training tests' alpha_i). Each held-out test is predicted at its fold's alpha_mean,
+   without its own tests (started from the model's fit of the same fold, never from the
+   full fit; local alpha grids around the training tests' alpha_i). Each held-out test is predicted at its fold's alpha_mean,
    never its own alpha_i. A candidate is accepted when its typical held-out loss is lower
    than the model's, and every one of its parameters is identifiable.
 4. **Uncertainty of every parameter**: a delete-a-fold jackknife over tests. The K fold
@@ -35,9 +35,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    tests; var = (K - 1) / K sum (theta_k - mean)^2, the 95 % interval theta_hat +-
    t(0.975, K - 1) sd (log parameters on their log), and the correlation matrix from the
    same covariance. A parameter whose interval reaches its search bound (within 2 % of the
-   range) is not identifiable, and its effect is not accepted on its strength. The fold
-   refits are warm started at the full fit's optimum with a small budget, so the spread
-   can be too small when a fold's optimum lies far away.
+   range) is not identifiable, and its effect is not accepted on its strength. The spread
+   holds the optimiser's own scatter too (each fold is a search of a few dozen trials).
 5. **The predictions with intervals**: each held-out test's 90 % interval of the final
    wrap angle and the closure time is the 5-95 % range of :data:`N_DRAWS` Monte Carlo
    runs drawing alpha from its fold's population N(alpha_mean, alpha_sd) and the shared
@@ -106,9 +105,10 @@ DEFAULT_CANDIDATES = (
 BASE_TRIALS = 30
 TRIALS_BASE = 14
 TRIALS_PER_DIM = 6
-#: trials of a fold's refit (warm started): FOLD_BASE + FOLD_PER_DIM per effect parameter
-FOLD_BASE = 6
-FOLD_PER_DIM = 4
+#: trials of a base model's fold (Sobol stage FOLD_EXPLORE, then Nelder-Mead); a fold of a
+#: model with effects has the full fit's budget
+FOLD_BASE = 20
+FOLD_EXPLORE = 8
 #: rounds of the greedy search, candidates cross-validated per round at most
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
@@ -299,8 +299,8 @@ class _Search:
 
     def _budget(self, space: Mapping[str, Any], fold: bool = False) -> int:
         d = _n_effect_dims(space)
-        if fold:
-            return FOLD_BASE + FOLD_PER_DIM * d
+        if fold and d == 0:
+            return self.trials if self.trials is not None else FOLD_BASE
         base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE)
         return base + TRIALS_PER_DIM * d
 
@@ -314,9 +314,17 @@ class _Search:
                             progress=self.progress, desc=f"fit {'+'.join(model) or 'base'}", space=space, warm=warm, centers=centers,
                             explore=4 if warm else None, kind="diagnose-tests", vert=True)
 
-    def cv(self, model: Sequence[str], full: FitOutcome) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
-        """K-fold predictions of ``model`` at each fold's alpha_mean, warm started from its
-        full fit; also the per-fold rows and the fold fits."""
+    def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None
+           ) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
+        """K-fold predictions of ``model`` at each fold's alpha_mean; also the per-fold rows
+        and the fold fits.
+
+        Each fold is a fit of its own without its tests, never started from the full fit
+        (whose optimum has seen them): the base model's folds from a Sobol stage, a model
+        with new effects from the previous model's fit of the same fold (``prev``) with
+        the new parameters at the warm points of :func:`_warm_points`, the budget of the
+        full fit. Only the alpha grid's centres come from the full fit (where each test's
+        alpha is looked for; the profile extends past a grid's edge)."""
         space = space_for(model)
         alpha_of = {c.test: float(a) for c, a in zip(self.cases, full.profile.alpha, strict=True)}
         pred: dict[int, dict[str, Any]] = {}
@@ -325,10 +333,12 @@ class _Search:
         for k in range(self.folds):
             train = [c for c in self.cases if self.fold_of[c.test] != k]
             held = [c for c in self.cases if self.fold_of[c.test] == k]
+            warm = _warm_points(prev[k].shared, space) if prev is not None else []
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
-                              space=space, warm=[full.shared], centers=[alpha_of[c.test] for c in train], explore=1, kind="diagnose-tests", vert=True)
+                              space=space, warm=warm, centers=[alpha_of[c.test] for c in train], explore=4 if warm else FOLD_EXPLORE,
+                              kind="diagnose-tests", vert=True)
             held_s = _with_settings(held, fo.settings)
             res = _full_runs(held_s, [_changes(fo.shared, fo.profile.mean) for _ in held_s], self.fidelity)
             for c, r in zip(held, res, strict=True):
@@ -420,7 +430,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         accepted = None
         for _dbic, group, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
             c = group[-1]
-            p_c, f_c, fits_c = s.cv(model + group, fo)
+            p_c, f_c, fits_c = s.cv(model + group, fo, prev=fits)
             h = s.heldout(p_c)
             unc = Jackknife.of(fo, fits_c, space_for(model + group)).intervals(space_for(model + group))
             row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.split(".", 1)[0] in group)
