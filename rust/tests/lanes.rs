@@ -236,8 +236,9 @@ fn assert_same(
 
 /// A mixed averaged batch: different slowing torques and alphas (different stop times),
 /// early ends at different times, a drive switch-off, engagement angles (the engagement
-/// path), an effect and a speed disturbance (which run alone), a shorter run, a run that
-/// fails its checks and one that diverges.
+/// path), an effect (which runs alone), speed disturbances (in time, alone in its key;
+/// per revolution, as the lab's, with early ends and a switch-off, in lockstep), a shorter
+/// run, a run that fails its checks and one that diverges.
 fn mixed_averaged() -> Vec<RunInputs> {
     let mut runs = Vec::new();
     for i in 0..11 {
@@ -270,6 +271,25 @@ fn mixed_averaged() -> Vec<RunInputs> {
             ("speed_dist_freq", 30.0),
         ])),
     );
+    for (j, extra) in [
+        vec![("end_after_stop_s", 0.04)],
+        vec![("stall_release", 0.05)],
+        vec![("end_after_stop_s", 0.05), ("theta_eng", 0.3)],
+        vec![],
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let mut over = vec![
+            ("dt", 5e-5),
+            ("speed_dist_amp", 1.2 - 0.2 * j as f64),
+            ("speed_dist_per_rev", 2.0),
+            ("speed_dist_phase", 0.01 * j as f64),
+            ("alpha", 0.9 + 0.1 * j as f64),
+        ];
+        over.extend(extra);
+        runs.push(inputs(params(&over)));
+    }
     let mut bad = params(&[("dt", 5e-5)]);
     bad.rot_j_motor = -1.0;
     runs.insert(8, inputs(bad));
@@ -378,7 +398,26 @@ fn switching_mixed_batch_is_bit_identical_in_any_lanes() {
 #[test]
 fn overrides_in_lanes_are_the_scalar_summaries() {
     // Draws of two recipes (groups that fork at contact) and runs of their own.
-    let base = inputs(params(&[("dt", 5e-5), ("end_after_stop_s", 0.04)]));
+    overrides_are_the_scalar_summaries(inputs(params(&[
+        ("dt", 5e-5),
+        ("end_after_stop_s", 0.04),
+    ])));
+}
+
+#[test]
+fn overrides_with_a_speed_disturbance_in_lanes_are_the_scalar_summaries() {
+    // The sweep's case: the lab's measured speed-sensor disturbance (per revolution) on
+    // every run, forks at contact, lanes after them, early ends.
+    overrides_are_the_scalar_summaries(inputs(params(&[
+        ("dt", 5e-5),
+        ("end_after_stop_s", 0.04),
+        ("speed_dist_amp", 1.2),
+        ("speed_dist_per_rev", 2.0),
+        ("speed_dist_phase", 0.011),
+    ])));
+}
+
+fn overrides_are_the_scalar_summaries(base: RunInputs) {
     let names = ["alpha", "theta_eng", "T_slow", "end_after_stop_s"];
     let mut values = Vec::new();
     for i in 0..23 {

@@ -180,7 +180,7 @@ pub fn simulate_group_lanes(
             Err(_) => return alone(),
         }
     }
-    let eng = super::lanes::lane_key(&inputs[0]).is_some_and(|k| k.0);
+    let switches = super::lanes::lane_key(&inputs[0]).map_or((false, false), |k| (k.0, k.1));
     match fidelity {
         Fidelity::Averaged => {
             let ls: Option<Vec<LagLoop>> = prepared
@@ -192,7 +192,7 @@ pub fn simulate_group_lanes(
                 .collect();
             match ls {
                 Some(ls) => lanes_from_fork::<super::lanes::LagLanes<_>>(
-                    inputs, &prepared, ls, eng, force_base,
+                    inputs, &prepared, ls, switches, force_base,
                 )
                 .unwrap_or_else(alone),
                 None => alone(),
@@ -208,7 +208,7 @@ pub fn simulate_group_lanes(
                 .collect();
             match ls {
                 Some(ls) => lanes_from_fork::<super::lanes::HystLanes<_>>(
-                    inputs, &prepared, ls, eng, force_base,
+                    inputs, &prepared, ls, switches, force_base,
                 )
                 .unwrap_or_else(alone),
                 None => alone(),
@@ -223,7 +223,7 @@ fn lanes_from_fork<L>(
     inputs: &[RunInputs],
     prepared: &[(CamProfile, Characteristic, Loop)],
     loops: Vec<L::Scalar>,
-    eng: bool,
+    switches: (bool, bool),
     force_base: bool,
 ) -> Option<Vec<CoreResult<SimOutput>>>
 where
@@ -250,7 +250,7 @@ where
                         cl: loops[i].clone(),
                     })
                     .collect();
-                super::lanes::kernel::<L>(runs, Some(&f), eng, force_base)
+                super::lanes::kernel::<L>(runs, Some(&f), switches, force_base)
             })
             .collect(),
     )

@@ -11,9 +11,10 @@
 //! `T = f64`).
 //!
 //! Covered: both fidelities, the plain and the engagement-angle resistant-torque paths,
-//! the drive switch-off, the early end, resuming from a shared fork. Runs with an effect
-//! of the library, a torque-constant scale or a speed-sensor disturbance run alone
-//! ([`lane_key`] is `None`).
+//! the drive switch-off, the early end, resuming from a shared fork, the speed-sensor
+//! disturbance (its sine per lane, the same libm call, kept while its argument repeats
+//! bit for bit as the scalar loop keeps it). Runs with an effect of the library or a
+//! torque-constant scale run alone ([`lane_key`] is `None`).
 
 use super::current::{lag_coeff, motor_params, HysteresisLoop, LagLoop};
 use super::events::{first_step_at, NEVER};
@@ -26,30 +27,33 @@ use crate::control::{PiController, PiPair};
 use crate::effects::Effects;
 use crate::error::{CoreError, CoreResult};
 use crate::pmsm::{DqLanes, TorquePair};
+use crate::params::Params;
 use crate::tables::{CamProfile, Characteristic};
 use crate::transforms::{clamp, park_matrix, rotate_small, Lane};
 use nalgebra::{Scalar, SimdBool, SimdRealField, SimdValue, Vector2, Vector3};
+use std::f64::consts::TAU;
 use std::time::Instant;
 
 /// The scalar of the lockstep step: f64 lanes with IEEE-exact lane-wise arithmetic.
 pub(crate) trait Real: SimdRealField<Element = f64> + Scalar + Lane + Copy {}
 impl<T: SimdRealField<Element = f64> + Scalar + Lane + Copy> Real for T {}
 
-/// What runs must share to run in lockstep: the fidelity's loop kind, the torque path
-/// (`true`: the engagement angle), the step and the output interval. `None`: the run
-/// runs alone (an effect, a torque-constant scale or a speed disturbance).
-pub(crate) fn lane_key(inp: &RunInputs) -> Option<(bool, u64, u64)> {
+/// What runs must share to run in lockstep: the torque path (`eng`: the engagement
+/// angle), whether the speed-sensor disturbance is on (`dist`), the step and the output
+/// interval. `None`: the run runs alone (an effect or a torque-constant scale).
+pub(crate) type LaneKey = (bool, bool, u64, u64);
+
+/// The [`LaneKey`] of a run, if it can run in lockstep.
+pub(crate) fn lane_key(inp: &RunInputs) -> Option<LaneKey> {
     let p = &inp.params;
-    if p.speed_dist_amp != 0.0 {
-        return None;
-    }
+    let dist = p.speed_dist_amp != 0.0;
     let eng = match torque_path(p, &Effects::new(p, &inp.dd_coeffs)) {
         TorquePath::Plain => false,
         TorquePath::Engagement => true,
         TorquePath::General => return None,
     };
     let out_every = ((p.out_dt / p.dt).round() as usize).max(1) as u64;
-    Some((eng, p.dt.to_bits(), out_every))
+    Some((eng, dist, p.dt.to_bits(), out_every))
 }
 
 /// A SIMD value whose lane i is `f(i)` for i < n (lanes from n on repeat lane n - 1).
@@ -406,7 +410,7 @@ struct LaneCtl<'a> {
 /// [`lane_key`]. A run's `wall_time_s` is the group's time loop divided among its runs
 /// (plus the shared steps of a fork).
 #[inline(always)]
-pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
+pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
@@ -519,6 +523,15 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         }
     });
     let neg_ramp = -ramp;
+    // The speed-sensor disturbance amp sin(TAU f t + per_rev theta + phase), per lane, in
+    // the scalar loop's operations: (TAU f) t + per_rev theta, + phase.
+    let dist_w = g(&|inp| TAU * inp.params.speed_dist_freq);
+    let dist_pr = g(&|inp| inp.params.speed_dist_per_rev);
+    let dist_ph = g(&|inp| inp.params.speed_dist_phase);
+    let dist_amp = g(&|inp| inp.params.speed_dist_amp);
+    // The last argument's bits and its disturbance per lane (see the scalar loop).
+    let mut dist_bits = vec![f64::NAN.to_bits(); nl];
+    let mut dist_val = T::zero();
     let charac = CharLanes::<T>::shared(&ctl.iter().map(|c| c.charac).collect::<Vec<_>>());
     let tq_c1: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].c_1.0[x]));
     let tq_lambda: [T; 2] = [0, 1].map(|x| gather(nl, |i| torques[i].lambda.0[x]));
@@ -605,6 +618,8 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         ]
         .map(<T as SimdValue>::splat);
         until_out = f.until_out;
+        dist_bits.fill(f.dist_last.0);
+        dist_val = <T as SimdValue>::splat(f.dist_last.1);
     } else {
         cl = L::gather(&loops);
         // The first row (k = 0) shows the initial state.
@@ -631,7 +646,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
                 1.0,
                 &s0.map(|x| x / 1.0),
                 [0.0, th_v],
-                [0.0, 0.0],
+                [0.0, 0.0, measured_speed::<DIST>(&c.inp.params, 0.0, 0.0, 0.0)],
                 [v.s_screw, y0, 0.0, 0.0],
             );
             push_row(c, &row, 0.0);
@@ -817,7 +832,20 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
         let om_e_ref_v = vax.omega_e_ref(y_ref, th[1]);
 
         // --- speed PIs -> i_q references; a switched-off spindle drive has none ---
-        let iq_ref_r = pi_r.update(pp_r * (om_ref - om[0]), dtt);
+        let om_meas = if DIST {
+            let arg = dist_w * <T as SimdValue>::splat(k as f64 * dt) + dist_pr * th[0] + dist_ph;
+            for (i, last) in dist_bits.iter_mut().enumerate() {
+                let a = arg.extract(i);
+                if a.to_bits() != *last {
+                    *last = a.to_bits();
+                    dist_val.replace(i, dist_amp.extract(i) * a.sin());
+                }
+            }
+            om[0] + dist_val
+        } else {
+            om[0]
+        };
+        let iq_ref_r = pi_r.update(pp_r * (om_ref - om_meas), dtt);
         let iq_ref_v = pi_v.update(om_e_ref_v - vax.pole_pairs * om[1], dtt);
         let rel = on(f_released);
         pi_r.integ = zero.select(rel, pi_r.integ);
@@ -939,7 +967,16 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
                     out_every as f64,
                     &s,
                     [th[0].extract(i), th[1].extract(i)],
-                    [om[0].extract(i), om[1].extract(i)],
+                    [
+                        om[0].extract(i),
+                        om[1].extract(i),
+                        measured_speed::<DIST>(
+                            &c.inp.params,
+                            t,
+                            th[0].extract(i),
+                            om[0].extract(i),
+                        ),
+                    ],
                     [vaxes[i].s_screw, y_ref.extract(i), wrap, om_ref.extract(i)],
                 );
                 if !push_row(c, &row, t) {
@@ -952,7 +989,13 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
                         c.toggles = cl.toggles(i);
                         continue;
                     }
-                    if c.k_end == NEVER && c.next_event == NEVER && lane_bits!(i) == c.settled_from
+                    // A disturbance that reads the time keeps the lane moving until the
+                    // drive is off (as in the scalar loop).
+                    let dist_in_time = DIST && c.inp.params.speed_dist_freq != 0.0;
+                    if c.k_end == NEVER
+                        && c.next_event == NEVER
+                        && (!dist_in_time || c.released)
+                        && lane_bits!(i) == c.settled_from
                     {
                         let k_e = k.saturating_add(c.early_steps);
                         c.k_end = k_e
@@ -1036,14 +1079,15 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool>(
 
 /// One output row of a lane, as the scalar loop's `emit` builds it. `m`: the channel
 /// means, each sum divided by `n_avg` (est rot, est vert, shaft, load, i_q ref rot/vert,
-/// i_q rot/vert, i_d rot); `geo`: [s_screw, y_ref, wrap angle, om_ref].
+/// i_q rot/vert, i_d rot); `om`: [rot, vert, the rotational speed sensor's reading];
+/// `geo`: [s_screw, y_ref, wrap angle, om_ref].
 #[inline(always)]
 fn row_of(
     t: f64,
     n_avg: f64,
     m: &[f64; 9],
     th: [f64; 2],
-    om: [f64; 2],
+    om: [f64; 3],
     geo: [f64; 4],
 ) -> [f64; N_OUT] {
     let [s_screw, y_ref, wrap, om_ref] = geo;
@@ -1054,7 +1098,7 @@ fn row_of(
         s_screw * om[1],
         th[0],
         om[0],
-        om[0] + 0.0,
+        om[2],
         wrap,
         m[0],
         m[2],
@@ -1068,6 +1112,18 @@ fn row_of(
         0.0 / n_avg,
         m[8],
     ]
+}
+
+/// The speed sensor's reading at time `t` of a head at angle `th` and speed `om`, as the
+/// scalar loop's row computes it (with its disturbance, or `om + 0`).
+#[inline(always)]
+fn measured_speed<const DIST: bool>(p: &Params, t: f64, th: f64, om: f64) -> f64 {
+    if DIST {
+        let arg = TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th + p.speed_dist_phase;
+        om + p.speed_dist_amp * arg.sin()
+    } else {
+        om + 0.0
+    }
 }
 
 /// Checks a row and stores it; false (the lane ended with its error) if it diverged.
@@ -1130,46 +1186,49 @@ fn has_avx2_fma() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
-unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool>(
+unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG>(runs, resume)
+    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
 }
 
 /// The kernel for the baseline instruction set (SSE2 on x86-64).
 #[inline(never)]
-fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool>(
+fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG>(runs, resume)
+    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
 }
 
-/// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU).
+/// `f::<.., ENG, DIST>(args)` for the run-time switches `(eng, dist)`.
+macro_rules! by_switches {
+    ($eng:expr, $dist:expr, $f:ident::<$($g:ty),*>($($a:expr),*)) => {
+        match ($eng, $dist) {
+            (false, false) => $f::<$($g,)* false, false>($($a),*),
+            (false, true) => $f::<$($g,)* false, true>($($a),*),
+            (true, false) => $f::<$($g,)* true, false>($($a),*),
+            (true, true) => $f::<$($g,)* true, true>($($a),*),
+        }
+    };
+}
+
+/// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU),
+/// for the runs' [`LaneKey`] switches `eng` and `dist`.
 pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
-    eng: bool,
+    (eng, dist): (bool, bool),
     force_base: bool,
 ) -> Vec<CoreResult<SimOutput>> {
     #[cfg(target_arch = "x86_64")]
     if !force_base && has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
-        return unsafe {
-            if eng {
-                kernel_avx2::<L, true>(runs, resume)
-            } else {
-                kernel_avx2::<L, false>(runs, resume)
-            }
-        };
+        return unsafe { by_switches!(eng, dist, kernel_avx2::<L>(runs, resume)) };
     }
     let _ = force_base;
-    if eng {
-        kernel_base::<L, true>(runs, resume)
-    } else {
-        kernel_base::<L, false>(runs, resume)
-    }
+    by_switches!(eng, dist, kernel_base::<L>(runs, resume))
 }
 
 /// Runs up to [`LANES`] inputs that share a [`lane_key`] in lockstep, each result exactly
@@ -1212,7 +1271,7 @@ pub fn simulate_lanes(
                         Loop::Hysteresis(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<LagLanes<LaneF64>>(runs, None, key.0, force_base)
+                kernel::<LagLanes<LaneF64>>(runs, None, (key.0, key.1), force_base)
             }
             Fidelity::Switching => {
                 let runs = prepared
@@ -1227,7 +1286,7 @@ pub fn simulate_lanes(
                         Loop::Lag(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<HystLanes<LaneF64>>(runs, None, key.0, force_base)
+                kernel::<HystLanes<LaneF64>>(runs, None, (key.0, key.1), force_base)
             }
         };
         for (i, r) in idx.into_iter().zip(results) {
@@ -1249,43 +1308,25 @@ pub fn simulate_generic_f64(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<S
     };
     let (cam, charac, l) = prepare(inp, fidelity)?;
     let (cam, charac) = (&cam, &charac);
-    let mut out = match (l, key.0) {
-        (Loop::Lag(cl), false) => run_lanes::<f64, LagLanes<f64>, false>(
-            vec![LaneRun {
+    let mut out = match l {
+        Loop::Lag(cl) => {
+            let runs = vec![LaneRun {
                 inp,
                 cam,
                 charac,
                 cl,
-            }],
-            None,
-        ),
-        (Loop::Lag(cl), true) => run_lanes::<f64, LagLanes<f64>, true>(
-            vec![LaneRun {
-                inp,
-                cam,
-                charac,
-                cl,
-            }],
-            None,
-        ),
-        (Loop::Hysteresis(cl), false) => run_lanes::<f64, HystLanes<f64>, false>(
-            vec![LaneRun {
+            }];
+            by_switches!(key.0, key.1, run_lanes::<f64, LagLanes<f64>>(runs, None))
+        }
+        Loop::Hysteresis(cl) => {
+            let runs = vec![LaneRun {
                 inp,
                 cam,
                 charac,
                 cl: *cl,
-            }],
-            None,
-        ),
-        (Loop::Hysteresis(cl), true) => run_lanes::<f64, HystLanes<f64>, true>(
-            vec![LaneRun {
-                inp,
-                cam,
-                charac,
-                cl: *cl,
-            }],
-            None,
-        ),
+            }];
+            by_switches!(key.0, key.1, run_lanes::<f64, HystLanes<f64>>(runs, None))
+        }
     };
     out.pop().unwrap_or_else(|| simulate(inp, fidelity))
 }
@@ -1295,7 +1336,7 @@ pub fn simulate_generic_f64(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<S
 /// indices.
 pub(crate) fn lane_chunks(inputs: &[&RunInputs], lanes: usize) -> Vec<Vec<usize>> {
     let mut items = Vec::new();
-    let mut open: Vec<((bool, u64, u64), Vec<usize>)> = Vec::new();
+    let mut open: Vec<(LaneKey, Vec<usize>)> = Vec::new();
     for (i, inp) in inputs.iter().enumerate() {
         match lane_key(inp).filter(|_| lanes > 1) {
             None => items.push(vec![i]),
