@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
@@ -127,6 +128,29 @@ def _constraints(t: optuna.trial.FrozenTrial) -> list[float]:
     return [float(t.user_attrs.get("window_violation", 1.0))]
 
 
+def _one_blas_thread(f: Callable[..., Any]) -> Callable[..., Any]:
+    """``f`` with BLAS held to one thread (threadpoolctl, when installed).
+
+    On a 2-core machine OpenBLAS's idle worker threads spin after each BLAS call and take
+    a core from the twin lookup and the core's threads: measured on ``sweep --runs 500
+    --samples 8``, the twin lookup took 2.5 s with one BLAS thread and 6.5 s without
+    (40-50 % of a batch's samples in ``blas_thread_server``). The sweep's runs, parquet
+    and report are the same bit for bit either way (the twin's checkpoint key too).
+    """
+
+    @functools.wraps(f)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:  # a transitive dependency (scikit-learn's); without it, as before
+            return f(*args, **kwargs)
+        with threadpool_limits(limits=1, user_api="blas"):
+            return f(*args, **kwargs)
+
+    return wrapped
+
+
+@_one_blas_thread
 def run_sweep(
     spec: SweepSpec,
     lab: Lab,
