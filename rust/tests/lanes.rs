@@ -398,10 +398,7 @@ fn switching_mixed_batch_is_bit_identical_in_any_lanes() {
 #[test]
 fn overrides_in_lanes_are_the_scalar_summaries() {
     // Draws of two recipes (groups that fork at contact) and runs of their own.
-    overrides_are_the_scalar_summaries(inputs(params(&[
-        ("dt", 5e-5),
-        ("end_after_stop_s", 0.04),
-    ])));
+    overrides_are_the_scalar_summaries(inputs(params(&[("dt", 5e-5), ("end_after_stop_s", 0.04)])));
 }
 
 #[test]

@@ -26,8 +26,8 @@ use super::{prepare, simulate, Fidelity, Loop, RunInputs, SimOutput, Summary, N_
 use crate::control::{PiController, PiPair};
 use crate::effects::Effects;
 use crate::error::{CoreError, CoreResult};
-use crate::pmsm::{DqLanes, TorquePair};
 use crate::params::Params;
+use crate::pmsm::{DqLanes, TorquePair};
 use crate::tables::{CamProfile, Characteristic};
 use crate::transforms::{clamp, park_matrix, rotate_small, Lane};
 use nalgebra::{Scalar, SimdBool, SimdRealField, SimdValue, Vector2, Vector3};
@@ -493,7 +493,9 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
             steps_done: n,
             i_runaway: 50.0 * p.rot_i_lim.max(p.vert_i_lim),
             om_runaway: 100.0 * p.omega_head + 1000.0,
-            data: vec![0.0; n_rows * N_OUT],
+            // Filled row by row (rows a run does not reach stay unallocated: an early end
+            // touches only the pages of its rows).
+            data: Vec::with_capacity(n_rows * N_OUT),
             rows_done: 0,
             done: err.is_some(),
             toggles: [0, 0],
@@ -572,8 +574,8 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
     let mut wall_before = 0.0;
     if let Some(f) = resume {
         for c in ctl.iter_mut() {
-            let keep = (f.rows * N_OUT).min(c.data.len());
-            c.data[..keep].copy_from_slice(&f.data[..keep]);
+            let keep = (f.rows * N_OUT).min(c.n_rows * N_OUT);
+            c.data.extend_from_slice(&f.data[..keep]);
             c.rows_done = f.rows;
             (c.t_trigger, c.t_slowing, c.tq_at_trigger) =
                 (f.t_trigger, f.t_slowing, f.tq_at_trigger);
@@ -646,7 +648,11 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                 1.0,
                 &s0.map(|x| x / 1.0),
                 [0.0, th_v],
-                [0.0, 0.0, measured_speed::<DIST>(&c.inp.params, 0.0, 0.0, 0.0)],
+                [
+                    0.0,
+                    0.0,
+                    measured_speed::<DIST>(&c.inp.params, 0.0, 0.0, 0.0),
+                ],
                 [v.s_screw, y0, 0.0, 0.0],
             );
             push_row(c, &row, 0.0);
@@ -1039,12 +1045,12 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
             let p = &c.inp.params;
             let mut data = c.data;
             let n_rows = if c.steps_done < c.n {
-                let rows = (c.steps_done / out_every_k) as usize + 1;
-                data.truncate(rows * N_OUT);
-                rows
+                (c.steps_done / out_every_k) as usize + 1
             } else {
                 c.n_rows
             };
+            // As many rows as the run has; any it did not write are zeros.
+            data.resize(n_rows * N_OUT, 0.0);
             let toggles = c.toggles;
             let mut out = SimOutput {
                 n_rows,
@@ -1135,9 +1141,8 @@ fn push_row(c: &mut LaneCtl, row: &[f64; N_OUT], t: f64) -> bool {
             return false;
         }
     }
-    let at = c.rows_done * N_OUT;
-    if at + N_OUT <= c.data.len() {
-        c.data[at..at + N_OUT].copy_from_slice(row);
+    if c.data.len() + N_OUT <= c.n_rows * N_OUT {
+        c.data.extend_from_slice(row);
     }
     c.rows_done += 1;
     true

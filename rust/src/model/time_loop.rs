@@ -248,7 +248,9 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
     let mut settled_from = [0u64; 7];
     let mut steps_done = n;
 
-    let mut data = vec![0.0; n_rows * N_OUT];
+    // Filled row by row: the pages of rows a run does not reach (an early end, a fork)
+    // are never touched.
+    let mut data = Vec::with_capacity(n_rows * N_OUT);
     let mut until_out = out_every;
     // Vertical reference y_ref(Omega t) [m] of the steps ahead.
     let mut y_ref_blk = [0.0f64; REF_BLOCK];
@@ -258,8 +260,8 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
     let mut wall_before = 0.0;
     let mut acc_resumed = None;
     if let Some(f) = resume {
-        let keep = (f.rows * N_OUT).min(data.len());
-        data[..keep].copy_from_slice(&f.data[..keep]);
+        let keep = (f.rows * N_OUT).min(n_rows * N_OUT);
+        data.extend_from_slice(&f.data[..keep]);
         (k_start, rows_before, wall_before) = (f.k + 1, f.rows, f.wall_s);
         (th, om, th_at_contact, om_ref, tq_f1, tq_f2) =
             (f.th, f.om, f.th_at_contact, f.om_ref, f.tq_f1, f.tq_f2);
@@ -287,10 +289,6 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
     } else {
         NEVER
     };
-    let mut rows = data.chunks_exact_mut(N_OUT);
-    if rows_before > 0 {
-        rows.nth(rows_before - 1);
-    }
     // The first row (k = 0) shows the initial state.
     let mut acc = ChannelSums::new([
         Pair::new(0.0, kt_v * g_hold),
@@ -335,8 +333,8 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
         if !row_ok(&row, om_runaway, i_runaway) {
             check_row(&row, t, om_runaway, i_runaway)?;
         }
-        if let Some(dst) = rows.next() {
-            dst.copy_from_slice(&row);
+        if data.len() < n_rows * N_OUT {
+            data.extend_from_slice(&row);
         }
         Ok::<(), CoreError>(())
     };
@@ -632,12 +630,12 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
     }
     // An early end keeps the rows up to its last one.
     let n_rows = if steps_done < n {
-        let rows = (steps_done / out_every_k) as usize + 1;
-        data.truncate(rows * N_OUT);
-        rows
+        (steps_done / out_every_k) as usize + 1
     } else {
         n_rows
     };
+    // As many rows as the run has; any it did not write are zeros.
+    data.resize(n_rows * N_OUT, 0.0);
 
     let toggles = cl.toggles();
     let mut out = SimOutput {
