@@ -840,11 +840,17 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
         // --- speed PIs -> i_q references; a switched-off spindle drive has none ---
         let om_meas = if DIST {
             let arg = dist_w * <T as SimdValue>::splat(k as f64 * dt) + dist_pr * th[0] + dist_ph;
+            // One sine per new argument: lanes from one fork share the head angle until
+            // they engage, so a lane takes the sine of the lane before when the bits match.
+            let mut shared = (f64::NAN.to_bits(), 0.0f64);
             for (i, last) in dist_bits.iter_mut().enumerate() {
                 let a = arg.extract(i);
                 if a.to_bits() != *last {
                     *last = a.to_bits();
-                    dist_val.replace(i, dist_amp.extract(i) * a.sin());
+                    if a.to_bits() != shared.0 {
+                        shared = (a.to_bits(), a.sin());
+                    }
+                    dist_val.replace(i, dist_amp.extract(i) * shared.1);
                 }
             }
             om[0] + dist_val
@@ -976,12 +982,21 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                     [
                         om[0].extract(i),
                         om[1].extract(i),
-                        measured_speed::<DIST>(
-                            &c.inp.params,
-                            t,
-                            th[0].extract(i),
-                            om[0].extract(i),
-                        ),
+                        if DIST {
+                            // The scalar row's (TAU f) t + per_rev theta + phase. Its sine
+                            // goes into the step's cache: without a time term the next
+                            // step's argument is this one.
+                            let a = dist_w.extract(i) * t
+                                + dist_pr.extract(i) * th[0].extract(i)
+                                + dist_ph.extract(i);
+                            if a.to_bits() != dist_bits[i] {
+                                dist_bits[i] = a.to_bits();
+                                dist_val.replace(i, dist_amp.extract(i) * a.sin());
+                            }
+                            om[0].extract(i) + dist_val.extract(i)
+                        } else {
+                            om[0].extract(i) + 0.0
+                        },
                     ],
                     [vaxes[i].s_screw, y_ref.extract(i), wrap, om_ref.extract(i)],
                 );
