@@ -32,9 +32,8 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see bench_core.py
 
-import numpy as np  # noqa: E402
-
 import capper_tune as ct  # noqa: E402
+import numpy as np  # noqa: E402
 from capper_tune import _core  # noqa: E402
 from capper_tune import sweep as sw  # noqa: E402
 from capper_tune.identify.fit import run_fit  # noqa: E402
