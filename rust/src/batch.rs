@@ -5,6 +5,7 @@
 
 use crate::error::{CoreError, CoreResult};
 use crate::model::lanes::{lane_chunks, simulate_lanes};
+use crate::model::tables_pool::recycle;
 use crate::model::{
     contact_groups, simulate, simulate_group, simulate_group_lanes, Fidelity, RunInputs, SimOutput,
     Summary, LANES,
@@ -94,6 +95,12 @@ pub fn simulate_batch_lanes(
     }
 }
 
+/// A run's summary; its table goes back to the pool for the next runs.
+fn summary_of(out: SimOutput) -> Summary {
+    recycle(out.data);
+    out.summary
+}
+
 /// Runs one base input with per-run parameter overrides, summaries only.
 ///
 /// `names` are core parameter names (see [`crate::params::PARAM_NAMES`]); `values` is
@@ -159,7 +166,7 @@ pub fn simulate_overrides_lanes(
             return groups
                 .par_iter()
                 .flat_map_iter(|g| simulate_group(&inputs[g.clone()], fidelity))
-                .map(|r| r.map(|out| out.summary))
+                .map(|r| r.map(summary_of))
                 .collect::<Vec<_>>();
         }
         // Groups of one run (different recipes) go in lockstep with each other; larger
@@ -177,7 +184,9 @@ pub fn simulate_overrides_lanes(
         for c in lane_chunks(&single_refs, lanes) {
             items.push(c.into_iter().map(|j| singles[j]).collect());
         }
-        let done: Vec<(Vec<usize>, Vec<CoreResult<SimOutput>>)> = items
+        // Each item's tables go back to the pool as soon as it is done (the next items
+        // fill them again).
+        let done: Vec<(Vec<usize>, Vec<CoreResult<Summary>>)> = items
             .into_par_iter()
             .map(|idx| {
                 let rs = if idx.len() > 1
@@ -191,18 +200,18 @@ pub fn simulate_overrides_lanes(
                     let chunk: Vec<&RunInputs> = idx.iter().map(|&i| &inputs[i]).collect();
                     simulate_lanes(&chunk, fidelity, false)
                 };
-                (idx, rs)
+                (idx, rs.into_iter().map(|r| r.map(summary_of)).collect())
             })
             .collect();
         let mut out: Vec<Option<CoreResult<Summary>>> = inputs.iter().map(|_| None).collect();
         for (idx, rs) in done {
             for (i, r) in idx.into_iter().zip(rs) {
-                out[i] = Some(r.map(|o| o.summary));
+                out[i] = Some(r);
             }
         }
         out.into_iter()
             .zip(&inputs)
-            .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity).map(|o| o.summary)))
+            .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity).map(summary_of)))
             .collect()
     };
     Ok(
@@ -213,7 +222,7 @@ pub fn simulate_overrides_lanes(
             Ok(pool) => pool.install(work),
             Err(_) => inputs
                 .iter()
-                .map(|inp| simulate(inp, fidelity).map(|out| out.summary))
+                .map(|inp| simulate(inp, fidelity).map(summary_of))
                 .collect(),
         },
     )

@@ -495,7 +495,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
             om_runaway: 100.0 * p.omega_head + 1000.0,
             // Filled row by row (rows a run does not reach stay unallocated: an early end
             // touches only the pages of its rows).
-            data: Vec::with_capacity(n_rows * N_OUT),
+            data: super::tables_pool::table(n_rows * N_OUT),
             rows_done: 0,
             done: err.is_some(),
             toggles: [0, 0],

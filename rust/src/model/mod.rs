@@ -29,7 +29,8 @@
 //! - [`current`]: the current loops and the inverter (ideal lag, hysteresis + dq PMSM);
 //! - [`events`]: the reference generator's events as step indices;
 //! - [`output`]: the output rows, their channel means, divergence checks and the summary;
-//! - [`group`]: runs that share their steps up to contact.
+//! - [`group`]: runs that share their steps up to contact;
+//! - [`tables_pool`]: output tables reused across runs.
 
 mod current;
 mod events;
@@ -37,6 +38,7 @@ mod group;
 pub mod lanes;
 mod output;
 mod spindle;
+pub(crate) mod tables_pool;
 mod time_loop;
 mod vertical;
 

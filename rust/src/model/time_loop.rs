@@ -250,7 +250,7 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
 
     // Filled row by row: the pages of rows a run does not reach (an early end, a fork)
     // are never touched.
-    let mut data = Vec::with_capacity(n_rows * N_OUT);
+    let mut data = super::tables_pool::table(n_rows * N_OUT);
     let mut until_out = out_every;
     // Vertical reference y_ref(Omega t) [m] of the steps ahead.
     let mut y_ref_blk = [0.0f64; REF_BLOCK];
