@@ -11,9 +11,10 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    centres of every later fit's local alpha grid
    (:meth:`~capper_tune.identify.campaign.CampaignFit.profile_local`; a model that adds an
    effect moves each alpha_i, the grid follows it past its edges).
-2. **Screening** (each round): every candidate effect not yet in the model (and whose
-   ``requires`` are) is fitted on all the tests together with the model's effects, warm
-   started from the model's optimum (the candidate's parameters at three points of their
+2. **Screening** (each round): every candidate effect not yet in the model (with its
+   ``requires`` when the model lacks them) is fitted on all the tests together with the
+   model's effects, warm started from the model's optimum (the candidate's parameters
+   traced from the residuals, :meth:`_Search.traced_point`, and at three points of their
    range, then a Sobol stage and Nelder-Mead). Its score is the BIC over all tests:
    Delta BIC = (V_cand - V_model) / kappa + p ln(5 n), V the joint -2 log posterior at the
    optimum (the loss's scales taken as standard deviations), kappa the model's
@@ -304,6 +305,61 @@ class _Search:
         base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE)
         return base + TRIALS_PER_DIM * d
 
+    def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple]) -> list[dict[str, float]]:
+        """A start point for the group's new effect traced from the residuals of the current
+        model (:func:`capper_tune.identify.diagnose.residuals.initial_guess`, a linear
+        regression of each test's measured torque on the effect's signature, at the test's
+        own alpha_i): the median over the tests of each parameter. A periodic effect is
+        traced at each whole harmonic of its range and the harmonic with the largest median
+        amplitude kept, its phase the circular mean (the harmonic and the phase make the
+        loss multimodal, which a few dozen trials from fixed points miss). Empty when the
+        effect has no linear signature."""
+        from capper_tune.identify.diagnose.residuals import initial_guess
+
+        name = group[-1]
+        res = _full_runs(full.cases, [_changes(full.shared, a) for a in full.profile.alpha], self.fidelity)
+        ok = [(c, r) for c, r in zip(full.cases, res, strict=True) if not isinstance(r, Exception)]
+
+        def traced(fixed: Mapping[str, float]) -> list[dict[str, float]]:
+            out = []
+            for c, r in ok:
+                g = initial_guess(c, r, self.lab, name, fixed)
+                if g:
+                    out.append(g)
+            return out
+
+        key_h = f"{name}.harmonic_per_rev"
+        if key_h in space:
+            lo, hi = int(math.ceil(space[key_h][0])), int(math.floor(space[key_h][1]))
+            best: tuple[float, int, list[dict[str, float]]] | None = None
+            for k in range(lo, hi + 1):
+                gs = traced({"harmonic_per_rev": float(k)})
+                if gs:
+                    amp = float(np.median([g.get(f"{name}.amplitude_Nm", 0.0) for g in gs]))
+                    if best is None or amp > best[0]:
+                        best = (amp, k, gs)
+            if best is None:
+                return []
+            _, k, gs = best
+            ph = [g[f"{name}.phase_rad"] for g in gs if f"{name}.phase_rad" in g]
+            point = {key: float(np.median([g[key] for g in gs if key in g])) for key in gs[0] if key.startswith(f"{name}.")}
+            point[key_h] = float(k)
+            if ph:
+                point[f"{name}.phase_rad"] = math.atan2(float(np.mean(np.sin(ph))), float(np.mean(np.cos(ph))))
+        else:
+            gs = traced({})
+            if not gs:
+                return []
+            keys = {k for g in gs for k in g if not k.startswith("base.")}
+            point = {key: float(np.median([g[key] for g in gs if key in g])) for key in keys}
+        out = dict(full.shared)
+        for key, v in point.items():
+            if key in space and math.isfinite(v):
+                out[key] = float(np.clip(v, float(space[key][0]), float(space[key][1])))
+        for key in space:
+            out.setdefault(key, _warm_points(full.shared, space)[0][key])
+        return [out]
+
     def label(self, model: Sequence[str]) -> str:
         return ("__".join(model) if model else "base") + f"-{self.key}"
 
@@ -417,7 +473,8 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         screened = []
         for c in open_c:
             group = [r for r in _requires(c) if r not in model] + [c]
-            fo = s.fit_full(model + group, warm=_warm_points(full.shared, space_for(model + group)), centers=centers)
+            sp_g = space_for(model + group)
+            fo = s.fit_full(model + group, warm=s.traced_point(full, group, sp_g) + _warm_points(full.shared, sp_g), centers=centers)
             p_new = _n_effect_dims(space_for(group))
             dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)
             row = {"round": rnd + 1, "effect": c, "with": group[:-1], "value": fo.profile.value, "delta_bic": dbic, "identifiable": None,
