@@ -8,7 +8,7 @@ import dataclasses
 import json
 import math
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -163,10 +163,7 @@ def generate_campaign(
         ``closure_torque_Nm`` (noiseless simulation), ``t_switch_off_s``,
         ``t_drive_disabled_s``.
     """
-    from capper_tune.io.cam import load_cam
-    from capper_tune.io.campaign import bundled_lab_path, load_lab
-    from capper_tune.twin.config import FIDELITIES, ModelSettings, characteristic_for_lab
-    from capper_tune.twin.config import config_for_test as _config_for_test
+    from capper_tune.twin.config import FIDELITIES, ModelSettings
     from capper_tune.twin.sim import simulate_batch
 
     if fidelity not in FIDELITIES:
@@ -202,6 +199,96 @@ def generate_campaign(
     if abs(FINE_DT_S / step - round(FINE_DT_S / step)) > 1e-9:
         raise InputError(f"the solver step must divide {FINE_DT_S:g} s", key="dt")
 
+    plan = _prepare(
+        out_dir, template=template, model=model, settings=settings,
+        slowing_torque_Nm=slowing_torque_Nm, seed=seed, n_low=n_low, n_high=n_high,
+    )  # fmt: skip
+    alphas = [float(alpha_nominal * x) for x in plan.lot]
+
+    def configure(cfg: Any) -> Any:
+        if eff_name is not None:
+            cfg = cfg.with_effect(eff_name, **eff_params)
+        for name, params in also_cfg.items():
+            cfg = cfg.with_effect(name, **params)
+        return cfg
+
+    cfgs, n_samples = _run_configs(plan, alphas, t_slow_true, configure)
+    tests = _write_runs(plan, cfgs, n_samples, alphas, lambda cs: simulate_batch(cs, fidelity))
+
+    truth: dict[str, Any] = {
+        "generator": "capper_tune.twin.synthetic",
+        "complete": True,
+        "seed": int(seed),
+        "template": str(plan.tpl.resolve()),
+        "effect": eff_name,
+        "effect_params": eff_params,
+        "also": also_cfg,
+        "alpha_nominal": float(alpha_nominal),
+        "alpha_note": "alpha relative to this campaign's own characteristic f "
+        "(fitted to its tester files), the one config_for_test uses",
+        "slowing_torque_set_Nm": float(slowing_torque_Nm),
+        "slowing_torque_true_Nm": float(t_slow_true),
+        "fidelity": fidelity,
+        "model_settings": {k: float(v) for k, v in settings.items()},
+        "lot_spread": LOT_SPREAD,
+        **_truth_common(plan),
+        "tests": tests,
+    }
+    (plan.out / _TRUTH).write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")
+    (plan.out / "README.md").write_text(_readme(truth), encoding="utf-8")
+    return truth
+
+
+# --------------------------------------------------------------------------------------
+# the steps of a campaign, shared with the foreign-form generator (twin/synthetic/foreign.py)
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Plan:
+    """A campaign folder before its runs: the copied files, the tester exports and the
+    test plan are written; the random draws are made (in the fixed order)."""
+
+    out: Path
+    tpl: Path
+    lab: Any  # the folder loaded back: its own characteristic f
+    machine: Any
+    ch0: Any  # the template's characteristic
+    ch: Any  # the campaign's own characteristic (fitted to its tester files)
+    model: Any
+    settings: dict[str, float]
+    rows: list[dict[str, Any]]
+    rng: np.random.Generator
+    tester_scale: np.ndarray
+    tester_onset: np.ndarray
+    lot: np.ndarray
+    eng: np.ndarray
+    m_trig: np.ndarray
+    counter: np.ndarray
+    reopen_f: np.ndarray
+
+
+def _prepare(
+    out_dir: str | Path,
+    *,
+    template: str | Path | None,
+    model: Any,
+    settings: Mapping[str, float],
+    slowing_torque_Nm: float,
+    seed: int,
+    n_low: int,
+    n_high: int,
+    sample_spread: float = LOT_SPREAD,
+) -> _Plan:
+    """Write the files that do not depend on the runs and make the random draws.
+
+    ``sample_spread`` is the lognormal sd of the capping samples' lot factors (the tester
+    samples keep :data:`LOT_SPREAD`); the default draws exactly what it always did.
+    """
+    from capper_tune.io.cam import load_cam
+    from capper_tune.io.campaign import bundled_lab_path, load_lab
+    from capper_tune.twin.config import characteristic_for_lab
+
     tpl = Path(template) if template is not None else bundled_lab_path()
     out = Path(out_dir)
     _check_out_dir(out, tpl)
@@ -229,7 +316,7 @@ def generate_campaign(
     n_tests = n_low + n_high
     tester_scale = np.exp(rng.normal(0.0, LOT_SPREAD, len(TESTER_SAMPLES)))
     tester_onset = rng.uniform(*TESTER_ONSET_RANGE_DEG, len(TESTER_SAMPLES))
-    lot = np.exp(rng.normal(0.0, LOT_SPREAD, n_tests))
+    lot = np.exp(rng.normal(0.0, sample_spread, n_tests))
     eng = rng.uniform(*ENGAGEMENT_RANGE_DEG, n_tests)
     trig_lo, trig_hi = (round(x / FINE_DT_S) for x in TRIGGER_RANGE_S)
     m_trig = rng.integers(trig_lo, trig_hi + 1, n_tests)
@@ -265,34 +352,55 @@ def generate_campaign(
     (out / "tests.csv").write_text(_plan_text(rows), encoding="utf-8", newline="")
     (out / "reopen.csv").unlink(missing_ok=True)
 
-    # --- the runs, simulated with the campaign's own characteristic ---
+    # --- the runs are simulated with the campaign's own characteristic ---
     lab = load_lab(out)
     ch = characteristic_for_lab(lab)
+    return _Plan(out, tpl, lab, machine, ch0, ch, model, dict(settings), rows, rng,
+                 tester_scale, tester_onset, lot, eng, m_trig, counter, reopen_f)  # fmt: skip
+
+
+def _run_configs(
+    plan: _Plan, alphas: Sequence[float], t_slow_true: float, configure: Callable[[Any], Any]
+) -> tuple[list[Any], list[int]]:
+    """Each test's config (its own alpha, engagement angle, the true slowing torque, the
+    stall timer, the trace's length), passed through ``configure`` (the planted effects);
+    and each trace's number of samples."""
+    from capper_tune.twin.config import config_for_test
+
     cfgs = []
     n_samples = []
-    for i, r in enumerate(rows):
-        cfg = _config_for_test(lab, r["test"], model=model)
+    for i, r in enumerate(plan.rows):
+        cfg = config_for_test(plan.lab, r["test"], model=plan.model)
         n = round((cfg.recipe.cycle_s + TRACE_EXTRA_S) / SAMPLE_PERIOD_S)
         n_samples.append(n)
         cfg = cfg.replace(
-            alpha=float(alpha_nominal * lot[i]),
-            engagement_angle_deg=float(eng[i]),
+            alpha=float(alphas[i]),
+            engagement_angle_deg=float(plan.eng[i]),
             slowing_torque_Nm=float(t_slow_true),
             stall_release_s=SWITCH_OFF_DELAY_S,
             t_end_s=n * SAMPLE_PERIOD_S + 2 * FINE_DT_S,
         )
-        if eff_name is not None:
-            cfg = cfg.with_effect(eff_name, **eff_params)
-        for name, params in also_cfg.items():
-            cfg = cfg.with_effect(name, **params)
-        cfgs.append(cfg)
+        cfgs.append(configure(cfg))
+    return cfgs, n_samples
+
+
+def _write_runs(
+    plan: _Plan,
+    cfgs: Sequence[Any],
+    n_samples: Sequence[int],
+    alphas: Sequence[float],
+    simulate: Callable[[Sequence[Any]], Sequence[Any]],
+) -> dict[str, dict[str, Any]]:
+    """Simulate the tests (``simulate(configs)`` -> results with ``.data``, the fine output
+    rows, and ``.summary``, the core's summary keys) and write the traces and
+    ``reopen.csv``; returns the per-test truth."""
     tests: dict[str, dict[str, Any]] = {}
     reopen_lines = ["sample,opening_torque_Nm"]
-    for k0 in range(0, n_tests, 4):  # small batches keep the fine outputs' memory low
-        results = simulate_batch(cfgs[k0 : k0 + 4], fidelity)
+    for k0 in range(0, len(cfgs), 4):  # small batches keep the fine outputs' memory low
+        results = simulate(cfgs[k0 : k0 + 4])
         for k, res in enumerate(results, start=k0):
-            r, cfg = rows[k], cfgs[k]
-            summ = res.summary  # type: ignore[union-attr]
+            r, cfg = plan.rows[k], cfgs[k]
+            summ = res.summary
             if not summ["stalled"]:
                 raise InputError(
                     f"test {r['test']}: the simulated head never stops (effect too strong?)",
@@ -301,56 +409,46 @@ def generate_campaign(
             cols, ev = _trace_columns(
                 res,
                 cfg,
-                machine,
-                m_trigger=int(m_trig[k]),
+                plan.machine,
+                m_trigger=int(plan.m_trig[k]),
                 n_samples=n_samples[k],
-                counter_offset_rad=math.radians(float(counter[k])),
-                rng=rng,
+                counter_offset_rad=math.radians(float(plan.counter[k])),
+                rng=plan.rng,
             )
-            (out / "runs" / f"test_{r['test']:02d}.csv").write_text(
+            (plan.out / "runs" / f"test_{r['test']:02d}.csv").write_text(
                 _format_trace(r["test"], cols), encoding="utf-8", newline=""
             )
             tests[str(r["test"])] = {
                 "series": r["series"],
                 "sample": r["sample"],
-                "alpha": float(alpha_nominal * lot[k]),
-                "lot_factor": float(lot[k]),
-                "engagement_angle_deg": float(eng[k]),
-                "counter_offset_deg": float(counter[k]),
+                "alpha": float(alphas[k]),
+                "lot_factor": float(plan.lot[k]),
+                "engagement_angle_deg": float(plan.eng[k]),
+                "counter_offset_deg": float(plan.counter[k]),
                 **ev,
                 "final_wrap_angle_deg": float(summ["final_wrap_angle_deg"]),
                 "closure_time_ms": float(summ["closure_time_ms"]),
                 "closure_torque_Nm": float(summ["closure_torque_Nm"]),
             }
-            opening = float(summ["closure_torque_Nm"]) * REOPEN_RATIO * float(reopen_f[k])
+            opening = float(summ["closure_torque_Nm"]) * REOPEN_RATIO * float(plan.reopen_f[k])
             reopen_lines.append(f"{r['sample']},{opening:.2f}")
-    (out / "reopen.csv").write_text("\n".join(reopen_lines) + "\n", encoding="utf-8", newline="")
+    (plan.out / "reopen.csv").write_text("\n".join(reopen_lines) + "\n", encoding="utf-8", newline="")
+    return tests
 
-    truth: dict[str, Any] = {
-        "generator": "capper_tune.twin.synthetic",
-        "complete": True,
-        "seed": int(seed),
-        "template": str(tpl.resolve()),
-        "effect": eff_name,
-        "effect_params": eff_params,
-        "also": also_cfg,
-        "alpha_nominal": float(alpha_nominal),
-        "alpha_note": "alpha relative to this campaign's own characteristic f "
-        "(fitted to its tester files), the one config_for_test uses",
-        "slowing_torque_set_Nm": float(slowing_torque_Nm),
-        "slowing_torque_true_Nm": float(t_slow_true),
-        "fidelity": fidelity,
-        "model_settings": {k: float(v) for k, v in settings.items()},
-        "lot_spread": LOT_SPREAD,
+
+def _truth_common(plan: _Plan) -> dict[str, Any]:
+    """The truth fields every generator writes alike (tester, characteristic, noise,
+    drive switch-off)."""
+    return {
         "tester": {
             s: {"lot_factor": float(a), "onset_deg": float(o)}
-            for s, a, o in zip(TESTER_SAMPLES, tester_scale, tester_onset, strict=True)
+            for s, a, o in zip(TESTER_SAMPLES, plan.tester_scale, plan.tester_onset, strict=True)
         },
         "characteristic": {
-            "coeffs": list(ch.coeffs),
-            "theta_max_rad": ch.theta_max_rad,
-            "template_coeffs": list(ch0.coeffs),
-            "template_theta_max_rad": ch0.theta_max_rad,
+            "coeffs": list(plan.ch.coeffs),
+            "theta_max_rad": plan.ch.theta_max_rad,
+            "template_coeffs": list(plan.ch0.coeffs),
+            "template_theta_max_rad": plan.ch0.theta_max_rad,
         },
         "noise": dict(NOISE),
         "drive_switch_off": {
@@ -359,11 +457,7 @@ def generate_campaign(
             "the spindle off (the model's stall_release_s); the logged speed reference then "
             "ramps to 0 and the drive is disabled",
         },
-        "tests": tests,
     }
-    (out / _TRUTH).write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")
-    (out / "README.md").write_text(_readme(truth), encoding="utf-8")
-    return truth
 
 
 def _readme(truth: Mapping[str, Any]) -> str:
