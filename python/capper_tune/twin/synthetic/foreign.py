@@ -103,7 +103,6 @@ FORMS: dict[str, FormSpec] = {
                 "phase_rad": "rad, phase of the swing at engagement (0: rising through the mean)",
             },
             "engagement_periodic_torque",
-            ("angle_periodic_torque",),
         ),
         FormSpec(
             "force_squared_friction",
