@@ -365,23 +365,29 @@ def _run_configs(
     """Each test's config (its own alpha, engagement angle, the true slowing torque, the
     stall timer, the trace's length), passed through ``configure`` (the planted effects);
     and each trace's number of samples."""
-    from capper_tune.twin.config import config_for_test
-
     cfgs = []
     n_samples = []
     for i, r in enumerate(plan.rows):
-        cfg = config_for_test(plan.lab, r["test"], model=plan.model)
-        n = round((cfg.recipe.cycle_s + TRACE_EXTRA_S) / SAMPLE_PERIOD_S)
+        cfg, n = _test_config(plan.lab, r["test"], plan.model, alphas[i], float(plan.eng[i]), t_slow_true)
         n_samples.append(n)
-        cfg = cfg.replace(
-            alpha=float(alphas[i]),
-            engagement_angle_deg=float(plan.eng[i]),
-            slowing_torque_Nm=float(t_slow_true),
-            stall_release_s=SWITCH_OFF_DELAY_S,
-            t_end_s=n * SAMPLE_PERIOD_S + 2 * FINE_DT_S,
-        )
         cfgs.append(configure(cfg))
     return cfgs, n_samples
+
+
+def _test_config(lab: Any, test: int, model: Any, alpha: float, engagement_deg: float, t_slow_true: float) -> tuple[Any, int]:
+    """The true config of one test (before its planted effects) and its trace's samples."""
+    from capper_tune.twin.config import config_for_test
+
+    cfg = config_for_test(lab, test, model=model)
+    n = round((cfg.recipe.cycle_s + TRACE_EXTRA_S) / SAMPLE_PERIOD_S)
+    cfg = cfg.replace(
+        alpha=float(alpha),
+        engagement_angle_deg=float(engagement_deg),
+        slowing_torque_Nm=float(t_slow_true),
+        stall_release_s=SWITCH_OFF_DELAY_S,
+        t_end_s=n * SAMPLE_PERIOD_S + 2 * FINE_DT_S,
+    )
+    return cfg, n
 
 
 def _write_runs(

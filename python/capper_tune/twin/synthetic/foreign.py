@@ -53,11 +53,12 @@ from capper_tune.twin.synthetic.campaign import (
     TRUE_MODEL_SETTINGS,
     _prepare,
     _run_configs,
+    _test_config,
     _truth_common,
     _write_runs,
 )
 
-__all__ = ["DEFAULT_HEAD_SPRING", "FORMS", "ForeignForm", "FormSpec", "generate_foreign_campaign", "main", "simulate_foreign"]
+__all__ = ["DEFAULT_HEAD_SPRING", "FORMS", "ForeignForm", "FormSpec", "generate_foreign_campaign", "main", "reference_summary", "simulate_foreign", "true_config"]
 
 
 def _triangle(x: float) -> float:
@@ -226,6 +227,18 @@ def simulate_foreign(cfg: Any, form: ForeignForm | None, head_spring: Mapping[st
     run = _core_run(cfg, head_spring)
     rows = simulate_reference(run, float(run["params"]["t_end"]), "averaged", extra_torque=form)
     return SimpleNamespace(data=rows, summary=reference_summary(rows, run, _contact_time(run)), run=run)
+
+
+def true_config(lab: Any, truth: Mapping[str, Any], test: int) -> Any:
+    """The config a foreign campaign simulated test ``test`` with (from its ``truth.json``
+    and the campaign folder loaded back); run it with :func:`simulate_foreign` and the
+    truth's form and head spring to get the noiseless run again."""
+    from capper_tune.twin.config import ModelSettings
+
+    model = ModelSettings(**{**truth["model_settings"], "fidelity": "averaged", "out_dt_s": FINE_DT_S})
+    tt = truth["tests"][str(test)]
+    cfg, _ = _test_config(lab, test, model, tt["alpha"], tt["engagement_angle_deg"], truth["slowing_torque_true_Nm"])
+    return cfg
 
 
 # --------------------------------------------------------------------------------------
