@@ -59,7 +59,7 @@ def test_a_zero_mean_sine_has_mean_zero_and_rms_a_over_sqrt2() -> None:
 def test_speed_and_force_laws_read_the_run_channels() -> None:
     d, run = _run(omega=25.0, force=90.0)
     assert effect_size([(d, run)], library_law("viscous_friction", {"b_Nms_per_rad": 0.004}))["mean_Nm"] == pytest.approx(0.1, rel=0.01)
-    tl = library_law("top_load_friction", {"mu_r_m": 1e-3, "stiffness_N_per_m": 1e4, "preload_N": 0.0})
+    tl = library_law("top_load_friction", {"mu_r_m": 1e-3})
     # mu_r F with the run's own force channel, whatever the effect's spring
     assert effect_size([(d, run)], tl)["mean_Nm"] == pytest.approx(0.09, rel=1e-9)
 
@@ -99,3 +99,16 @@ def test_a_run_that_never_engages_has_no_size() -> None:
     s = effect_size([(d, run), _run()], library_law("coulomb_friction", {"torque_Nm": 0.05}))
     assert s["tests"][0]["rows"] == 0 and math.isnan(s["tests"][0]["mean_Nm"])
     assert s["mean_Nm"] == pytest.approx(0.05)
+
+
+def test_the_engaged_library_forms() -> None:
+    d, run = _run(omega=20.0, theta_eng=0.5, turn_rad=0.5 + 40 * math.pi / 3.0)
+    ev = effect_size([(d, run)], library_law("engaged_viscous_friction", {"b_Nms_per_rad": 0.005}))
+    assert ev["mean_Nm"] == pytest.approx(0.1, rel=0.01)
+    ef = effect_size([(d, run)], library_law("engaged_friction", {"torque_Nm": 0.04}))
+    assert ef["mean_Nm"] == pytest.approx(0.04, rel=1e-12)
+    # m + A sin(k (theta - theta_eng) + phi) over whole periods since engagement
+    ep = effect_size([(d, run)], library_law("engagement_periodic_torque",
+                                             {"mean_Nm": 0.05, "amplitude_Nm": 0.1, "harmonic_per_rev": 3.0, "phase_rad": 0.0}))
+    assert ep["mean_Nm"] == pytest.approx(0.05, abs=0.002)
+    assert ep["rms_Nm"] == pytest.approx(math.sqrt(0.05**2 + 0.1**2 / 2.0), rel=0.01)

@@ -140,18 +140,22 @@ def library_law(name: str, params: Mapping[str, float]) -> Law:
     """The law of the library effect ``name`` at ``params`` (names as in its spec): the
     reference model's spindle torque with only that effect's core parameters set.
 
+    An effect that requires another (``top_load_friction`` needs ``axial_load``) reads that
+    one's output off the run (the axial force channel) and is given alone.
     The data-driven term is not a law of the run's channels alone (it reads f(theta) and the
     compression) and is refused; an effect that adds no spindle torque (a latency, a scale)
     has the law 0.
     """
     from capper_tune.errors import InputError
-    from capper_tune.twin.effects import effect_core_params, validate_effects
+    from capper_tune.twin.effects import EFFECTS, effect_core_params, validate_effects
     from capper_tune.twin.reference import _DEFAULTS, _spindle_effects
 
     if name == "data_driven_term":
         raise InputError("the data-driven term has no size law of the run's channels", key=name)
-    clean = validate_effects({name: dict(params)})
-    core, _ = effect_core_params(clean)
+    needs = tuple(getattr(EFFECTS[name], "requires", ())) if name in EFFECTS else ()
+    # its requires without parameters: the law reads their output (the axial force) off the run
+    clean = validate_effects({**{r: {} for r in needs}, name: dict(params)})
+    core, _ = effect_core_params({name: clean[name]})
     p = {**_DEFAULTS, **core}
     dd = [0.0] * 10
 
