@@ -81,7 +81,7 @@ def campaigns(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path,
 @pytest.mark.parametrize("form", sorted(FORMS))
 def test_generated_trace_carries_the_form(campaigns: dict, form: str) -> None:
     """The files load; the logged spindle torque of a test exceeds the same test run without
-    the form (the reference model, same config and head spring) by the form's torque, over
+    the form (the same config, its head spring included) by the form's torque, over
     the engaged part at head speed; the truth's planted size is the form's on that run."""
     folder, truth = campaigns[form]
     lab = load_lab(folder)
@@ -90,8 +90,8 @@ def test_generated_trace_carries_the_form(campaigns: dict, form: str) -> None:
     test = 1
     cfg = true_config(lab, truth, test)
     ff = ForeignForm(form, truth["form_params"])
-    with_form = simulate_foreign(cfg, ff, truth["head_spring"])
-    without = simulate_foreign(cfg, None, truth["head_spring"])
+    with_form = simulate_foreign(cfg, ff)
+    without = simulate_foreign(cfg, None)
     tt = truth["tests"][str(test)]
     # the noiseless run is the one the files were written from
     assert with_form.summary["final_wrap_angle_deg"] == pytest.approx(tt["final_wrap_angle_deg"], abs=1e-9)

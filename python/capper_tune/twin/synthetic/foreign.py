@@ -11,10 +11,10 @@ for three things:
   output grid) with its ``extra_torque`` hook set to a torque form outside the library
   (:data:`FORMS`); the reference agrees with the Rust core step by step, so without a form
   the runs are the core's;
-- every machine has a head spring that presses on the cap from contact (the core's axial
-  load, ``top_load_k`` and ``top_load_preload``, with no friction of its own: the vertical
-  channel shows its force, as on the shared campaigns); ``force_squared_friction`` takes its
-  friction from that force;
+- every machine has a head spring that presses on the cap from contact (the library's
+  ``axial_load`` in every test's config, core ``top_load_k`` and ``top_load_preload``, with
+  no friction of its own: the vertical channel shows its force, as on the shared
+  campaigns); ``force_squared_friction`` takes its friction from that force;
 - the cap samples' alphas are a population relative to the tester curves: lognormal around
   ``alpha_mean`` with the relative spread ``alpha_spread`` (default 1 and 0.04, as the
   shared campaigns' samples spread).
@@ -210,35 +210,31 @@ def reference_summary(rows: np.ndarray, run: Mapping[str, Any], t_contact: float
     return s
 
 
-def _core_run(cfg: Any, head_spring: Mapping[str, float] | None) -> dict[str, Any]:
-    run = cfg.to_core("averaged")
-    if head_spring:
-        run["params"]["top_load_k"] = float(head_spring["stiffness_N_per_m"])
-        run["params"]["top_load_preload"] = float(head_spring["preload_N"])
-    return run
-
-
-def simulate_foreign(cfg: Any, form: ForeignForm | None, head_spring: Mapping[str, float] | None = None) -> SimpleNamespace:
+def simulate_foreign(cfg: Any, form: ForeignForm | None) -> SimpleNamespace:
     """One test by the reference model (averaged fidelity) with ``form`` as its extra
-    torque and the head spring's axial load; ``.data`` (the output rows, SI), ``.summary``
-    (:func:`reference_summary`) and ``.run`` (the core run dict)."""
+    torque (None: the config alone, as the core runs it); ``.data`` (the output rows, SI),
+    ``.summary`` (:func:`reference_summary`) and ``.run`` (the core run dict)."""
     from capper_tune.twin.reference import simulate_reference
 
-    run = _core_run(cfg, head_spring)
+    run = cfg.to_core("averaged")
     rows = simulate_reference(run, float(run["params"]["t_end"]), "averaged", extra_torque=form)
     return SimpleNamespace(data=rows, summary=reference_summary(rows, run, _contact_time(run)), run=run)
 
 
 def true_config(lab: Any, truth: Mapping[str, Any], test: int) -> Any:
     """The config a foreign campaign simulated test ``test`` with (from its ``truth.json``
-    and the campaign folder loaded back); run it with :func:`simulate_foreign` and the
-    truth's form and head spring to get the noiseless run again."""
+    and the campaign folder loaded back), with the head spring; run it with
+    :func:`simulate_foreign` and the truth's form to get the noiseless run again."""
     from capper_tune.twin.config import ModelSettings
 
     model = ModelSettings(**{**truth["model_settings"], "fidelity": "averaged", "out_dt_s": FINE_DT_S})
     tt = truth["tests"][str(test)]
     cfg, _ = _test_config(lab, test, model, tt["alpha"], tt["engagement_angle_deg"], truth["slowing_torque_true_Nm"])
-    return cfg
+    return _with_spring(cfg, truth.get("head_spring"))
+
+
+def _with_spring(cfg: Any, spring: Mapping[str, float] | None) -> Any:
+    return cfg.with_effect("axial_load", **spring) if spring else cfg
 
 
 # --------------------------------------------------------------------------------------
@@ -307,13 +303,13 @@ def generate_foreign_campaign(
     plan = _prepare(out_dir, template=template, model=model, settings=settings, slowing_torque_Nm=slowing_torque_Nm,
                     seed=seed, n_low=n_low, n_high=n_high, sample_spread=alpha_spread)  # fmt: skip
     alphas = [float(alpha_mean * x) for x in plan.lot]
-    cfgs, n_samples = _run_configs(plan, alphas, slowing_torque_Nm, lambda c: c)
+    cfgs, n_samples = _run_configs(plan, alphas, slowing_torque_Nm, lambda c: _with_spring(c, spring))
     sized: list[tuple[np.ndarray, dict[str, Any]]] = []
 
     def simulate(batch: Sequence[Any]) -> list[SimpleNamespace]:
         out = []
         for cfg in batch:
-            r = simulate_foreign(cfg, ff, spring)
+            r = simulate_foreign(cfg, ff)
             sized.append((r.data, r.run))
             if progress is not None:
                 progress(f"simulated test {len(sized)}/{len(cfgs)} (reference model, {form})")
@@ -353,7 +349,7 @@ def generate_foreign_campaign(
             "(engagement to stop), averaged over the tests, on the noiseless runs (every 1 ms)",
         },
         "head_spring": spring,
-        "head_spring_note": "the core's axial load (top_load_k, top_load_preload) in every run, without friction of its own",
+        "head_spring_note": "the library's axial_load in every test's config (core top_load_k, top_load_preload), without friction",
         "alpha_mean": float(alpha_mean),
         "alpha_spread": float(alpha_spread),
         "alpha_note": "alpha relative to this campaign's own characteristic f (fitted to its tester files), the one config_for_test uses",
