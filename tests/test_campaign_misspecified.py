@@ -166,6 +166,9 @@ def test_diagnose_names_the_nearest_effect_and_its_size(campaigns: dict, form: s
     eff = named[0]
     fitted = effect_size(twin_runs(lab, rep), library_law(eff, rep["final_model"]["effects"][eff]))
     planted = truth["planted_size"]
+    print(f"{form}: accepted {rep['accepted']}; {eff} {rep['final_model']['effects'][eff]}: size {fitted['mean_Nm']:.4f} Nm "
+          f"(RMS {fitted['rms_Nm']:.4f}) against planted {planted['mean_Nm']:.4f} Nm (RMS {planted['rms_Nm']:.4f}); "
+          f"population {rep['final_model']['population']}, base {rep['final_model']['base']}")
     assert fitted["mean_Nm"] == pytest.approx(planted["mean_Nm"], rel=0.2), (
         f"{eff} {rep['final_model']['effects'][eff]}: size {fitted['mean_Nm']:.4f} Nm (RMS {fitted['rms_Nm']:.4f}) against planted "
         f"{planted['mean_Nm']:.4f} Nm (RMS {planted['rms_Nm']:.4f}); {msg}")

@@ -70,6 +70,10 @@ drawn in a fixed order, so a seed gives byte-identical files):
     Not a model output (the model has no reopening): the simulated closure torque times a
     relaxation factor (lognormal around :data:`REOPEN_RATIO`), 2 decimals.
 
+:func:`generate_foreign_campaign` (:mod:`capper_tune.twin.synthetic.foreign`) makes the same
+campaign with a planted torque form *outside* the effect library, by the plain-Python
+reference model.
+
 Command line, for manual inspection::
 
     python -m capper_tune.twin.synthetic OUT_DIR --effect top_load_friction \
@@ -91,6 +95,7 @@ _EXPORTS = {
     "TRIGGER_RANGE_S": "capper_tune.twin.synthetic.campaign",
     "TRUE_MODEL_SETTINGS": "capper_tune.twin.synthetic.campaign",
     "generate_campaign": "capper_tune.twin.synthetic.campaign",
+    "generate_foreign_campaign": "capper_tune.twin.synthetic.foreign",
     "main": "capper_tune.twin.synthetic.cli",
 }
 
