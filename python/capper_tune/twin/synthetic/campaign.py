@@ -95,7 +95,8 @@ def _effect_config(
         return None, {}
     if effect not in EFFECTS:
         raise InputError(f"unknown effect; known: {', '.join(EFFECTS)}", key="effect")
-    validate_effects({effect: params})
+    # names and values; an effect's requires may come with ``also`` (checked together)
+    validate_effects({effect: params, **{r: {} for r in EFFECTS[effect].requires}})
     return effect, params
 
 
@@ -164,6 +165,7 @@ def generate_campaign(
         ``t_drive_disabled_s``.
     """
     from capper_tune.twin.config import FIDELITIES, ModelSettings
+    from capper_tune.twin.effects import validate_effects
     from capper_tune.twin.sim import simulate_batch
 
     if fidelity not in FIDELITIES:
@@ -185,6 +187,8 @@ def generate_campaign(
     also_cfg = dict(_effect_config(n, p) for n, p in (also or {}).items())
     if eff_name is not None and eff_name in also_cfg:
         raise InputError("the same effect given twice", key=f"also.{eff_name}")
+    planted = {**({eff_name: eff_params} if eff_name is not None else {}), **also_cfg}
+    validate_effects(planted)  # together: the requires of each (top_load_friction: axial_load)
     known = {f.name for f in dataclasses.fields(ModelSettings)} - {
         "fidelity",
         "out_dt_s",
@@ -206,10 +210,11 @@ def generate_campaign(
     alphas = [float(alpha_nominal * x) for x in plan.lot]
 
     def configure(cfg: Any) -> Any:
-        if eff_name is not None:
-            cfg = cfg.with_effect(eff_name, **eff_params)
-        for name, params in also_cfg.items():
-            cfg = cfg.with_effect(name, **params)
+        if planted:  # merged with the template's effects, switched on together
+            eff = {k: dict(v) for k, v in cfg.effects.items()}
+            for name, params in planted.items():
+                eff.setdefault(name, {}).update(params)
+            cfg = cfg.replace(effects=eff)
         return cfg
 
     cfgs, n_samples = _run_configs(plan, alphas, t_slow_true, configure)
