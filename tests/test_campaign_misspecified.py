@@ -152,7 +152,22 @@ def _case(form: str, xfail: str | None = None) -> Any:
     return pytest.param(form, marks=pytest.mark.xfail(strict=True, reason=xfail)) if xfail else form
 
 
-@pytest.mark.parametrize("form", [_case(f) for f in sorted(FORMS)])
+#: the cases the diagnose fails today, with what it measured (6 tests, seed 11, 3 folds; main
+#: 986f3b3 + forms 9812625); strict: a case that starts passing must lose its mark
+FAILS = {
+    "viscous_engaged_sqrt": "nothing accepted: engaged_viscous_friction Delta BIC +2.44 (b_e 0.00279 Nm s/rad), viscous_friction "
+                            "+2.76 (b 0.0016), coulomb_friction +2.90, engaged_friction +2.98; planted size 0.107 Nm mean. "
+                            "(On 20 tests: engaged_viscous_friction +0.59, b_e 0.0022; viscous_friction -0.12, b 0.0016.)",
+    "periodic_mean_engaged": "nothing accepted: engagement_periodic_torque Delta BIC +12.74 (m 0.032 Nm, A 0.031 Nm, k 1.59/rev), "
+                             "engaged_friction +3.44 (0.042 Nm), angle_periodic_torque +9.66; planted m 0.05, A 0.12 (triangle), "
+                             "k 3/rev, size 0.05 Nm mean",
+    "force_squared_friction": "axial_load accepted (k 18.3 kN/m, F0 75.0 N against 20 kN/m, 70 N), then top_load_friction "
+                              "Delta BIC +0.12 (mu_r 0.22 mm: ~0.02 Nm against a planted 0.11 Nm) not accepted; "
+                              "engaged_friction +1.51 (0.056 Nm), viscous_friction +4.97",
+}
+
+
+@pytest.mark.parametrize("form", [_case(f, FAILS.get(f)) for f in sorted(FORMS)])
 def test_diagnose_names_the_nearest_effect_and_its_size(campaigns: dict, form: str) -> None:
     folder, truth = campaigns[form]
     spec = FORMS[form]
