@@ -157,7 +157,8 @@ def _case(form: str, xfail: str | None = None) -> Any:
 FAILS = {
     "viscous_engaged_sqrt": "nothing accepted: engaged_viscous_friction Delta BIC +2.44 (b_e 0.00279 Nm s/rad), viscous_friction "
                             "+2.76 (b 0.0016), coulomb_friction +2.90, engaged_friction +2.98; planted size 0.107 Nm mean. "
-                            "(On 20 tests: engaged_viscous_friction +0.59, b_e 0.0022; viscous_friction -0.12, b 0.0016.)",
+                            "(On 10 + 10 tests: viscous_friction accepted, b 0.00162, size 0.052 Nm against 0.107; alpha_mean 1.42 "
+                            "against a planted 1.0, slowing torque 0.517 against 0.6.)",
     "periodic_mean_engaged": "nothing accepted: engagement_periodic_torque Delta BIC +12.74 (m 0.032 Nm, A 0.031 Nm, k 1.59/rev), "
                              "engaged_friction +3.44 (0.042 Nm), angle_periodic_torque +9.66; planted m 0.05, A 0.12 (triangle), "
                              "k 3/rev, size 0.05 Nm mean",
