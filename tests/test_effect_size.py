@@ -112,3 +112,21 @@ def test_the_engaged_library_forms() -> None:
                                              {"mean_Nm": 0.05, "amplitude_Nm": 0.1, "harmonic_per_rev": 3.0, "phase_rad": 0.0}))
     assert ep["mean_Nm"] == pytest.approx(0.05, abs=0.002)
     assert ep["rms_Nm"] == pytest.approx(math.sqrt(0.05**2 + 0.1**2 / 2.0), rel=0.01)
+
+
+def test_twin_runs_of_a_report_carry_its_effects() -> None:
+    """The fitted twin's runs of a (hand-made) campaign report: its base, effects and each
+    test's alpha reach the config; the law's size is read off those runs."""
+    from capper_tune.identify.effect_size import twin_runs
+    from capper_tune.io.campaign import load_lab
+
+    rep = {"tests_fitted": [6], "measured_settings": {},
+           "final_model": {"base": {"slowing_torque_Nm": 0.6, "engagement_offset_deg": 0.0},
+                           "effects": {"engaged_friction": {"torque_Nm": 0.05}}, "samples": {"6": {"alpha": 1.1}}}}
+    runs = twin_runs(load_lab(), rep)
+    assert len(runs) == 1
+    data, run = runs[0]
+    assert run["params"]["alpha"] == 1.1 and run["params"]["engaged_coulomb_T"] == 0.05
+    assert effect_size(runs, library_law("engaged_friction", {"torque_Nm": 0.05}))["mean_Nm"] == pytest.approx(0.05)
+    win, times = engaged_window(data, run)
+    assert times["t_engaged_s"] < times["t_stop_s"] and win.sum() > 50
