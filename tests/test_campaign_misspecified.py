@@ -10,9 +10,9 @@ the mean extra spindle torque over the engaged part of each test, averaged over 
 within 20 % of the planted form's.
 
 Budget (the whole file, ~5 minutes on the 2-core machine): small campaigns (3 low + 3 high
-tests), 3 folds, one greedy round (two where the nearest effect requires another), the
-diagnose's own trial budgets, and a restricted candidate list: the nearest effect and two
-plausible rivals (those of the library that exist at the time). Nothing here is tuned to
+tests), 3 folds, two greedy rounds (the head spring's axial load, then the spindle effect),
+the diagnose's own trial budgets, and a restricted candidate list: axial_load, the nearest
+effect and two plausible rivals (those of the library that exist at the time). Nothing here is tuned to
 make a case pass: a case the diagnose fails is marked xfail(strict) with its measured
 numbers.
 """
@@ -48,12 +48,16 @@ pytestmark = pytest.mark.slow
 
 N_LOW = N_HIGH = 3
 SEED = 11
-#: the candidates per form: the nearest effect first, then two plausible rivals
+#: the candidates per form: the head spring's axial load (every machine has one: the vertical
+#: channel shows it, and while it is not modelled its misfit inflates the dispersion that
+#: divides every spindle effect's evidence), the nearest effect, then two plausible rivals
 CANDIDATES = {
-    "viscous_engaged_sqrt": ("engaged_viscous_friction", "viscous_friction", "coulomb_friction", "engaged_friction"),
-    "periodic_mean_engaged": ("engagement_periodic_torque", "engaged_friction", "angle_periodic_torque"),
+    "viscous_engaged_sqrt": ("axial_load", "engaged_viscous_friction", "viscous_friction", "engaged_friction"),
+    "periodic_mean_engaged": ("axial_load", "engagement_periodic_torque", "engaged_friction", "angle_periodic_torque"),
     "force_squared_friction": ("axial_load", "top_load_friction", "engaged_friction", "viscous_friction"),
 }
+#: greedy rounds: the axial load, then the spindle effect
+ROUNDS = 2
 C = {n: i for i, n in enumerate(OUTPUT_NAMES)}
 
 
@@ -137,13 +141,11 @@ def test_generator_draws_a_population(campaigns: dict) -> None:
 
 
 def _diagnose(folder: Path, form: str) -> tuple[dict[str, Any], Any]:
-    from capper_tune.identify.campaign_diagnose import _requires, run_campaign_diagnose
+    from capper_tune.identify.campaign_diagnose import run_campaign_diagnose
 
-    cands = _existing(CANDIDATES[form])
-    nearest = FORMS[form].nearest
-    rounds = 1 + len(_requires(nearest)) if nearest in cands else 1
     lab = load_lab(folder)
-    rep = run_campaign_diagnose(lab, "all", candidates=cands, folds=3, rounds=rounds, storage=f"sqlite:///{folder / 'studies.db'}",
+    rep = run_campaign_diagnose(lab, "all", candidates=_existing(CANDIDATES[form]), folds=3, rounds=ROUNDS,
+                                storage=f"sqlite:///{folder / 'studies.db'}",
                                 seed=0, progress=False, log=lambda *_: None)
     return rep, lab
 
