@@ -3,18 +3,21 @@
 Each campaign comes from :func:`capper_tune.twin.synthetic.foreign.generate_foreign_campaign`:
 the plain-Python reference model with a torque form outside the library (a viscous-like drag
 c sqrt(omega) while engaged, a triangle-wave periodic torque with a mean part locked to the
-engagement, a friction c F^2 of the head's axial force), a head spring on every machine and
-a population of cap samples, in the lab's formats. On each, the campaign diagnose must name
+engagement, a friction c F^2 of the head's axial force) and a population of cap samples, in
+the lab's formats. On each, the campaign diagnose must name
 the nearest library effect and recover its size (:mod:`capper_tune.identify.effect_size`:
 the mean extra spindle torque over the engaged part of each test, averaged over the tests)
 within 20 % of the planted form's.
 
 Budget (the whole file, ~5 minutes on the 2-core machine): small campaigns (3 low + 3 high
-tests), 3 folds, two greedy rounds (the head spring's axial load, then the spindle effect),
-the diagnose's own trial budgets, and a restricted candidate list: axial_load, the nearest
-effect and two plausible rivals (those of the library that exist at the time). Nothing here is tuned to
-make a case pass: a case the diagnose fails is marked xfail(strict) with its measured
-numbers.
+tests), 3 folds, the diagnose's own trial budgets, a restricted candidate list (the nearest
+effect and two plausible rivals, those of the library that exist at the time) and one greedy
+round. Only the F^2-friction machine has the head spring (its friction needs the force), and
+two rounds with ``axial_load`` among its candidates: on the other two a spring would need
+that extra round too (unmodelled, its misfit on the vertical channel inflates the dispersion
+that divides every spindle effect's evidence), which the budget does not hold. Nothing here
+is tuned to make a case pass: a case the diagnose fails is marked xfail(strict) with its
+measured numbers.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from capper_tune.io.campaign import load_lab
 from capper_tune.twin.reference import OUTPUT_NAMES
 from capper_tune.twin.synthetic._format import FINE_DT_S, SAMPLE_PERIOD_S
 from capper_tune.twin.synthetic.foreign import (
+    DEFAULT_HEAD_SPRING,
     FORMS,
     ForeignForm,
     generate_foreign_campaign,
@@ -48,16 +52,17 @@ pytestmark = pytest.mark.slow
 
 N_LOW = N_HIGH = 3
 SEED = 11
-#: the candidates per form: the head spring's axial load (every machine has one: the vertical
-#: channel shows it, and while it is not modelled its misfit inflates the dispersion that
-#: divides every spindle effect's evidence), the nearest effect, then two plausible rivals
+#: the candidates per form: the nearest effect, then two plausible rivals; on the machine with
+#: the head spring (the F^2 friction needs its force) the axial load too, in a round of its own
 CANDIDATES = {
-    "viscous_engaged_sqrt": ("axial_load", "engaged_viscous_friction", "viscous_friction", "engaged_friction"),
-    "periodic_mean_engaged": ("axial_load", "engagement_periodic_torque", "engaged_friction", "angle_periodic_torque"),
+    "viscous_engaged_sqrt": ("engaged_viscous_friction", "viscous_friction", "engaged_friction"),
+    "periodic_mean_engaged": ("engagement_periodic_torque", "engaged_friction", "angle_periodic_torque"),
     "force_squared_friction": ("axial_load", "top_load_friction", "engaged_friction", "viscous_friction"),
 }
-#: greedy rounds: the axial load, then the spindle effect
-ROUNDS = 2
+#: the machines with a head spring (the others have none: see the module docstring)
+SPRING = {"force_squared_friction"}
+#: greedy rounds: the spindle effect, after the axial load where there is a spring
+ROUNDS = {form: 2 if form in SPRING else 1 for form in CANDIDATES}
 C = {n: i for i, n in enumerate(OUTPUT_NAMES)}
 
 
@@ -72,7 +77,8 @@ def campaigns(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path,
     root = tmp_path_factory.mktemp("foreign")
     out = {}
     for form in FORMS:
-        truth = generate_foreign_campaign(root / form, form, n_low=N_LOW, n_high=N_HIGH, seed=SEED)
+        spring = DEFAULT_HEAD_SPRING if form in SPRING else None
+        truth = generate_foreign_campaign(root / form, form, head_spring=spring, n_low=N_LOW, n_high=N_HIGH, seed=SEED)
         out[form] = (root / form, truth)
     return out
 
@@ -144,7 +150,7 @@ def _diagnose(folder: Path, form: str) -> tuple[dict[str, Any], Any]:
     from capper_tune.identify.campaign_diagnose import run_campaign_diagnose
 
     lab = load_lab(folder)
-    rep = run_campaign_diagnose(lab, "all", candidates=_existing(CANDIDATES[form]), folds=3, rounds=ROUNDS,
+    rep = run_campaign_diagnose(lab, "all", candidates=_existing(CANDIDATES[form]), folds=3, rounds=ROUNDS[form],
                                 storage=f"sqlite:///{folder / 'studies.db'}",
                                 seed=0, progress=False, log=lambda *_: None)
     return rep, lab
