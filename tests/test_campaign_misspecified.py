@@ -11,8 +11,8 @@ within 20 % of the planted form's.
 
 Budget (the whole file, ~5 minutes on the 2-core machine): small campaigns (3 low + 3 high
 tests), 3 folds, the diagnose's own trial budgets, a restricted candidate list (the nearest
-effect and two plausible rivals, those of the library that exist at the time) and one greedy
-round. Only the F^2-friction machine has the head spring (its friction needs the force), and
+effect and two plausible rivals, one on the spring machine; those of the library that exist
+at the time) and one greedy round. Only the F^2-friction machine has the head spring (its friction needs the force), and
 two rounds with ``axial_load`` among its candidates: on the other two a spring would need
 that extra round too (unmodelled, its misfit on the vertical channel inflates the dispersion
 that divides every spindle effect's evidence), which the budget does not hold. Nothing here
@@ -53,11 +53,12 @@ pytestmark = pytest.mark.slow
 N_LOW = N_HIGH = 3
 SEED = 11
 #: the candidates per form: the nearest effect, then two plausible rivals; on the machine with
-#: the head spring (the F^2 friction needs its force) the axial load too, in a round of its own
+#: the head spring (the F^2 friction needs its force) the axial load too, in a round of its
+#: own, and one rival (the budget; viscous_friction measured Delta BIC +4.5 and +17 there)
 CANDIDATES = {
     "viscous_engaged_sqrt": ("engaged_viscous_friction", "viscous_friction", "engaged_friction"),
     "periodic_mean_engaged": ("engagement_periodic_torque", "engaged_friction", "angle_periodic_torque"),
-    "force_squared_friction": ("axial_load", "top_load_friction", "engaged_friction", "viscous_friction"),
+    "force_squared_friction": ("axial_load", "top_load_friction", "engaged_friction"),
 }
 #: the machines with a head spring (the others have none: see the module docstring)
 SPRING = {"force_squared_friction"}
@@ -161,18 +162,18 @@ def _case(form: str, xfail: str | None = None) -> Any:
 
 
 #: the cases the diagnose fails today, with what it measured (6 tests, seed 11, 3 folds; main
-#: 986f3b3 + forms 9812625); strict: a case that starts passing must lose its mark
+#: e045b35 with forms); strict: a case that starts passing must lose its mark
 FAILS = {
-    "viscous_engaged_sqrt": "nothing accepted: engaged_viscous_friction Delta BIC +2.44 (b_e 0.00279 Nm s/rad), viscous_friction "
-                            "+2.76 (b 0.0016), coulomb_friction +2.90, engaged_friction +2.98; planted size 0.107 Nm mean. "
-                            "(On 10 + 10 tests: viscous_friction accepted, b 0.00162, size 0.052 Nm against 0.107; alpha_mean 1.42 "
-                            "against a planted 1.0, slowing torque 0.517 against 0.6.)",
-    "periodic_mean_engaged": "nothing accepted: engagement_periodic_torque Delta BIC +12.74 (m 0.032 Nm, A 0.031 Nm, k 1.59/rev), "
-                             "engaged_friction +3.44 (0.042 Nm), angle_periodic_torque +9.66; planted m 0.05, A 0.12 (triangle), "
-                             "k 3/rev, size 0.05 Nm mean",
-    "force_squared_friction": "axial_load accepted (k 18.3 kN/m, F0 75.0 N against 20 kN/m, 70 N), then top_load_friction "
-                              "Delta BIC +0.12 (mu_r 0.22 mm: ~0.02 Nm against a planted 0.11 Nm) not accepted; "
-                              "engaged_friction +1.51 (0.056 Nm), viscous_friction +4.97",
+    "periodic_mean_engaged": "nothing accepted: engagement_periodic_torque Delta BIC +15.66 (m 0.028 Nm, A 0.030 Nm, k 1.56/rev: "
+                             "k = 3 not found), engaged_friction +6.34 (0.042 Nm), angle_periodic_torque +11.57; planted m 0.05 Nm, "
+                             "A 0.12 Nm (triangle), k 3/rev, size 0.051 Nm mean. (10 + 10 tests, a head spring, no axial_load "
+                             "candidate, older diagnose: the same, k 1.57, Delta BIC +17.6.)",
+    "force_squared_friction": "axial_load accepted (k 25.3 kN/m, F0 68.2 N against 20 kN/m, 70 N); top_load_friction with it "
+                              "Delta BIC -9.07 (mu_r 0.105 mm, at its 0.1 mm bound), after it +3.39: not accepted (size ~0.01 Nm "
+                              "against a planted 0.11 Nm); engaged_friction +1.38 (0.057 Nm). (10 + 10 tests, older diagnose: "
+                              "axial_load k 19.9 kN/m, F0 70.7 N; top_load_friction better held out but not identifiable, mu_r "
+                              "0.26 mm, size 0.025 Nm; engaged_friction accepted, size 0.053 Nm against 0.108; alpha_mean 1.37 "
+                              "against 1.0.)",
 }
 
 
