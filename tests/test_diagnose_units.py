@@ -63,3 +63,24 @@ def test_population_is_even_and_grows_with_dimension():
     sizes = [_popsize(d) for d in range(1, 10)]
     assert all(n % 2 == 0 for n in sizes)
     assert sizes == sorted(sizes) and sizes[0] >= 4
+
+
+def test_a_pair_must_beat_its_brought_effect_alone():
+    """top_load_friction tried with axial_load clears the bars against the round's null and,
+    to be accepted, also against axial_load tried alone (the numbers of the planted top
+    load, seed 3, pass; a pair no better than the load alone does not)."""
+    from capper_tune.identify.diagnose.run import _adds_to_brought
+    from capper_tune.identify.diagnose.scoring import CandidateResult, Model
+
+    def r(name, h, dbic, brought=()):
+        return CandidateResult(name, Model({}), 0.0, h, 0.0, dbic, brought=brought)
+
+    alone = r("axial_load", 142.9, 6093.0)
+    pair = r("top_load_friction", 1.81, -6198.0, ("axial_load",))
+    assert _adds_to_brought(pair, [alone, pair])
+    assert _adds_to_brought(alone, [alone, pair])
+    assert _adds_to_brought(pair, [pair])  # nothing alone to compare with
+    same = r("top_load_friction", 1.75, -400.0, ("axial_load",))
+    assert not _adds_to_brought(same, [r("axial_load", 1.80, -390.0), same])  # evidence 0.02
+    worse_bic = r("top_load_friction", 1.0, -400.0, ("axial_load",))
+    assert not _adds_to_brought(worse_bic, [r("axial_load", 1.80, -395.0), worse_bic])  # dBIC -5

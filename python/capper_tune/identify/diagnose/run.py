@@ -51,7 +51,9 @@ __all__ = ["SINGLE_TEST_CANDIDATES", "diagnose_command", "run_diagnose"]
 #: in the model yet is tried with them, fitted together and accepted together
 #: (``top_load_friction`` with ``axial_load``: the friction is what shows on the spindle,
 #: and the axial load alone cannot win a round on a campaign that has both; measured on
-#: the planted top load, seed 3: evidence -1.46 for axial_load alone).
+#: the planted top load, seed 3: evidence -1.46 for axial_load alone, 0.95 for the pair).
+#: The pair must also clear the bars against its brought effects alone (the friction adds
+#: evidence), see :func:`_adds_to_brought`.
 SINGLE_TEST_CANDIDATES = tuple(n for n in EFFECTS if n not in (
     "engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque"))
 
@@ -159,7 +161,7 @@ def run_diagnose(
             r.delta_bic = r.delta_bic + cur_bic - null_bic
             log(f"  {r.name:24s} evidence {r.evidence:+.3f}  dBIC {r.delta_bic:+9.1f}")
         # the strongest candidate that clears both bars (or, if none does, the strongest)
-        passing = [r for r in results if r.evidence >= ACCEPT_EVIDENCE and r.delta_bic <= ACCEPT_DBIC]
+        passing = [r for r in results if r.evidence >= ACCEPT_EVIDENCE and r.delta_bic <= ACCEPT_DBIC and _adds_to_brought(r, results)]
         best = max(passing or results, key=lambda r: r.evidence)
         ok = bool(passing)
         best.accepted = ok
@@ -207,6 +209,19 @@ def run_diagnose(
         "_models": (base_model, current),
         "_studies": made,
     }
+
+
+def _adds_to_brought(r: CandidateResult, results: Sequence[CandidateResult]) -> bool:
+    """A candidate tried with the effects it requires must also clear both bars against
+    each of those effects tried alone in the round (its own effect adds evidence), or an
+    axial load alone would be named with a friction it does not need."""
+    alone = {x.name: x for x in results if not x.brought}
+    for e in r.brought:
+        a = alone.get(e)
+        if a is not None and not (evidence_of(r.heldout_loss, a.heldout_loss) >= ACCEPT_EVIDENCE
+                                  and r.delta_bic - a.delta_bic <= ACCEPT_DBIC):
+            return False
+    return True
 
 
 def diagnose_plots(rep: dict[str, Any], lab: Lab, outdir: Path) -> list[Path]:
