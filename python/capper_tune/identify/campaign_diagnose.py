@@ -87,9 +87,12 @@ from capper_tune.identify.campaign_run import (
     _inside,
     _metrics,
     _print_table,
+    alpha_mean_interval,
     campaign_plots,
+    samples_of,
+    summarise_rows,
 )
-from capper_tune.identify.cases import Case, fit_loss, prepare_cases, series_summary
+from capper_tune.identify.cases import Case, fit_loss, prepare_cases
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name, write_text
@@ -540,17 +543,9 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
             "inside90": {k: _inside(meas[k], p["interval90"][k]) for k in meas},
             "alpha": float(pf.alpha[i]),
         })  # fmt: skip
-    sb, sa, sf = series_summary(rows, "before"), series_summary(rows, "after"), series_summary(rows, "fitted")
-    summary = {k: {"before": sb[k], "after": sa[k], "fitted": sf[k]} for k in sb}
-    cover: dict[str, Any] = {}
-    for key in ("final_wrap_angle_deg", "closure_time_ms"):
-        ins = [r["inside90"][key] for r in rows if r["inside90"][key] is not None]
-        widths = [r["interval90"][key][1] - r["interval90"][key][0] for r in rows if r["interval90"][key][0] is not None]
-        cover[key] = {"coverage": float(np.mean(ins)) if ins else None, "n": len(ins), "mean_width": float(np.mean(widths)) if widths else None}
+    summary, cover = summarise_rows(rows)
     unc = jk.intervals(space)
-    se_mean = float(math.sqrt(kappa * (pf.sd**2 + float(np.mean(pf.alpha_var))) / len(pf.alpha)))
-    unc["population.alpha_mean"] = {"value": pf.mean, "lo95": pf.mean - 1.96 * se_mean, "hi95": pf.mean + 1.96 * se_mean, "identifiable": True,
-                                    "method": "normal: sqrt((alpha_sd^2 + mean posterior variance) / n)"}
+    unc["population.alpha_mean"] = alpha_mean_interval(pf, kappa)
     base, eff = split_params(full.shared)
     return {
         "kind": "diagnose-tests",
@@ -561,9 +556,7 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
             "base": base,
             "effects": eff,
             "population": {"alpha_mean": pf.mean, "alpha_sd": pf.sd},
-            "samples": {str(c.test): {"alpha": float(a), "alpha_sd_posterior": float(math.sqrt(v)),
-                                      "at_bound": bool(a <= ALPHA_BOUNDS[0] * 1.001 or a >= ALPHA_BOUNDS[1] * 0.999)}
-                        for c, a, v in zip(cs, pf.alpha, pf.alpha_var, strict=True)},
+            "samples": samples_of(cs, pf),
         },
         "uncertainty": unc,
         "correlation": jk.correlation(),

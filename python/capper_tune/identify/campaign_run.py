@@ -24,6 +24,7 @@ from capper_tune.identify.campaign import (
     INTERVAL_PROBS,
     PRIOR_NU,
     FitOutcome,
+    Profile,
     _with_settings,
     assign_folds,
     dispersion,
@@ -111,6 +112,34 @@ def _clean(x: Any) -> Any:
     return x
 
 
+def summarise_rows(rows: Sequence[Mapping[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Per series, the mean |error| before, after (cross-validated) and fitted; and each
+    90 % interval's coverage and mean width over the tests."""
+    sb, sa, sf = series_summary(rows, "before"), series_summary(rows, "after"), series_summary(rows, "fitted")
+    summary = {s: {"before": sb[s], "after": sa[s], "fitted": sf[s]} for s in sb}
+    cover: dict[str, Any] = {}
+    for key in ("final_wrap_angle_deg", "closure_time_ms"):
+        ins = [r["inside90"][key] for r in rows if r["inside90"][key] is not None]
+        widths = [r["interval90"][key][1] - r["interval90"][key][0] for r in rows if r["interval90"][key][0] is not None]
+        cover[key] = {"coverage": float(np.mean(ins)) if ins else None, "n": len(ins), "mean_width": float(np.mean(widths)) if widths else None}
+    return summary, cover
+
+
+def alpha_mean_interval(pf: Profile, kappa: float) -> dict[str, Any]:
+    """The population mean's 95 % interval (normal, the samples' spread and posterior
+    variances over n, times the dispersion)."""
+    se_mean = float(math.sqrt(kappa * (pf.sd**2 + float(np.mean(pf.alpha_var))) / len(pf.alpha)))
+    return {"value": pf.mean, "lo95": pf.mean - 1.96 * se_mean, "hi95": pf.mean + 1.96 * se_mean, "identifiable": True,
+            "method": "normal: sqrt((alpha_sd^2 + mean posterior variance) / n)"}
+
+
+def samples_of(cs: Sequence[Case], pf: Profile) -> dict[str, dict[str, Any]]:
+    """Each sample's alpha, its posterior sd, and whether it sits at a bound."""
+    return {str(c.test): {"alpha": float(a), "alpha_sd_posterior": float(math.sqrt(v)),
+                          "at_bound": bool(a <= ALPHA_BOUNDS[0] * 1.001 or a >= ALPHA_BOUNDS[1] * 0.999)}
+            for c, a, v in zip(cs, pf.alpha, pf.alpha_var, strict=True)}
+
+
 def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, folds: int = DEFAULT_FOLDS, storage: str | None = None,
                  study: str | None = None, seed: int = 0, fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
     """The whole campaign fit: full fit, K-fold predictions, intervals; returns the report."""
@@ -180,22 +209,14 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
             "inside90": {k: _inside(meas[k], p["interval90"][k]) for k in meas},
             "alpha": float(pf.alpha[i]),
         })  # fmt: skip
-    sb, sa, sf = series_summary(rows, "before"), series_summary(rows, "after"), series_summary(rows, "fitted")
-    summary = {s: {"before": sb[s], "after": sa[s], "fitted": sf[s]} for s in sb}
-    cover: dict[str, Any] = {}
-    for key in ("final_wrap_angle_deg", "closure_time_ms"):
-        ins = [r["inside90"][key] for r in rows if r["inside90"][key] is not None]
-        widths = [r["interval90"][key][1] - r["interval90"][key][0] for r in rows if r["interval90"][key][0] is not None]
-        cover[key] = {"coverage": float(np.mean(ins)) if ins else None, "n": len(ins), "mean_width": float(np.mean(widths)) if widths else None}
+    summary, cover = summarise_rows(rows)
 
     def typical(ms: Sequence[Mapping[str, float]]) -> float:
         return float(np.expm1(np.mean([np.log1p(min(fit_loss(m), 1e8)) for m in ms])))
 
     kappa = dispersion(pf.loss)
     unc = profile_intervals(full.trials, full.shared, kappa)
-    se_mean = float(math.sqrt(kappa * (pf.sd**2 + float(np.mean(pf.alpha_var))) / len(pf.alpha)))
-    unc["population.alpha_mean"] = {"value": pf.mean, "lo95": pf.mean - 1.96 * se_mean, "hi95": pf.mean + 1.96 * se_mean, "identifiable": True,
-                                    "method": "normal: sqrt((alpha_sd^2 + mean posterior variance) / n)"}
+    unc["population.alpha_mean"] = alpha_mean_interval(pf, kappa)
     report: dict[str, Any] = {
         "tests_spec": spec,
         "tests_fitted": [c.test for c in cs],
@@ -204,9 +225,7 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
             "base": dict(full.shared),
             "effects": {},
             "population": {"alpha_mean": pf.mean, "alpha_sd": pf.sd},
-            "samples": {str(c.test): {"alpha": float(a), "alpha_sd_posterior": float(math.sqrt(v)),
-                                      "at_bound": bool(a <= ALPHA_BOUNDS[0] * 1.001 or a >= ALPHA_BOUNDS[1] * 0.999)}
-                        for c, a, v in zip(cs, pf.alpha, pf.alpha_var, strict=True)},
+            "samples": samples_of(cs, pf),
         },
         "uncertainty": unc,
         "tests": rows,
