@@ -25,6 +25,9 @@ from capper_tune.identify import campaign_diagnose as cd
 from capper_tune.identify.metrics import METRICS
 from scipy.stats import t as student
 
+#: the bundled lab (the package's own copy; a fresh clone has no ../shared)
+LAB = Path(__file__).resolve().parents[1] / "python" / "capper_tune" / "data" / "lab"
+
 SPACE = {"slowing_torque_Nm": (0.2, 1.6, False), "coulomb_friction.torque_Nm": (0.0, 0.5, False),
          "top_load_friction.mu_r_m": (1e-4, 2e-2, True)}  # fmt: skip
 
@@ -124,8 +127,7 @@ def test_warm_points_put_new_parameters_inside_their_range() -> None:
 def test_cli_errors_exit_2_naming_the_flag(argv: list[str], flag: str, capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
-    lab = Path(__file__).resolve().parents[1] / ".." / "shared" / "lab"
-    assert main([*argv, "--data", str(lab), "--storage", f"sqlite:///{tmp_path / 's.db'}"]) == 2
+    assert main([*argv, "--data", str(LAB), "--storage", f"sqlite:///{tmp_path / 's.db'}"]) == 2
     err = capsys.readouterr().err
     assert flag in err and "Traceback" not in err
 
@@ -179,7 +181,7 @@ def test_fast_vertical_rms_equals_the_diagnose_residual() -> None:
     from capper_tune.io.campaign import load_lab
     from capper_tune.twin.sim import simulate_batch
 
-    lab = load_lab(Path(__file__).resolve().parents[1] / ".." / "shared" / "lab")
+    lab = load_lab(LAB)
     (case,) = prepare_cases(lab, [6])
     eff = {"top_load_friction": {"stiffness_N_per_m": 2e4, "preload_N": 60.0, "mu_r_m": 1e-3}}
     runs = simulate_batch([case.config, case.config.replace(effects=eff)])
@@ -200,7 +202,7 @@ def test_free_spin_term_sees_a_friction_whenever_turning() -> None:
     from capper_tune.twin.effects import EFFECTS
     from capper_tune.twin.sim import simulate_batch
 
-    lab = load_lab(Path(__file__).resolve().parents[1] / ".." / "shared" / "lab")
+    lab = load_lab(LAB)
     cases = prepare_cases(lab, [6, 16])
     for case in cases:
         meas = camp._measured(case)
