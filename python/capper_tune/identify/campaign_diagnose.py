@@ -373,16 +373,17 @@ class _Search:
                             progress=self.progress, desc=f"fit {'+'.join(model) or 'base'}", space=space, warm=warm, centers=centers,
                             explore=4 if warm else None, kind="diagnose-tests", vert=True)
 
-    def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None
+    def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None, group: Sequence[str] = ()
            ) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
         """K-fold predictions of ``model`` at each fold's alpha_mean; also the per-fold rows
         and the fold fits.
 
         Each fold is a fit of its own without its tests, never started from the full fit
         (whose optimum has seen them): the base model's folds from a Sobol stage, a model
-        with new effects from the previous model's fit of the same fold (``prev``) with
-        the new parameters at the warm points of :func:`_warm_points`, the budget of the
-        full fit. Only the alpha grid's centres come from the full fit (where each test's
+        with new effects (``group``) from the previous model's fit of the same fold
+        (``prev``) with the new parameters traced from the fold's own tests
+        (:meth:`traced_point`) and at the warm points of :func:`_warm_points`, the budget
+        of the full fit. Only the alpha grid's centres come from the full fit (where each test's
         alpha is looked for; the profile extends past a grid's edge)."""
         space = space_for(model)
         alpha_of = {c.test: float(a) for c, a in zip(self.cases, full.profile.alpha, strict=True)}
@@ -392,7 +393,9 @@ class _Search:
         for k in range(self.folds):
             train = [c for c in self.cases if self.fold_of[c.test] != k]
             held = [c for c in self.cases if self.fold_of[c.test] == k]
-            warm = _warm_points(prev[k].shared, space) if prev is not None else []
+            warm = []
+            if prev is not None:
+                warm = (self.traced_point(prev[k], group, space) if group else []) + _warm_points(prev[k].shared, space)
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
@@ -490,7 +493,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         accepted = None
         for _dbic, group, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
             c = group[-1]
-            p_c, f_c, fits_c = s.cv(model + group, fo, prev=fits)
+            p_c, f_c, fits_c = s.cv(model + group, fo, prev=fits, group=group)
             h = s.heldout(p_c)
             unc = Jackknife.of(fo, fits_c, space_for(model + group)).intervals(space_for(model + group))
             row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.split(".", 1)[0] in group)
