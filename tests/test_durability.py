@@ -35,7 +35,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 optuna.logging.set_verbosity(optuna.logging.ERROR)
 
-TRIALS = 16
+TRIALS = 40  # enough that a worker is still running when the poll catches it mid-trial (16 ended first once the core ran the twin in lanes)
 STUDY = "durable"
 COMPLETE, RUNNING, FAIL = TrialState.COMPLETE, TrialState.RUNNING, TrialState.FAIL
 
