@@ -88,11 +88,12 @@ from capper_tune.identify.campaign_run import (
     _metrics,
     _print_table,
     alpha_mean_interval,
+    campaign_cases,
     campaign_plots,
     samples_of,
     summarise_rows,
 )
-from capper_tune.identify.cases import Case, fit_loss, prepare_cases
+from capper_tune.identify.cases import Case, fit_loss
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name, write_text
@@ -428,8 +429,6 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
                           rounds: int = DEFAULT_ROUNDS, storage: str | None = None, study: str | None = None, seed: int = 0,
                           fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
     """The campaign diagnose (see the module docstring); returns the report."""
-    from capper_tune.twin.config import characteristic_for_lab
-
     t0 = time.perf_counter()
     tests = parse_tests(spec, lab.plan.tests)
     cands = _candidates(candidates)
@@ -440,15 +439,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     name = check_study_name(study or f"diagnose-tests-{spec_label(spec)}")
     if folds < 2 or folds > len(tests):
         raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
-    left_out: dict[int, str] = {}
-    cases = prepare_cases(lab, tests, progress=progress, left_out=left_out)
-    for n, why in left_out.items():
-        log(f"test {n} left out (cannot be aligned): {why}")
-    if len(cases) < max(3, folds):
-        raise InputError(f"{len(cases)} alignable tests; the campaign diagnose needs at least {max(3, folds)}", key="--tests")
-    ch = characteristic_for_lab(lab)
-    alphas = np.array(list(ch.alphas.values()), dtype=np.float64)
-    prior_cv = float(ch.alpha_std / np.mean(alphas)) if len(alphas) > 1 else 0.03
+    cases, left_out, prior_cv = campaign_cases(lab, tests, progress=progress, log=log, need=max(3, folds), what="the campaign diagnose")
     s = _Search(lab, cases, folds, prior_cv, storage, name, seed, fidelity, progress, trials, log)
     log(f"campaign diagnose of {len(cases)} tests, {folds} folds, up to {rounds} effects from: {', '.join(cands)}")
 

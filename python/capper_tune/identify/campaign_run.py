@@ -140,11 +140,28 @@ def samples_of(cs: Sequence[Case], pf: Profile) -> dict[str, dict[str, Any]]:
             for c, a, v in zip(cs, pf.alpha, pf.alpha_var, strict=True)}
 
 
+def campaign_cases(lab: Lab, tests: Sequence[int], *, progress: bool, log: Any, need: int, what: str
+                   ) -> tuple[list[Case], dict[int, str], float]:
+    """The aligned cases of ``tests`` (a test that cannot be aligned is left out with its
+    reason, logged; fewer than ``need`` left is an InputError on ``--tests``), the reasons,
+    and the tester curves' relative spread of alpha (the weak prior on the population's sd)."""
+    from capper_tune.twin.config import characteristic_for_lab
+
+    left_out: dict[int, str] = {}
+    cases = prepare_cases(lab, tests, progress=progress, left_out=left_out)
+    for n, why in left_out.items():
+        log(f"test {n} left out (cannot be aligned): {why}")
+    if len(cases) < need:
+        raise InputError(f"{len(cases)} alignable tests; {what} needs at least {need}", key="--tests")
+    ch = characteristic_for_lab(lab)
+    alphas = np.array(list(ch.alphas.values()), dtype=np.float64)
+    prior_cv = float(ch.alpha_std / np.mean(alphas)) if len(alphas) > 1 else 0.03
+    return cases, left_out, prior_cv
+
+
 def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, folds: int = DEFAULT_FOLDS, storage: str | None = None,
                  study: str | None = None, seed: int = 0, fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
     """The whole campaign fit: full fit, K-fold predictions, intervals; returns the report."""
-    from capper_tune.twin.config import characteristic_for_lab
-
     t0 = time.perf_counter()
     tests = parse_tests(spec, lab.plan.tests)
     if trials < 2:
@@ -152,17 +169,8 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
     name = check_study_name(study or f"fit-tests-{spec_label(spec)}")
     if folds < 2 or folds > len(tests):
         raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
-    left_out: dict[int, str] = {}
-    cases = prepare_cases(lab, tests, progress=progress, left_out=left_out)
-    for n, why in left_out.items():
-        log(f"test {n} left out (cannot be aligned): {why}")
-    if len(cases) < 3:
-        raise InputError(f"{len(cases)} alignable tests; the campaign fit needs at least 3", key="--tests")
+    cases, left_out, prior_cv = campaign_cases(lab, tests, progress=progress, log=log, need=3, what="the campaign fit")
     fold_of = assign_folds(cases, folds)
-    ch = characteristic_for_lab(lab)
-    alphas = np.array(list(ch.alphas.values()), dtype=np.float64)
-    # the tester curves' relative spread of alpha (a weak prior on the population's sd)
-    prior_cv = float(ch.alpha_std / np.mean(alphas)) if len(alphas) > 1 else 0.03
     log(f"campaign fit of {len(cases)} tests ({', '.join(sorted({c.series for c in cases}))}), {folds} folds, {trials} trials per fit; "
         f"tester alpha spread {100 * prior_cv:.1f} % as the prior on alpha_sd")
 
