@@ -149,6 +149,30 @@ def test_population_without_data_falls_back_on_the_prior() -> None:
     assert sd == pytest.approx(0.04, rel=0.05)
 
 
+
+def test_population_mean_prior_is_the_precision_weighted_mean() -> None:
+    """A normal prior N(m0, tau^2) on the mean, quadratic curves (alpha - a_i)^2 / s^2:
+    the marginal of a_i is N(mean, sd^2 + s^2), so the EM's fixed point is
+    mean = (sum a_i / (sd^2 + s^2) + m0 / tau^2) / (n / (sd^2 + s^2) + 1 / tau^2) at its own
+    sd. 20 tests whose data say 1.3, a prior at 1.0: the mean lands between, where the
+    formula puts it (1e-5: the EM's tolerance), and ``joint_value`` charges
+    (mean - m0)^2 / tau^2 on top of the value without the prior."""
+    rng = np.random.default_rng(11)
+    s, m0, tau = 0.03, 1.0, 0.02
+    _, grids, losses = _curves(rng, 20, 1.3, 0.05, s)
+    mean, sd, alpha, _, lmin = camp.population_em(grids, losses, prior_sd=0.05, mean_prior=(m0, tau), iterations=2000)
+    # the exact minima a_i of the quadratics (the grid's are within half a step)
+    exact = np.array([float(np.polyfit(g, v, 2)[1] / (-2 * np.polyfit(g, v, 2)[0])) for g, v in zip(grids, losses, strict=True)])
+    w = 1.0 / (sd**2 + s**2)
+    want = (np.sum(exact) * w + m0 / tau**2) / (len(exact) * w + 1.0 / tau**2)
+    assert mean == pytest.approx(want, abs=1e-5)
+    assert m0 < mean < float(np.mean(exact))
+    free = camp.population_em(grids, losses, prior_sd=0.05)[0]
+    assert free == pytest.approx(float(np.mean(exact)), abs=1e-4)
+    with_prior = camp.joint_value(lmin, alpha, mean, sd, 0.05, mean_prior=(m0, tau))
+    without = camp.joint_value(lmin, alpha, mean, sd, 0.05)
+    assert with_prior - without == pytest.approx((mean - m0) ** 2 / tau**2, rel=1e-12)
+
 # --------------------------------------------------------------------------------------
 # a drag that trips the slowing at engagement
 # --------------------------------------------------------------------------------------

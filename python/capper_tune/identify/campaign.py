@@ -190,7 +190,8 @@ def _local_min(x: np.ndarray, j: np.ndarray) -> tuple[float, float, float]:
 
 
 def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], prior_sd: float, prior_nu: float = PRIOR_NU,
-                  iterations: int = 60) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
+                  iterations: int = 60, mean_prior: tuple[float, float] | None = None
+                  ) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
     """The population N(mean, sd^2) and each sample's alpha from per-test loss curves.
 
     ``losses[i]`` is test i's loss (-2 log-likelihood) at the alphas ``grids[i]``. EM
@@ -199,6 +200,10 @@ def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], pri
     parabola (sd^2 where the curve has none); M step: mean = mean of alpha_i, sd^2 =
     (prior_nu prior_sd^2 + sum (alpha_i - mean)^2 + v_i) / (prior_nu + n), a scaled
     inverse chi-square prior with ``prior_nu`` pseudo-observations at ``prior_sd``.
+
+    ``mean_prior`` = (m0, tau): a normal prior N(m0, tau^2) on the mean (the tester
+    curves' lot mean and its standard error); the M step's mean is then the precision-
+    weighted (sum alpha_i / sd^2 + m0 / tau^2) / (n / sd^2 + 1 / tau^2).
 
     Returns (mean, sd, alpha, v, loss at alpha).
     """
@@ -219,6 +224,9 @@ def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], pri
             v[i] = 1.0 / c2 if c2 > 0 else var
             lmin[i] = float(np.interp(a_i, x, y))
         new_mean = float(np.mean(alpha))
+        if mean_prior is not None:
+            m0, tau = mean_prior
+            new_mean = (float(np.sum(alpha)) / var + m0 / tau**2) / (n / var + 1.0 / tau**2)
         ss = float(np.sum((alpha - new_mean) ** 2 + v))
         new_var = (prior_nu * prior_sd**2 + ss) / (prior_nu + n) if prior_nu > 0 else ss / n
         new_var = max(new_var, 1e-12)
@@ -229,13 +237,17 @@ def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], pri
     return mean, math.sqrt(var), alpha, v, lmin
 
 
-def joint_value(lmin: np.ndarray, alpha: np.ndarray, mean: float, sd: float, prior_sd: float, prior_nu: float = PRIOR_NU) -> float:
+def joint_value(lmin: np.ndarray, alpha: np.ndarray, mean: float, sd: float, prior_sd: float, prior_nu: float = PRIOR_NU,
+                mean_prior: tuple[float, float] | None = None) -> float:
     """-2 log of the joint posterior at the EM point: sum_i L_i(alpha_i) +
-    (alpha_i - mean)^2 / sd^2 + log sd^2, plus the prior on sd^2."""
+    (alpha_i - mean)^2 / sd^2 + log sd^2, plus the prior on sd^2 and, with
+    ``mean_prior`` = (m0, tau), (mean - m0)^2 / tau^2."""
     var = sd * sd
     tot = float(np.sum(lmin + (alpha - mean) ** 2 / var) + len(alpha) * math.log(var))
     if prior_nu > 0 and prior_sd > 0:
         tot += (prior_nu + 2.0) * math.log(var) + prior_nu * prior_sd**2 / var
+    if mean_prior is not None:
+        tot += (mean - mean_prior[0]) ** 2 / mean_prior[1] ** 2
     return tot
 
 
@@ -276,6 +288,8 @@ class CampaignFit:
     #: per-test alpha centres: when given, each test's alpha is profiled on a local grid
     #: around its centre (:meth:`profile_local`) instead of the coarse-then-fine grid
     centers: Sequence[float] | None = None
+    #: (m0, tau): the tester's prior N(m0, tau^2) on alpha_mean (None: no prior on the mean)
+    mean_prior: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         self.meas = [_measured(c) for c in self.cases]
@@ -330,7 +344,7 @@ class CampaignFit:
             vals.append(y[o])
         prior_abs = self.prior_cv * float(np.median(center))  # the tester's relative spread at this level
         for _ in range(MAX_ROUNDS):
-            mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
+            mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs, mean_prior=self.mean_prior)
             # a sample whose alpha sits where its points are sparse (off the fine grid,
             # drawn there by the population): add fine points around it
             ext = []
@@ -351,8 +365,8 @@ class CampaignFit:
                 y = np.concatenate([vals[i], got[i]])
                 o = np.argsort(x)
                 pts[i], vals[i] = x[o], y[o]
-        mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
-        value = joint_value(lmin, alpha, mean, sd, prior_abs)
+        mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs, mean_prior=self.mean_prior)
+        value = joint_value(lmin, alpha, mean, sd, prior_abs, mean_prior=self.mean_prior)
         return Profile(mean, sd, alpha, var, lmin, value, runs)
 
 
@@ -392,8 +406,8 @@ class CampaignFit:
                     o = np.argsort(x)
                     pts[i], vals[i] = x[o], y[o]
         prior_abs = self.prior_cv * float(np.median(self.centers))
-        mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs)
-        value = joint_value(lmin, alpha, mean, sd, prior_abs)
+        mean, sd, alpha, var, lmin = population_em(pts, vals, prior_abs, mean_prior=self.mean_prior)
+        value = joint_value(lmin, alpha, mean, sd, prior_abs, mean_prior=self.mean_prior)
         return Profile(mean, sd, alpha, var, lmin, value, runs)
 
 
@@ -458,7 +472,7 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
                  seed: int = 0, fidelity: str = "averaged", progress: bool = True, desc: str = "", space: Space | None = None,
                  warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None,
                  explore: int | None = None, kind: str = "fit-tests", settings: Mapping[str, float] | None = None,
-                 vert: bool = False) -> FitOutcome:
+                 vert: bool = False, mean_prior: tuple[float, float] | None = None) -> FitOutcome:
     """Fit the shared parameters and the population on ``cases`` (see the module docstring).
 
     ``space``: the searched parameters (default :data:`SHARED_PARAMS`; effect parameters as
@@ -469,7 +483,7 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     settings = dict(settings) if settings is not None else campaign_settings(lab, cases)
     cs = _with_settings(cases, settings)
     dims = _dims(space if space is not None else SHARED_PARAMS)
-    cf = CampaignFit(cs, prior_cv, fidelity, centers=centers, vert=vert)
+    cf = CampaignFit(cs, prior_cv, fidelity, centers=centers, vert=vert, mean_prior=mean_prior)
     study = open_study(storage, check_study_name(study_name), _sobol(seed))
     study.set_user_attr("kind", kind)
     study.set_user_attr("tests", [c.test for c in cases])

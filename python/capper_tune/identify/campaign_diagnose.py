@@ -118,9 +118,24 @@ FOLD_EXPLORE = 8
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
-LOSS_VERSION = "fit3+vert+spin"
+LOSS_VERSION = "fit3+vert+spin+mean-prior"
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
+
+
+def tester_mean_prior(lab: Lab, prior_cv: float) -> tuple[float, float]:
+    """The tester curves' prior on the population's alpha_mean: N(1, (cv / sqrt(n))^2).
+
+    The characteristic f is fitted to the n tester curves with their alphas normalised to
+    mean 1 (:mod:`capper_tune.twin.characteristic`), and the tester's samples are of the
+    campaign's lot: the lot's mean alpha is 1 within the standard error of a mean of n
+    samples of relative spread cv. Without it the mean takes up any torque the model lacks
+    (an extra friction moves alpha_mean, not the effect) and trades against the
+    engagement offset along a ridge of the loss."""
+    from capper_tune.twin.config import characteristic_for_lab
+
+    n = max(len(characteristic_for_lab(lab).alphas), 1)
+    return 1.0, max(prior_cv, 1e-3) / math.sqrt(n)
 
 
 def diagnose_loss(m: Mapping[str, float]) -> float:
@@ -291,6 +306,7 @@ class _Search:
     def __init__(self, lab: Lab, cases: list[Case], folds: int, prior_cv: float, storage: str | None, name: str, seed: int,
                  fidelity: str, progress: bool, trials: int | None, log: Any) -> None:
         self.lab, self.cases, self.folds, self.prior_cv = lab, cases, folds, prior_cv
+        self.mean_prior = tester_mean_prior(lab, prior_cv)
         self.storage, self.name, self.seed, self.fidelity, self.progress, self.log = storage, name, seed, fidelity, progress, log
         self.trials = trials
         self.fold_of = assign_folds(cases, folds)
@@ -372,7 +388,7 @@ class _Search:
         return fit_campaign(self.lab, self.cases, trials=self._budget(space), prior_cv=self.prior_cv, storage=self.storage,
                             study_name=check_study_name(f"{self.name}-{self.label(model)}"), seed=self.seed, fidelity=self.fidelity,
                             progress=self.progress, desc=f"fit {'+'.join(model) or 'base'}", space=space, warm=warm, centers=centers,
-                            explore=4 if warm else None, kind="diagnose-tests", vert=True)
+                            explore=4 if warm else None, kind="diagnose-tests", vert=True, mean_prior=self.mean_prior)
 
     def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None, group: Sequence[str] = ()
            ) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
@@ -401,7 +417,7 @@ class _Search:
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
                               space=space, warm=warm, centers=[alpha_of[c.test] for c in train], explore=4 if warm else FOLD_EXPLORE,
-                              kind="diagnose-tests", vert=True)
+                              kind="diagnose-tests", vert=True, mean_prior=self.mean_prior)
             held_s = _with_settings(held, fo.settings)
             res = _full_runs(held_s, [_changes(fo.shared, fo.profile.mean) for _ in held_s], self.fidelity)
             for c, r in zip(held, res, strict=True):
@@ -454,7 +470,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     from capper_tune.identify.campaign import CampaignFit
 
     def local_value(fo: FitOutcome, cen: Sequence[float]) -> float:
-        return CampaignFit(fo.cases, prior_cv, fidelity, centers=cen, vert=True).profile(fo.shared).value
+        return CampaignFit(fo.cases, prior_cv, fidelity, centers=cen, vert=True, mean_prior=s.mean_prior).profile(fo.shared).value
 
     cur_value = local_value(full, centers)
     log(f"base: value {cur_value:.4g}, dispersion {kappa:.3g}, typical held-out loss {cur_cv:.4g}")
@@ -567,7 +583,8 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
                                  "after: the final model, each test predicted by the fold that did not see it, at its alpha_mean",
             "per_fold": per_fold,
         },
-        "prior": {"alpha_sd_relative_tester": s.prior_cv, "pseudo_tests": PRIOR_NU},
+        "prior": {"alpha_sd_relative_tester": s.prior_cv, "pseudo_tests": PRIOR_NU,
+                  "alpha_mean": {"mean": s.mean_prior[0], "sd": s.mean_prior[1]}},
         "measured_settings": full.settings,
         "study": {"storage": s.storage or "sqlite:///studies/capper.db", "name": s.name, "seed": s.seed,
                   "candidates": list(cands), "rounds": rounds},
