@@ -181,3 +181,18 @@ def test_residual_vector_of_a_run_against_itself_is_zero_and_moves_with_the_fina
     em2 = type(em)(em.t_rot_start_s, em.t_contact_s, em.t_slowing_s, em.t_stop_s, em.final_wrap_deg - 3.0)
     v2 = scoring.residual_vector(Case(test=6, series="low", alignment=None, measured=(cm, em2), config=cfg), res)  # type: ignore[arg-type]
     assert 1.5 in v2.tolist()
+
+
+def test_initial_guess_with_alpha_held_gives_the_effect_the_rest(lab, base):
+    """``alpha_fixed`` (the campaign diagnose's tester start point): alpha is not regressed.
+    Held at the run's own alpha, the planted dry friction comes back within the linear
+    case's 5 %; held 10 % low, the friction takes up the torque alpha f lacks, so it comes
+    back larger, and alpha is returned as held."""
+    cfg, res = base
+    case = _case(cfg, {"coulomb_friction": {"torque_Nm": 0.12}})
+    g = initial_guess(case, res, lab, "coulomb_friction", {}, alpha_fixed=cfg.cap.alpha)
+    assert g is not None and g["base.alpha"] == cfg.cap.alpha
+    assert g["coulomb_friction.torque_Nm"] == pytest.approx(0.12, rel=0.05)
+    low = initial_guess(case, res, lab, "coulomb_friction", {}, alpha_fixed=0.9 * cfg.cap.alpha)
+    assert low is not None and low["base.alpha"] == 0.9 * cfg.cap.alpha
+    assert low["coulomb_friction.torque_Nm"] > 0.12 * 1.05

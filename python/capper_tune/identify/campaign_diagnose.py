@@ -108,7 +108,7 @@ DEFAULT_CANDIDATES = (
 )
 #: trials of the base fit; of a fit with effects: BASE + PER_DIM per effect parameter
 BASE_TRIALS = 30
-TRIALS_BASE = 14
+TRIALS_BASE = 16
 TRIALS_PER_DIM = 6
 #: trials of a base model's fold (Sobol stage FOLD_EXPLORE, then Nelder-Mead); a fold of a
 #: model with effects has the full fit's budget
@@ -118,7 +118,7 @@ FOLD_EXPLORE = 8
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
-LOSS_VERSION = "fit3+vert+spin+mean-prior"
+LOSS_VERSION = "fit3+vert+spin+mean-prior+tester-start"
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
 
@@ -325,7 +325,7 @@ class _Search:
         base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE)
         return base + TRIALS_PER_DIM * d
 
-    def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple]) -> list[dict[str, float]]:
+    def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple], tester: bool = False) -> list[dict[str, float]]:
         """A start point for the group's new effect traced from the residuals of the current
         model (:func:`capper_tune.identify.diagnose.residuals.initial_guess`, a linear
         regression of each test's measured torque on the effect's signature, at the test's
@@ -343,7 +343,7 @@ class _Search:
         def traced(fixed: Mapping[str, float]) -> list[dict[str, float]]:
             out = []
             for c, r in ok:
-                g = initial_guess(c, r, self.lab, name, fixed)
+                g = initial_guess(c, r, self.lab, name, fixed, alpha_fixed=self.mean_prior[0] if tester else None)
                 if g:
                     out.append(g)
             return out
@@ -373,6 +373,8 @@ class _Search:
             keys = {k for g in gs for k in g if not k.startswith("base.")}
             point = {key: float(np.median([g[key] for g in gs if key in g])) for key in keys}
         out = dict(full.shared)
+        if tester and "engagement_offset_deg" in out:
+            out["engagement_offset_deg"] = 0.0
         for key, v in point.items():
             if key in space and math.isfinite(v):
                 out[key] = float(np.clip(v, float(space[key][0]), float(space[key][1])))
@@ -412,7 +414,8 @@ class _Search:
             held = [c for c in self.cases if self.fold_of[c.test] == k]
             warm = []
             if prev is not None:
-                warm = (self.traced_point(prev[k], group, space) if group else []) + _warm_points(prev[k].shared, space)
+                traced = (self.traced_point(prev[k], group, space) + self.traced_point(prev[k], group, space, tester=True)) if group else []
+                warm = traced + _warm_points(prev[k].shared, space)
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
@@ -487,7 +490,8 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         for c in open_c:
             group = [r for r in _requires(c) if r not in model] + [c]
             sp_g = space_for(model + group)
-            fo = s.fit_full(model + group, warm=s.traced_point(full, group, sp_g) + _warm_points(full.shared, sp_g), centers=centers)
+            warm = s.traced_point(full, group, sp_g) + s.traced_point(full, group, sp_g, tester=True) + _warm_points(full.shared, sp_g)
+            fo = s.fit_full(model + group, warm=warm, centers=centers)
             p_new = _n_effect_dims(space_for(group))
             dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)
             row = {"round": rnd + 1, "effect": c, "with": group[:-1], "value": fo.profile.value, "delta_bic": dbic, "identifiable": None,

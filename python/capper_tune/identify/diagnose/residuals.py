@@ -104,7 +104,8 @@ def axial_force_estimate(case: Case, res: SimResult, lab: Lab) -> tuple[np.ndarr
     return f, win
 
 
-def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping[str, float]) -> dict[str, float] | None:
+def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping[str, float],
+                  alpha_fixed: float | None = None) -> dict[str, float] | None:
     """A start point for ``name`` traced from the residuals of the current model on the
     reference test, by linear least squares on measured signals (``None`` where the effect
     has no linear signature). The measured torque while the head turns steadily (contact to
@@ -122,7 +123,11 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     vertical torque (see :func:`axial_force_estimate`) on the compression x of the
     head-cap compliance; ``top_load_friction`` takes them from the current model's
     ``axial_load`` (without one it traces them too, as ``axial_load.*`` keys). Returns the effect's parameters and ``base.alpha``, keyed as the
-    candidate study's space."""
+    candidate study's space.
+
+    ``alpha_fixed``: alpha is not regressed but held at this value (the campaign
+    diagnose's second start point: the cap as the tester curves say, every torque beyond
+    alpha f the effect's), on the detector's own engagement angle."""
     feats, _ = _features(ref, lab)
     cm, em = ref.measured
     t = cm["t_s"].to_numpy()
@@ -185,9 +190,15 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     else:
         return None
     # alpha and the effect's coefficients are >= 0 (the periodic term's sin and cos are not)
-    A = np.column_stack([f, *cols])[steady]
-    lo = [-np.inf if k.startswith("_") else 0.0 for k in ["alpha", *keys]]
-    coef = lsq_linear(A, y[steady], bounds=(lo, np.inf)).x
+    if alpha_fixed is not None:
+        coef = np.array([float(alpha_fixed)])
+        if cols:
+            lo = [-np.inf if k.startswith("_") else 0.0 for k in keys]
+            coef = np.concatenate([coef, lsq_linear(np.column_stack(cols)[steady], (y - alpha_fixed * f)[steady], bounds=(lo, np.inf)).x])
+    else:
+        A = np.column_stack([f, *cols])[steady]
+        lo = [-np.inf if k.startswith("_") else 0.0 for k in ["alpha", *keys]]
+        coef = lsq_linear(A, y[steady], bounds=(lo, np.inf)).x
     out["alpha"] = float(coef[0])
     for key, c in zip(keys, coef[1:], strict=True):
         out[key] = float(c)
