@@ -118,7 +118,7 @@ FOLD_EXPLORE = 8
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
-LOSS_VERSION = "fit3+vert+spin+mean-prior+tester-start"
+LOSS_VERSION = "fit3+vert+spin+mean-prior+nominal-start"
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
 
@@ -333,7 +333,15 @@ class _Search:
         traced at each whole harmonic of its range and the harmonic with the largest median
         amplitude kept, its phase the circular mean (the harmonic and the phase make the
         loss multimodal, which a few dozen trials from fixed points miss). Empty when the
-        effect has no linear signature."""
+        effect has no linear signature.
+
+        ``tester``: the second hypothesis, the nominal machine: each cap as the tester
+        curves say (alpha at the prior's mean, not regressed), on the detector's own
+        engagement (offset 0), with the slowing torque set in the recipe, so that every
+        torque beyond alpha f is the effect's. Where the current model's alphas, offset
+        and slowing torque have taken up the missing torque (along the loss's ridge in
+        alpha and offset), the first start point traces only what is left of the effect;
+        the search starts from both and keeps the better."""
         from capper_tune.identify.diagnose.residuals import initial_guess
 
         name = group[-1]
@@ -373,8 +381,9 @@ class _Search:
             keys = {k for g in gs for k in g if not k.startswith("base.")}
             point = {key: float(np.median([g[key] for g in gs if key in g])) for key in keys}
         out = dict(full.shared)
-        if tester and "engagement_offset_deg" in out:
+        if tester:
             out["engagement_offset_deg"] = 0.0
+            out["slowing_torque_Nm"] = float(np.median([c.config.recipe.slowing_torque_Nm for c in full.cases]))
         for key, v in point.items():
             if key in space and math.isfinite(v):
                 out[key] = float(np.clip(v, float(space[key][0]), float(space[key][1])))
