@@ -15,8 +15,14 @@
 //! disturbance (its sine per lane, the same libm call, kept while its argument repeats
 //! bit for bit as the scalar loop keeps it). Runs with an effect of the library or a
 //! torque-constant scale run alone ([`lane_key`] is `None`).
+//!
+//! Which compiled copy of the step runs (AVX2+FMA or the baseline) is chosen at run time
+//! in [`super::dispatch`].
 
 use super::current::{lag_coeff, motor_params, HysteresisLoop, LagLoop};
+use super::dispatch::by_switches;
+pub(crate) use super::dispatch::kernel;
+pub use super::dispatch::{lane_isa, LaneF64, LANES};
 use super::events::{first_step_at, NEVER};
 use super::output::{check_row, row_ok, summarise};
 use super::spindle::{axes_independent, torque_path, TorquePath};
@@ -1161,94 +1167,6 @@ fn push_row(c: &mut LaneCtl, row: &[f64; N_OUT], t: f64) -> bool {
     }
     c.rows_done += 1;
     true
-}
-
-/// The lockstep scalar: eight f64 lanes, simba's `AutoF64x8` (an array of f64 with
-/// lane-wise operations). Not `WideF64x4`: the `wide` crate picks its instructions when
-/// it is compiled (SSE2 halves in a baseline wheel, whatever the CPU), while the array
-/// operations are vectorised inside each kernel for the instruction set that kernel is
-/// compiled for, 256-bit in the AVX2 kernel. Eight rather than four: a step is one long
-/// dependency chain, and two registers per value give the processor two independent
-/// chains to overlap (measured: 64 averaged runs 1.5x faster than the scalar path with
-/// four lanes, 2.3x with eight).
-pub type LaneF64 = simba::simd::AutoF64x8;
-
-/// Runs per lockstep group.
-pub const LANES: usize = 8;
-
-/// The instruction set the lockstep kernels run with on this CPU: "avx2+fma" or "sse2"
-/// (chosen at run time; the wheel is built for the baseline).
-pub fn lane_isa() -> &'static str {
-    if has_avx2_fma() {
-        "avx2+fma"
-    } else {
-        "sse2"
-    }
-}
-
-fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// The kernel compiled for AVX2 and FMA. FMA being available changes nothing in the
-/// results: Rust never contracts a multiply and an add, and the step calls no fused
-/// multiply-add, so the lanes stay bit for bit the scalar runs.
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline(never)]
-unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
-    runs: Vec<LaneRun<'_, L::Scalar>>,
-    resume: Option<&Fork<L::Scalar>>,
-) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
-}
-
-/// The kernel for the baseline instruction set (SSE2 on x86-64).
-#[inline(never)]
-fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
-    runs: Vec<LaneRun<'_, L::Scalar>>,
-    resume: Option<&Fork<L::Scalar>>,
-) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
-}
-
-/// `f::<.., ENG, DIST>(args)` for the run-time switches `(eng, dist)`.
-macro_rules! by_switches {
-    ($eng:expr, $dist:expr, $f:ident::<$($g:ty),*>($($a:expr),*)) => {
-        match ($eng, $dist) {
-            (false, false) => $f::<$($g,)* false, false>($($a),*),
-            (false, true) => $f::<$($g,)* false, true>($($a),*),
-            (true, false) => $f::<$($g,)* true, false>($($a),*),
-            (true, true) => $f::<$($g,)* true, true>($($a),*),
-        }
-    };
-}
-
-/// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU),
-/// for the runs' [`LaneKey`] switches `eng` and `dist`.
-pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
-    runs: Vec<LaneRun<'_, L::Scalar>>,
-    resume: Option<&Fork<L::Scalar>>,
-    (eng, dist): (bool, bool),
-    force_base: bool,
-) -> Vec<CoreResult<SimOutput>> {
-    #[cfg(target_arch = "x86_64")]
-    if !force_base && has_avx2_fma() {
-        // SAFETY: the CPU has AVX2 and FMA (checked above).
-        return unsafe { by_switches!(eng, dist, kernel_avx2::<L>(runs, resume)) };
-    }
-    let _ = force_base;
-    by_switches!(eng, dist, kernel_base::<L>(runs, resume))
 }
 
 /// Runs up to [`LANES`] inputs that share a [`lane_key`] in lockstep, each result exactly

@@ -27,12 +27,16 @@
 //! - [`spindle`]: the rotational axis: resistant torque, effects path, hold logic;
 //! - [`vertical`]: the vertical axis: ball-screw geometry, inertia, gravity, position loop;
 //! - [`current`]: the current loops and the inverter (ideal lag, hysteresis + dq PMSM);
+//! - [`lanes`]: several runs in lockstep, the step generic over the scalar;
+//! - [`dispatch`]: the lockstep kernels compiled for AVX2+FMA and the baseline, one picked
+//!   at run time;
 //! - [`events`]: the reference generator's events as step indices;
 //! - [`output`]: the output rows, their channel means, divergence checks and the summary;
 //! - [`group`]: runs that share their steps up to contact;
 //! - [`tables_pool`]: output tables reused across runs.
 
 mod current;
+mod dispatch;
 mod events;
 mod group;
 pub mod lanes;

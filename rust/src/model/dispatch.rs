@@ -1,0 +1,111 @@
+//! Run-time CPU dispatch of the lockstep kernels.
+//!
+//! The wheel is built for the x86-64 baseline (SSE2), so that it loads on any CPU. The
+//! lockstep step [`run_lanes`] is therefore compiled twice here: once inside a function
+//! with `#[target_feature(enable = "avx2,fma")]`, where the array operations of
+//! [`LaneF64`] vectorise to 256-bit instructions, and once for the baseline. [`kernel`]
+//! picks one when it is called, from `is_x86_feature_detected!`. Both compile the same
+//! source with no fused multiply-adds (Rust never contracts `a * b + c`), so which one
+//! runs changes no bit of a result; `force_base` runs the baseline one on any CPU, which
+//! is how the tests check that.
+//!
+//! [`kernel`] also turns the runs' two run-time switches (the engagement-angle torque
+//! path, the speed-sensor disturbance) into the const generics `ENG` and `DIST` of the
+//! step, so each of the four combinations is its own monomorphised kernel.
+
+use super::lanes::{run_lanes, LaneLoop, LaneRun};
+use super::time_loop::Fork;
+use super::SimOutput;
+use crate::error::CoreResult;
+
+/// The lockstep scalar: eight f64 lanes, simba's `AutoF64x8` (an array of f64 with
+/// lane-wise operations). Not `WideF64x4`: the `wide` crate picks its instructions when
+/// it is compiled (SSE2 halves in a baseline wheel, whatever the CPU), while the array
+/// operations are vectorised inside each kernel for the instruction set that kernel is
+/// compiled for, 256-bit in the AVX2 kernel. Eight rather than four: a step is one long
+/// dependency chain, and two registers per value give the processor two independent
+/// chains to overlap (measured: 64 averaged runs 1.5x faster than the scalar path with
+/// four lanes, 2.3x with eight).
+pub type LaneF64 = simba::simd::AutoF64x8;
+
+/// Runs per lockstep group.
+pub const LANES: usize = 8;
+
+/// The instruction set the lockstep kernels run with on this CPU: "avx2+fma" or "sse2"
+/// (chosen at run time; the wheel is built for the baseline).
+pub fn lane_isa() -> &'static str {
+    if has_avx2_fma() {
+        "avx2+fma"
+    } else {
+        "sse2"
+    }
+}
+
+/// Whether this CPU has AVX2 and FMA (`is_x86_feature_detected!` caches its answer, so
+/// a call per kernel costs a load); false on other architectures.
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The kernel compiled for AVX2 and FMA. FMA being available changes nothing in the
+/// results: Rust never contracts a multiply and an add, and the step calls no fused
+/// multiply-add, so the lanes stay bit for bit the scalar runs.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline(never)]
+unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+) -> Vec<CoreResult<SimOutput>> {
+    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
+}
+
+/// The kernel for the baseline instruction set (SSE2 on x86-64).
+#[inline(never)]
+fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+) -> Vec<CoreResult<SimOutput>> {
+    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
+}
+
+/// `f::<.., ENG, DIST>(args)` for the run-time switches `(eng, dist)`: one call per
+/// combination, so the match picks a monomorphised function.
+macro_rules! by_switches {
+    ($eng:expr, $dist:expr, $f:ident::<$($g:ty),*>($($a:expr),*)) => {
+        match ($eng, $dist) {
+            (false, false) => $f::<$($g,)* false, false>($($a),*),
+            (false, true) => $f::<$($g,)* false, true>($($a),*),
+            (true, false) => $f::<$($g,)* true, false>($($a),*),
+            (true, true) => $f::<$($g,)* true, true>($($a),*),
+        }
+    };
+}
+pub(crate) use by_switches;
+
+/// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU),
+/// for the runs' [`LaneKey`] switches `eng` and `dist`.
+pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+    (eng, dist): (bool, bool),
+    force_base: bool,
+) -> Vec<CoreResult<SimOutput>> {
+    #[cfg(target_arch = "x86_64")]
+    if !force_base && has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        return unsafe { by_switches!(eng, dist, kernel_avx2::<L>(runs, resume)) };
+    }
+    let _ = force_base;
+    by_switches!(eng, dist, kernel_base::<L>(runs, resume))
+}
