@@ -468,26 +468,46 @@ def align_lab(lab: Lab) -> dict[int, Alignment | InputError]:
     cached = lab.derived.get("alignments")
     if cached is not None:
         return cached
+    for s in dict.fromkeys(lab.plan.row(n).series for n in lab.tests):
+        align_series(lab, s)
+    done = lab.derived["series_alignments"]
+    out = {n: done[lab.plan.row(n).series][n] for n in lab.tests}
+    lab.derived["alignments"] = out
+    return out
+
+
+def align_series(lab: Lab, series: str) -> dict[int, Alignment | InputError]:
+    """The alignments of the tests of one series, as :func:`align_lab` gives them.
+
+    A test's alignment depends on the tests of its own series only (the contact-periodic
+    decision is taken per series), so a job that needs one test (the sweep's twin) aligns
+    its series, not the campaign. Cached on the Lab; ``lab.derived["contact_periodic"]``
+    gets the series' decision.
+    """
+    by_series = lab.derived.setdefault("series_alignments", {})
+    cached = by_series.get(series)
+    if cached is not None:
+        return cached
+    tests = [n for n in lab.tests if lab.plan.row(n).series == series]
     first: dict[int, tuple[Alignment, dict[int, complex]] | InputError] = {}
-    for n in lab.tests:
+    for n in tests:
         row = lab.plan.row(n)
         try:
             first[n] = _align(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], None)
         except InputError as e:
             first[n] = e
     out: dict[int, Alignment | InputError] = {n: v if isinstance(v, InputError) else v[0] for n, v in first.items()}
-    for s in dict.fromkeys(lab.plan.row(n).series for n in lab.tests):
-        ok = [n for n in lab.tests if lab.plan.row(n).series == s and not isinstance(first[n], InputError)]
-        per = contact_periodic([first[n][1] for n in ok], [first[n][0].engagement_angle_rad for n in ok])
-        lab.derived.setdefault("contact_periodic", {})[s] = per
-        if per:
-            for n in ok:
-                row = lab.plan.row(n)
-                try:
-                    out[n] = align_trace(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], per)
-                except InputError as e:
-                    out[n] = e
-    lab.derived["alignments"] = out
+    ok = [n for n in tests if not isinstance(first[n], InputError)]
+    per = contact_periodic([first[n][1] for n in ok], [first[n][0].engagement_angle_rad for n in ok])
+    lab.derived.setdefault("contact_periodic", {})[series] = per
+    if per:
+        for n in ok:
+            row = lab.plan.row(n)
+            try:
+                out[n] = align_trace(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], per)
+            except InputError as e:
+                out[n] = e
+    by_series[series] = out
     return out
 
 

@@ -14,7 +14,7 @@ import optuna
 import pandas as pd
 
 from capper_tune.errors import InputError
-from capper_tune.identify.align import Alignment, align_lab
+from capper_tune.identify.align import Alignment, align_series
 from capper_tune.identify.metrics import (
     METRICS,
     Events,
@@ -49,10 +49,12 @@ class Case:
 
 
 def _alignment(lab: Lab, test: int) -> Alignment:
-    """The alignment of ``test`` within its campaign (:func:`capper_tune.identify.align.align_lab`);
-    raises the InputError of a trace that cannot be aligned."""
-    lab.plan.row(test)  # InputError naming tests.csv when absent from the plan
-    al = align_lab(lab)[test]
+    """The alignment of ``test`` within its campaign (:func:`capper_tune.identify.align.align_lab`:
+    it depends on the tests of its series only, so only those are aligned,
+    :func:`~capper_tune.identify.align.align_series`); raises the InputError of a trace
+    that cannot be aligned."""
+    row = lab.plan.row(test)  # InputError naming tests.csv when absent from the plan
+    al = align_series(lab, row.series)[test]
     if isinstance(al, InputError):
         raise al
     return al
