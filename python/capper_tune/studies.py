@@ -36,7 +36,7 @@ from capper_tune.errors import InputError
 from capper_tune.failures import classify, from_oserror, note_storage, redact, sqlite_file
 from capper_tune.paths import check_study_name, probe_writable, storage_url
 
-__all__ = ["HEARTBEAT_S", "TrialCounter", "count_trials", "make_storage", "open_study", "recover_stale_trials", "tag_trial"]
+__all__ = ["HEARTBEAT_S", "TrialCounter", "count_trials", "make_storage", "open_storage", "open_study", "recover_stale_trials", "tag_trial"]
 
 HEARTBEAT_S = 2
 GRACE_S = 8
@@ -99,6 +99,20 @@ def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
                 raise known from None
             raise InputError(f"cannot open storage {shown}: {str(e).splitlines()[0]}", key="--storage") from None
     raise InputError(f"cannot open storage {shown}: {str(last).splitlines()[0]}", key="--storage")
+
+
+def open_storage(storage: str | optuna.storages.BaseStorage | None) -> optuna.storages.BaseStorage:
+    """The storage for a ``--storage`` value, to open several studies on (or the same
+    study several times) with one connection and one cache of the trials read.
+
+    optuna wraps an RDB storage in a trial cache each time a study is created or loaded
+    from it (``optuna.storages.get_storage``), so every ``load_study`` on a bare
+    ``RDBStorage`` reads the study's trials again; the wrapped storage returned here is
+    used as it is. A journal storage already holds its trials.
+    """
+    if isinstance(storage, optuna.storages.BaseStorage):
+        return storage
+    return optuna.storages.get_storage(make_storage(storage))
 
 
 def _journal_backend(path: str) -> Any:
@@ -190,6 +204,8 @@ def _tag_at_start(study: optuna.Study) -> None:
     before: another worker may win it).
     """
     storage = study._storage
+    if getattr(storage, "_capper_tags_at_start", False):  # a storage shared by several studies
+        return
     create, set_state = storage.create_new_trial, storage.set_trial_state_values
 
     def create_new_trial(study_id: int, template_trial: optuna.trial.FrozenTrial | None = None) -> int:
@@ -206,6 +222,7 @@ def _tag_at_start(study: optuna.Study) -> None:
 
     storage.create_new_trial = create_new_trial  # type: ignore[method-assign]
     storage.set_trial_state_values = set_trial_state_values  # type: ignore[method-assign]
+    storage._capper_tags_at_start = True  # type: ignore[attr-defined]
 
 
 def _tags() -> dict[str, Any]:
@@ -239,14 +256,19 @@ def recover_stale_trials(study: optuna.Study) -> int:
 
 
 def open_study(
-    storage: str | None,
+    storage: str | optuna.storages.BaseStorage | None,
     name: str,
     sampler: optuna.samplers.BaseSampler,
     direction: str | list[str] = "minimize",
 ) -> optuna.Study:
-    """Create or load a study; recovers stale trials of dead local workers."""
+    """Create or load a study; recovers stale trials of dead local workers.
+
+    ``storage``: a ``--storage`` value, or a storage opened before (:func:`open_storage`:
+    a job that opens several studies of one storage opens it once, and the trials it has
+    read stay in that storage's cache).
+    """
     check_study_name(name)
-    st = make_storage(storage)
+    st = storage if isinstance(storage, optuna.storages.BaseStorage) else make_storage(storage)
     kw: dict[str, Any] = {"directions": direction} if isinstance(direction, list) else {"direction": direction}
     study = optuna.create_study(storage=st, study_name=name, sampler=sampler, load_if_exists=True, **kw)
     _tag_at_start(study)

@@ -117,14 +117,15 @@ def run_fit(
     *,
     trials: int = DEFAULT_TRIALS,
     fidelity: str = "averaged",
-    storage: str | None = None,
+    storage: str | optuna.storages.BaseStorage | None = None,
     study_name: str | None = None,
     jobs: int = 1,
     seed: int = 0,
     progress: bool = True,
     model: ModelSettings | None = None,
 ) -> FitResult:
-    """Run (or resume) the fit study on one reference test."""
+    """Run (or resume) the fit study on one reference test (``storage``: a ``--storage``
+    value or an open storage, see :func:`capper_tune.studies.open_study`)."""
     t0 = time.perf_counter()
     name = check_study_name(study_name or f"fit-test-{test}")
     if trials < 1:

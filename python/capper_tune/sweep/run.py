@@ -24,7 +24,7 @@ from capper_tune.errors import InputError
 from capper_tune.io.campaign import Lab
 from capper_tune.paths import atomic_write, check_output, check_study_name, write_text
 from capper_tune.progress import progress_bar
-from capper_tune.studies import open_study, tag_trial
+from capper_tune.studies import open_storage, open_study, tag_trial
 from capper_tune.sweep import runs  # runs.run_chunk looked up per call: one place to wrap it
 from capper_tune.sweep.runners import _DaskRunner, _LocalRunner
 from capper_tune.sweep.runs import (
@@ -194,8 +194,10 @@ def run_sweep(
     out_p = check_output(out or f"out/sweep-{spec.name}/runs.parquet", guard, "--out")
     if out_p.suffix != ".parquet":
         raise InputError("expected a .parquet file", path=out_p, key="--out")
+    st = None
     if twin is None:
-        twin = fitted_twin(lab, spec.test, storage=storage, diagnose_report=spec.diagnose_report,
+        st = open_storage(storage)  # the fit study and the sweep's: one connection, one trial cache
+        twin = fitted_twin(lab, spec.test, storage=st, diagnose_report=spec.diagnose_report,
                            spec_dir=Path(spec.source).parent if spec.source else None, progress=progress, log=log)
     timings["twin_s"] = time.perf_counter() - t0
     key = sweep_key(spec, twin)
@@ -209,7 +211,7 @@ def run_sweep(
     sampler = _optuna_sampler(spec) if ask else optuna.samplers.RandomSampler(seed=spec.seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # heartbeat warnings: trials here are not run by optimize()
-        study = open_study(storage, name, sampler, directions)
+        study = open_study(st if st is not None else storage, name, sampler, directions)
     old = study.user_attrs.get("sweep_key")
     if old is not None and old != key and study.get_trials(deepcopy=False):
         raise InputError(f"study '{name}' holds a sweep of another spec or twin (key {old}, this one {key}); "

@@ -17,7 +17,7 @@ import optuna
 
 from capper_tune.errors import InputError
 from capper_tune.io.campaign import Lab
-from capper_tune.studies import make_storage
+from capper_tune.studies import open_storage
 from capper_tune.twin.config import Config, characteristic_for_lab, config_for_test
 
 __all__ = ["Twin", "campaign_twin", "fitted_twin", "read_campaign_report"]
@@ -164,7 +164,8 @@ def _diagnose_model(path: Path, test: int) -> tuple[dict[str, float], dict[str, 
     return base, dict(fm.get("effects") or {})
 
 
-def fitted_twin(lab: Lab, test: int, *, storage: str | None = None, diagnose_report: str | Path | None = None,
+def fitted_twin(lab: Lab, test: int, *, storage: str | optuna.storages.BaseStorage | None = None,
+                diagnose_report: str | Path | None = None,
                 spec_dir: Path | None = None, progress: bool = True, log: Callable[[str], None] = print) -> Twin:
     """The fitted twin: the stored ``fit-test-N`` study (run with the default budget if it is
     absent; a stored one is reused as it is, with no new trials) plus the accepted effects
@@ -172,19 +173,21 @@ def fitted_twin(lab: Lab, test: int, *, storage: str | None = None, diagnose_rep
 
     ``diagnose_report``: None looks for ``out/diagnose-test-N/report.json`` (relative to the
     working directory) and uses it if present; ``""`` means the base fit only; any other
-    path (relative to ``spec_dir``) must exist.
+    path (relative to ``spec_dir``) must exist. ``storage``: a ``--storage`` value or an
+    open storage (:func:`capper_tune.studies.open_storage`); the study is opened once on it
+    and its trials are read once.
     """
     from capper_tune.identify.fit import DEFAULT_TRIALS, run_fit
 
     name = f"fit-test-{test}"
-    st = make_storage(storage)
+    st = open_storage(storage)  # one connection and one trial cache for the lookup and run_fit
     n_done = 0
     if name in optuna.get_all_study_names(st):
         tr = optuna.load_study(study_name=name, storage=st).get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
         n_done = len(tr)
     if n_done == 0:
         log(f"no stored fit study '{name}': running it ({DEFAULT_TRIALS} trials)")
-    fr = run_fit(lab, test, trials=n_done or DEFAULT_TRIALS, storage=storage, progress=progress)
+    fr = run_fit(lab, test, trials=n_done or DEFAULT_TRIALS, storage=st, progress=progress)
     base = dict(fr.fitted)
     effects: dict[str, Any] = {}
     source = f"study {name} ({n_done or DEFAULT_TRIALS} trials)"
