@@ -24,9 +24,22 @@ from capper_tune.summary import sweep_doc
 __all__ = ["publish_sweep", "showcase_trial"]
 
 
+def _best_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    """``study.best_trials`` without its deep copy of every trial: the same two steps of
+    optuna's own (whether the study is constrained, then its front), on the trials as the
+    storage holds them. The copy was a third of the time on a 500-trial sweep."""
+    try:
+        from optuna.study._constrained_optimization import _is_constrained_optimization
+        from optuna.study._multi_objective import _get_pareto_front_trials_by_trials
+    except ImportError:  # another optuna layout: the public property
+        return study.best_trials
+    trials = study.get_trials(deepcopy=False)
+    return _get_pareto_front_trials_by_trials(trials, study.directions, consider_constraint=_is_constrained_optimization(trials))
+
+
 def showcase_trial(study: optuna.Study, rep: Mapping[str, Any]) -> optuna.trial.FrozenTrial | None:
     """The trial the plots go to: a best trial of the study's front (module docstring)."""
-    front = study.best_trials
+    front = _best_trials(study)
     if not front:
         return None
     by_number = {t.number: t for t in front}
