@@ -503,6 +503,30 @@ def test_align_lab_sees_through_a_periodic_torque_from_contact(tmp_path: Path) -
     assert e_together.mean() < 3.0 and e_together.max() < 5.0, e_together
 
 
+def test_align_series_is_align_lab_for_its_tests(tmp_path: Path) -> None:
+    """A test's alignment depends on its own series only: aligning one series (what the
+    sweep's twin lookup does) gives that series' alignments and its contact-periodic
+    decision exactly as aligning the whole campaign does, on a campaign where the
+    decision finds a periodic torque; and align_lab after one series is the same too."""
+    from capper_tune.identify.align import align_series
+    from capper_tune.twin.synthetic.campaign import generate_campaign
+
+    d = tmp_path / "lab"
+    generate_campaign(d, effect="angle_periodic_torque", effect_params={"amplitude_Nm": 0.05, "harmonic_per_rev": 3.0, "phase_rad": 0.5},
+                      seed=3, n_low=5, n_high=5, model_overrides={"rot_kp": 0.0177, "rot_ki": 1.12, "speed_dist_amp_rpm": 11.6})
+    whole = load_lab(d)
+    together = align_lab(whole)
+    for s in ("low", "high"):
+        part = load_lab(d)
+        got = align_series(part, s)
+        assert sorted(got) == [n for n in part.tests if part.row(n).series == s]
+        assert all(got[n] == together[n] for n in got)
+        assert whole.derived["contact_periodic"][s]  # the periodic torque was found: the decision mattered
+        assert part.derived["contact_periodic"] == {s: whole.derived["contact_periodic"][s]}
+        assert "alignments" not in part.derived  # the other series was not aligned
+        assert align_lab(part) == together
+
+
 def test_align_lab_changes_nothing_without_a_periodic_torque(lab: Lab, tmp_path: Path) -> None:
     """On the bundled lab and on a synthetic campaign without a periodic torque, the
     thread's own harmonics (locked to the engagement) are not taken for one, and every
