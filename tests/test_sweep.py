@@ -291,6 +291,56 @@ def test_small_sweep_parquet_study_report(tmp_path, lab, storage, twin, monkeypa
     assert [p.name for p in paths] == ["pareto.png", "effects.png"] and all(p.stat().st_size > 10_000 for p in paths)
 
 
+def test_sweep_opens_its_storage_once_and_reads_the_fit_trials_once(tmp_path, lab, storage, twin, monkeypatch):
+    """Without a twin given, the twin lookup, run_fit and the sweep's own study share one
+    storage (one RDBStorage and one trial cache): the storage is opened once, the fit
+    study's trials come from the database once, and the twin is the one looked up alone."""
+    from capper_tune.sweep.run import sweep_key
+    from optuna.storages._rdb.storage import RDBStorage
+
+    fit = optuna.load_study(study_name="fit-test-6", storage=storage)
+    fit_id, n_fit = fit._study_id, len(fit.get_trials(deepcopy=False))
+    opened: list[int] = []
+    read: list[tuple[int, int]] = []
+    real_init, real_get = RDBStorage.__init__, RDBStorage._get_trials
+
+    def init(self, *a, **k):
+        opened.append(1)
+        real_init(self, *a, **k)
+
+    def get(self, study_id, *a, **k):
+        out = real_get(self, study_id, *a, **k)
+        read.append((study_id, len(out)))
+        return out
+
+    monkeypatch.setattr(RDBStorage, "__init__", init)
+    monkeypatch.setattr(RDBStorage, "_get_trials", get)
+    spec = sw.load_spec(small_spec(tmp_path, recipes=3, samples=2))
+    res = sw.run_sweep(spec, lab, storage=storage, study_name="t-once", out=tmp_path / "o" / "runs.parquet", progress=False,
+                       log=lambda s: None)
+    assert len(opened) == 1
+    assert n_fit > 0 and sum(n for sid, n in read if sid == fit_id) == n_fit
+    assert res.key == sweep_key(spec, twin)
+    assert len(res.study.get_trials(deepcopy=False)) == 3
+
+
+def test_note_front_is_optunas_best_trials():
+    """The note's showcase front (optuna's own front functions on the trials uncopied) is
+    study.best_trials, constraints included: infeasible trials that would dominate are
+    left out of both."""
+    from capper_tune.sweep.notes import _best_trials
+    from optuna.study._multi_objective import _get_pareto_front_trials_by_trials
+
+    study = optuna.create_study(directions=["minimize", "minimize"])
+    rng = np.random.default_rng(1)
+    study.add_trials([optuna.trial.create_trial(values=[float(x) for x in rng.random(2)],
+                                                system_attrs={"constraints": (float(rng.random() - 0.5),)}) for _ in range(60)])
+    want = [t.number for t in study.best_trials]
+    unconstrained = [t.number for t in _get_pareto_front_trials_by_trials(study.trials, study.directions)]
+    assert want and want != unconstrained  # the premise: the constraint changes the front
+    assert [t.number for t in _best_trials(study)] == want
+
+
 def test_early_end_sweep_equals_full_runs(tmp_path, lab, storage, twin, monkeypatch):
     """Ending the runs soon after the stop (and taking the vertical peak of a run to the
     end of the cycle) gives the parquet of a sweep that runs every draw to the end, bit
