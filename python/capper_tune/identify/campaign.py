@@ -375,26 +375,37 @@ class CampaignFit:
         points spanning +-LOCAL_SPAN (relative), extended by LOCAL_POINTS // 2 points past
         an edge where a test's minimum sits at it (up to MAX_ROUNDS + 1 times), then the EM
         as in :meth:`profile`. Cheaper than the coarse grid (one basin only: the one around
-        the centre, which a previous fit of the campaign found); the grid depends on the
-        centres and the shared parameters only."""
+        the centre, which a previous fit of the campaign found; with :attr:`mean_prior`, a
+        second grid around the prior's mean, extended the same way past its edges); the
+        grid depends on the centres and the shared parameters only."""
         assert self.centers is not None
         n = len(self.cases)
         lo_b, hi_b = ALPHA_BOUNDS
         rel = np.linspace(-LOCAL_SPAN, LOCAL_SPAN, LOCAL_POINTS)
         step = rel[1] - rel[0]
-        pts = [np.unique(np.clip(float(c) * (1.0 + rel), lo_b, hi_b)) for c in self.centers]
+        # with the tester's prior on the mean, a second grid around the prior's mean: the
+        # basin of a model whose effects explain what the centres' alphas had taken up
+        m0 = self.mean_prior[0] if self.mean_prior is not None else None
+        pts = [np.unique(np.clip(np.concatenate([float(c) * (1.0 + rel)] + ([m0 * (1.0 + rel)] if m0 is not None else [])), lo_b, hi_b))
+               for c in self.centers]
         vals = [np.asarray(v) for v in self.losses(shared, pts)]
         runs = sum(len(x) for x in pts)
+        half = LOCAL_POINTS // 2
         for _ in range(MAX_ROUNDS + 1):
             more: list[Sequence[float]] = [[] for _ in range(n)]
             for i, (x, y) in enumerate(zip(pts, vals, strict=True)):
                 k = int(np.argmin(y))
                 c = float(self.centers[i])
-                half = LOCAL_POINTS // 2
-                if k == 0 and x[0] > lo_b * 1.0001:
-                    more[i] = np.setdiff1d(np.unique(np.clip(x[0] - c * step * np.arange(1, half + 1), lo_b, hi_b)), x)
-                elif k == len(x) - 1 and x[-1] < hi_b * 0.9999:
-                    more[i] = np.setdiff1d(np.unique(np.clip(x[-1] + c * step * np.arange(1, half + 1), lo_b, hi_b)), x)
+                # the step of the grid the minimum is on; extend past it where the next
+                # point is more than 1.5 steps away (an edge: of the grid, or of one of the
+                # two grids, facing the gap between them)
+                h = (c if m0 is None or abs(x[k] - c) <= abs(x[k] - m0) else m0) * step
+                gap_lo = x[k] - x[k - 1] if k > 0 else math.inf
+                gap_hi = x[k + 1] - x[k] if k < len(x) - 1 else math.inf
+                if gap_lo > 1.5 * h and x[k] > lo_b * 1.0001:
+                    more[i] = np.setdiff1d(np.unique(np.clip(x[k] - h * np.arange(1, half + 1), lo_b, hi_b)), x)
+                elif gap_hi > 1.5 * h and x[k] < hi_b * 0.9999:
+                    more[i] = np.setdiff1d(np.unique(np.clip(x[k] + h * np.arange(1, half + 1), lo_b, hi_b)), x)
             if not any(len(m) for m in more):
                 break
             got = self.losses(shared, more)

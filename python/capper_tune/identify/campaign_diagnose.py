@@ -118,7 +118,7 @@ FOLD_EXPLORE = 8
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
-LOSS_VERSION = "fit3+vert+spin+mean-prior+nominal-start"
+LOSS_VERSION = "fit3+vert+spin+mean-prior+nominal-start+two-grids"
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
 
