@@ -326,3 +326,33 @@ def test_unalignable_test_is_left_out_with_its_reason(lab_copy: Path) -> None:
     with pytest.raises(InputError) as e:
         prepare_cases(load_lab(lab_copy), [5])
     assert "test_05.csv" in str(e.value)
+
+
+class _Bimodal(camp.CampaignFit):
+    """A campaign fit whose tests' loss curves are given in closed form (no core runs):
+    a shallow basin at 2.35 (where the centres are) and a deeper one at ``deep``."""
+
+    deep: float = 1.05
+
+    def __post_init__(self) -> None:
+        self.meas = []
+
+    def losses(self, shared, points):  # type: ignore[override]
+        return [[min(10.0 + 200.0 * (a - 2.35) ** 2, 200.0 * (a - self.deep) ** 2) for a in al] for al in points]
+
+
+@pytest.mark.parametrize("deep", [1.05, 1.22])
+def test_profile_local_reaches_the_tester_basin_only_with_its_grid(deep: float) -> None:
+    """Centres at 2.35 in a shallow basin, the deeper one at 1.05: the centres' grid alone
+    (+-15 %, extended only past its edges) stays in the shallow basin; with the tester's
+    prior on the mean the second grid around 1.0 finds the deeper one, and its edge facing
+    the gap is extended (the minimum at 1.05 is refined by the parabola through its
+    neighbours, within 0.01). At 1.22 the deeper minimum lies past the second grid's
+    upper edge (1.15), in the gap: found only by extending that edge."""
+    cases = [None] * 4
+    _Bimodal.deep = deep
+    alone = _Bimodal(cases, 0.03, centers=[2.35] * 4).profile_local({})  # type: ignore[arg-type]
+    assert np.allclose(alone.alpha, 2.35, atol=0.02)
+    both = _Bimodal(cases, 0.03, centers=[2.35] * 4, mean_prior=(1.0, 0.5)).profile_local({})  # type: ignore[arg-type]
+    assert np.allclose(both.alpha, deep, atol=0.01)
+    assert both.value < alone.value
