@@ -37,8 +37,10 @@ def run(camp: Path, out: Path, reuse: bool) -> dict:
     if not (reuse and rep.is_file()):
         cmd = [sys.executable, "-m", "capper_tune.cli", "diagnose", "--tests", "all", "--data", str(camp),
                "--storage", f"sqlite:///{out / (camp.name + '.db')}", "--report", str(rep)]
-        print("running:", " ".join(cmd), flush=True)
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        print("running:", " ".join(cmd), f"(its log: {rep.parent / 'diagnose.log'})", flush=True)
+        rep.parent.mkdir(parents=True, exist_ok=True)
+        with open(rep.parent / "diagnose.log", "w") as log:
+            subprocess.run(cmd, check=True, stdout=log)
     return json.loads(rep.read_text())
 
 

@@ -26,8 +26,10 @@ def run(spec: str, data: Path | None, out: Path, reuse: bool) -> dict:
                "--storage", f"sqlite:///{(out / (tag + '.db')).resolve()}", "--report", str(rep)]
         if data is not None:
             cmd += ["--data", str(data)]
-        print("running:", " ".join(cmd), flush=True)
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        print("running:", " ".join(cmd), f"(its log: {rep.parent / 'diagnose.log'})", flush=True)
+        rep.parent.mkdir(parents=True, exist_ok=True)
+        with open(rep.parent / "diagnose.log", "w") as log:
+            subprocess.run(cmd, check=True, stdout=log)
     return json.loads(rep.read_text())
 
 
