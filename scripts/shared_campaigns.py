@@ -32,16 +32,21 @@ TRUTH_MAP: dict[str, tuple[tuple[str, ...], str, float]] = {
 FRICTION_LIKE = ("friction", "viscous", "coulomb")
 
 
-def run(camp: Path, out: Path, reuse: bool) -> dict:
-    rep = out / camp.name / "report.json"
+def diagnose(args: list[str], rep: Path, reuse: bool) -> dict:
+    """``capper-tune diagnose ARGS --report REP`` (its log beside the report), unless
+    ``reuse`` and REP exists; the report."""
     if not (reuse and rep.is_file()):
-        cmd = [sys.executable, "-m", "capper_tune.cli", "diagnose", "--tests", "all", "--data", str(camp),
-               "--storage", f"sqlite:///{out / (camp.name + '.db')}", "--report", str(rep)]
+        cmd = [sys.executable, "-m", "capper_tune.cli", "diagnose", *args, "--report", str(rep)]
         print("running:", " ".join(cmd), f"(its log: {rep.parent / 'diagnose.log'})", flush=True)
         rep.parent.mkdir(parents=True, exist_ok=True)
         with open(rep.parent / "diagnose.log", "w") as log:
             subprocess.run(cmd, check=True, stdout=log)
     return json.loads(rep.read_text())
+
+
+def run(camp: Path, out: Path, reuse: bool) -> dict:
+    args = ["--tests", "all", "--data", str(camp), "--storage", f"sqlite:///{(out / (camp.name + '.db')).resolve()}"]
+    return diagnose(args, out / camp.name / "report.json", reuse)
 
 
 def _pearson(a: list[float], b: list[float]) -> float:

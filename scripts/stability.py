@@ -12,25 +12,15 @@ A measuring tool, not part of the method.
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
-import sys
 from pathlib import Path
+
+from shared_campaigns import diagnose  # the same folder
 
 
 def run(spec: str, data: Path | None, out: Path, reuse: bool) -> dict:
     tag = spec.replace(",", "_")
-    rep = out / tag / "report.json"
-    if not (reuse and rep.is_file()):
-        cmd = [sys.executable, "-m", "capper_tune.cli", "diagnose", "--tests", spec,
-               "--storage", f"sqlite:///{(out / (tag + '.db')).resolve()}", "--report", str(rep)]
-        if data is not None:
-            cmd += ["--data", str(data)]
-        print("running:", " ".join(cmd), f"(its log: {rep.parent / 'diagnose.log'})", flush=True)
-        rep.parent.mkdir(parents=True, exist_ok=True)
-        with open(rep.parent / "diagnose.log", "w") as log:
-            subprocess.run(cmd, check=True, stdout=log)
-    return json.loads(rep.read_text())
+    args = ["--tests", spec, "--storage", f"sqlite:///{(out / (tag + '.db')).resolve()}"] + (["--data", str(data)] if data is not None else [])
+    return diagnose(args, out / tag / "report.json", reuse)
 
 
 def table(a: dict, b: dict, la: str, lb: str) -> list[str]:
