@@ -119,6 +119,7 @@ def test_warm_points_put_new_parameters_inside_their_range() -> None:
         (["diagnose", "--test", "6", "--tests", "1-20"], "--tests"),
         (["diagnose", "--folds", "3"], "--folds"),
         (["diagnose", "--candidates", "coulomb_friction"], "--candidates"),
+        (["diagnose", "--tester-prior"], "--tester-prior"),
         (["diagnose", "--tests", "1-99"], "--tests"),
         (["diagnose", "--tests", "1-20", "--candidates", "coulomb_friction,warp_drive"], "--candidates"),
         (["diagnose", "--tests", "1-20", "--folds", "1"], "--folds"),
@@ -181,6 +182,8 @@ def test_fast_vertical_rms_equals_the_diagnose_residual() -> None:
     from capper_tune.io.campaign import load_lab
     from capper_tune.twin.sim import simulate_batch
 
+    from capper_tune.io.campaign import load_lab
+
     lab = load_lab(LAB)
     (case,) = prepare_cases(lab, [6])
     eff = {"top_load_friction": {"stiffness_N_per_m": 2e4, "preload_N": 60.0, "mu_r_m": 1e-3}}
@@ -202,6 +205,8 @@ def test_free_spin_term_sees_a_friction_whenever_turning() -> None:
     from capper_tune.twin.effects import EFFECTS
     from capper_tune.twin.sim import simulate_batch
 
+    from capper_tune.io.campaign import load_lab
+
     lab = load_lab(LAB)
     cases = prepare_cases(lab, [6, 16])
     for case in cases:
@@ -216,3 +221,20 @@ def test_free_spin_term_sees_a_friction_whenever_turning() -> None:
         if len(e) > 2:
             assert e[2] == pytest.approx(e[0], abs=1e-9)
     assert camp.spin_term(0.01) == pytest.approx(1.0)
+
+
+def test_tester_prior_is_off_by_default_and_on_with_its_flag() -> None:
+    """Without ``--tester-prior`` the search has no prior on the mean, no nominal start point
+    and the budgets of before (studies keyed as before); with it, the prior N(1, (cv/sqrt(n))^2)
+    of the bundled lab's five tester curves and two more trials per candidate."""
+    from capper_tune.io.campaign import load_lab
+
+    lab = load_lab(LAB)
+    cases, _, cv = cd.campaign_cases(lab, [6, 16, 7], progress=False, log=lambda *_: None, need=3, what="x")
+    off = cd._Search(lab, cases, 3, cv, None, "t", 0, "averaged", False, None, print)
+    on = cd._Search(lab, cases, 3, cv, None, "t", 0, "averaged", False, None, print, tester_prior=True)
+    sp = camp.space_for(["coulomb_friction"])
+    assert off.mean_prior is None and off._budget(sp) == cd.TRIALS_BASE + cd.TRIALS_PER_DIM
+    assert on.mean_prior == pytest.approx((1.0, cv / 5**0.5))
+    assert on._budget(sp) == off._budget(sp) + cd.TESTER_PRIOR_TRIALS
+    assert on.key != off.key

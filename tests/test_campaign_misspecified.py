@@ -162,9 +162,7 @@ def _case(form: str, xfail: str | None = None) -> Any:
 
 
 #: the cases the diagnose fails today, with what it measured (6 tests, seed 11, 3 folds; the
-#: F^2 friction passes since the tester's prior on alpha_mean and the nominal start point
-#: (session 8: axial_load and top_load_friction accepted, mu_r 1.23 mm, size 0.116 Nm against
-#: a planted 0.114, alpha_mean 1.005); the periodic numbers on main e045b35 with forms, still
+#: F^2 numbers on e045b35 and 06c7e13; the periodic numbers on main e045b35 with forms, still
 #: failing on 06c7e13; the sqrt drag on 06c7e13, where the start point traced from the residuals and the folds'
 #: own searches landed; it passed on e045b35: engaged_viscous_friction, size 0.090 against
 #: 0.107 Nm); strict: a case that starts passing must lose its mark
@@ -177,6 +175,11 @@ FAILS = {
                              "k = 3 not found), engaged_friction +6.34 (0.042 Nm), angle_periodic_torque +11.57; planted m 0.05 Nm, "
                              "A 0.12 Nm (triangle), k 3/rev, size 0.051 Nm mean. (10 + 10 tests, a head spring, no axial_load "
                              "candidate, older diagnose: the same, k 1.57, Delta BIC +17.6.)",
+    "force_squared_friction": "axial_load accepted (k 25.3 kN/m, F0 68.2 N against 20 kN/m, 70 N); top_load_friction with it "
+                              "Delta BIC -9.07 (mu_r 0.105 mm, at its 0.1 mm bound), after it +3.39: not accepted (size ~0.01 Nm "
+                              "against a planted 0.11 Nm); engaged_friction +1.38 (0.057 Nm). With --tester-prior (session 8, "
+                              "not the default) it passes: axial_load and top_load_friction, mu_r 1.23 mm, size 0.116 Nm against "
+                              "0.114, alpha_mean 1.005.",
 }
 
 

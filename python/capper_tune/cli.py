@@ -79,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5)")
     d.add_argument("--candidates", metavar="E1,E2", default=None, help="candidate effects of --tests (default: the library's)")
     d.add_argument("--study", metavar="NAME", help="study name prefix of --tests (default diagnose-tests-SPEC)")
+    d.add_argument("--tester-prior", action="store_true", default=None,
+                   help="with --tests: the tester curves' prior on the population's alpha_mean, N(1, (cv/sqrt(n))^2), "
+                        "and the search's nominal start point (see the README: it helps where the model can explain the "
+                        "samples at alpha near 1, and makes the population degenerate where it cannot)")
     _common(d)
     d.add_argument("--storage", metavar="URL")
     d.add_argument("--report", metavar="FILE.json", default=None)
@@ -141,7 +145,7 @@ def _dispatch(a: argparse.Namespace) -> int:
             from capper_tune.identify.campaign_diagnose import campaign_diagnose_command
 
             return campaign_diagnose_command(a)
-        for flag, v in (("--folds", a.folds), ("--candidates", a.candidates), ("--study", a.study)):
+        for flag, v in (("--folds", a.folds), ("--candidates", a.candidates), ("--study", a.study), ("--tester-prior", a.tester_prior)):
             if v is not None:
                 raise InputError("only with --tests SPEC", key=flag)
         a.test = 6 if a.test is None else a.test

@@ -108,7 +108,7 @@ DEFAULT_CANDIDATES = (
 )
 #: trials of the base fit; of a fit with effects: BASE + PER_DIM per effect parameter
 BASE_TRIALS = 30
-TRIALS_BASE = 16
+TRIALS_BASE = 14
 TRIALS_PER_DIM = 6
 #: trials of a base model's fold (Sobol stage FOLD_EXPLORE, then Nelder-Mead); a fold of a
 #: model with effects has the full fit's budget
@@ -118,7 +118,11 @@ FOLD_EXPLORE = 8
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
-LOSS_VERSION = "fit3+vert+spin+mean-prior+nominal-start+two-grids"
+LOSS_VERSION = "fit3+vert+spin"
+#: what ``--tester-prior`` adds to the loss's version (its studies are other studies)
+TESTER_PRIOR_VERSION = "+mean-prior+nominal-start+two-grids"
+#: trials added to each candidate's budget by ``--tester-prior`` (its second traced start point)
+TESTER_PRIOR_TRIALS = 2
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
 
@@ -304,9 +308,11 @@ class _Search:
     """The state of one campaign diagnose: the cases, the folds, the fits."""
 
     def __init__(self, lab: Lab, cases: list[Case], folds: int, prior_cv: float, storage: str | None, name: str, seed: int,
-                 fidelity: str, progress: bool, trials: int | None, log: Any) -> None:
+                 fidelity: str, progress: bool, trials: int | None, log: Any, tester_prior: bool = False) -> None:
         self.lab, self.cases, self.folds, self.prior_cv = lab, cases, folds, prior_cv
-        self.mean_prior = tester_mean_prior(lab, prior_cv)
+        # --tester-prior: the tester's prior on alpha_mean, the nominal start point and the
+        # alpha grid around the prior's mean (off: the search as before, None throughout)
+        self.mean_prior = tester_mean_prior(lab, prior_cv) if tester_prior else None
         self.storage, self.name, self.seed, self.fidelity, self.progress, self.log = storage, name, seed, fidelity, progress, log
         self.trials = trials
         self.fold_of = assign_folds(cases, folds)
@@ -314,7 +320,7 @@ class _Search:
         # the studies are keyed by what defines them (the tests as measured and aligned, the
         # budget, the loss), so a stored one is resumed only by the same search, never
         # reused for another campaign in the same storage
-        key = json.dumps([LOSS_VERSION, str(lab.root.resolve()), [(c.test, c.alignment.engagement_angle_rad, c.measured[1].final_wrap_deg)
+        key = json.dumps([LOSS_VERSION + (TESTER_PRIOR_VERSION if tester_prior else ""), str(lab.root.resolve()), [(c.test, c.alignment.engagement_angle_rad, c.measured[1].final_wrap_deg)
                           for c in cases], folds, seed, fidelity, trials], default=str)
         self.key = hashlib.sha1(key.encode()).hexdigest()[:8]
 
@@ -322,7 +328,7 @@ class _Search:
         d = _n_effect_dims(space)
         if fold and d == 0:
             return self.trials if self.trials is not None else FOLD_BASE
-        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE)
+        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
         return base + TRIALS_PER_DIM * d
 
     def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple], tester: bool = False) -> list[dict[str, float]]:
@@ -351,7 +357,7 @@ class _Search:
         def traced(fixed: Mapping[str, float]) -> list[dict[str, float]]:
             out = []
             for c, r in ok:
-                g = initial_guess(c, r, self.lab, name, fixed, alpha_fixed=self.mean_prior[0] if tester else None)
+                g = initial_guess(c, r, self.lab, name, fixed, alpha_fixed=self.mean_prior[0] if tester and self.mean_prior else None)
                 if g:
                     out.append(g)
             return out
@@ -391,6 +397,10 @@ class _Search:
             out.setdefault(key, _warm_points(full.shared, space)[0][key])
         return [out]
 
+    def nominal_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple]) -> list[dict[str, float]]:
+        """The second traced start point (``traced_point(tester=True)``), with ``--tester-prior`` only."""
+        return self.traced_point(full, group, space, tester=True) if self.mean_prior else []
+
     def label(self, model: Sequence[str]) -> str:
         return ("__".join(model) if model else "base") + f"-{self.key}"
 
@@ -423,7 +433,7 @@ class _Search:
             held = [c for c in self.cases if self.fold_of[c.test] == k]
             warm = []
             if prev is not None:
-                traced = (self.traced_point(prev[k], group, space) + self.traced_point(prev[k], group, space, tester=True)) if group else []
+                traced = (self.traced_point(prev[k], group, space) + self.nominal_point(prev[k], group, space)) if group else []
                 warm = traced + _warm_points(prev[k].shared, space)
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
@@ -455,8 +465,10 @@ class _Search:
 
 def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | None = None, trials: int | None = None, folds: int = DEFAULT_FOLDS,
                           rounds: int = DEFAULT_ROUNDS, storage: str | None = None, study: str | None = None, seed: int = 0,
-                          fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
-    """The campaign diagnose (see the module docstring); returns the report."""
+                          fidelity: str = "averaged", progress: bool = True, log: Any = print, tester_prior: bool = False) -> dict[str, Any]:
+    """The campaign diagnose (see the module docstring); returns the report. ``tester_prior``
+    (``--tester-prior``): the tester curves' prior on alpha_mean (:func:`tester_mean_prior`),
+    with the nominal start point and the alpha grid around the prior's mean."""
     t0 = time.perf_counter()
     tests = parse_tests(spec, lab.plan.tests)
     cands = _candidates(candidates)
@@ -468,7 +480,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     if folds < 2 or folds > len(tests):
         raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
     cases, left_out, prior_cv = campaign_cases(lab, tests, progress=progress, log=log, need=max(3, folds), what="the campaign diagnose")
-    s = _Search(lab, cases, folds, prior_cv, storage, name, seed, fidelity, progress, trials, log)
+    s = _Search(lab, cases, folds, prior_cv, storage, name, seed, fidelity, progress, trials, log, tester_prior=tester_prior)
     log(f"campaign diagnose of {len(cases)} tests, {folds} folds, up to {rounds} effects from: {', '.join(cands)}")
 
     model: list[str] = []
@@ -499,7 +511,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         for c in open_c:
             group = [r for r in _requires(c) if r not in model] + [c]
             sp_g = space_for(model + group)
-            warm = s.traced_point(full, group, sp_g) + s.traced_point(full, group, sp_g, tester=True) + _warm_points(full.shared, sp_g)
+            warm = s.traced_point(full, group, sp_g) + s.nominal_point(full, group, sp_g) + _warm_points(full.shared, sp_g)
             fo = s.fit_full(model + group, warm=warm, centers=centers)
             p_new = _n_effect_dims(space_for(group))
             dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)
@@ -597,7 +609,7 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
             "per_fold": per_fold,
         },
         "prior": {"alpha_sd_relative_tester": s.prior_cv, "pseudo_tests": PRIOR_NU,
-                  "alpha_mean": {"mean": s.mean_prior[0], "sd": s.mean_prior[1]}},
+                  "alpha_mean": {"mean": s.mean_prior[0], "sd": s.mean_prior[1]} if s.mean_prior else None},
         "measured_settings": full.settings,
         "study": {"storage": s.storage or "sqlite:///studies/capper.db", "name": s.name, "seed": s.seed,
                   "candidates": list(cands), "rounds": rounds},
@@ -625,7 +637,8 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
     check_output(artifacts / "x", [lab.root], "--artifacts")
     cands = [c.strip() for c in a.candidates.split(",") if c.strip()] if getattr(a, "candidates", None) else None
     rep = run_campaign_diagnose(lab, a.tests, candidates=cands, trials=a.trials, folds=a.folds if a.folds is not None else DEFAULT_FOLDS,
-                                rounds=a.max_effects, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity)
+                                rounds=a.max_effects, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity,
+                                tester_prior=bool(getattr(a, "tester_prior", False)))
     _print_table(rep)
     print("candidates (Delta BIC over all tests; held-out loss where cross-validated):")
     for r in rep["candidates"]:
