@@ -182,8 +182,6 @@ def test_fast_vertical_rms_equals_the_diagnose_residual() -> None:
     from capper_tune.io.campaign import load_lab
     from capper_tune.twin.sim import simulate_batch
 
-    from capper_tune.io.campaign import load_lab
-
     lab = load_lab(LAB)
     (case,) = prepare_cases(lab, [6])
     eff = {"top_load_friction": {"stiffness_N_per_m": 2e4, "preload_N": 60.0, "mu_r_m": 1e-3}}
@@ -204,8 +202,6 @@ def test_free_spin_term_sees_a_friction_whenever_turning() -> None:
     from capper_tune.io.campaign import load_lab
     from capper_tune.twin.effects import EFFECTS
     from capper_tune.twin.sim import simulate_batch
-
-    from capper_tune.io.campaign import load_lab
 
     lab = load_lab(LAB)
     cases = prepare_cases(lab, [6, 16])
