@@ -92,6 +92,7 @@ from capper_tune.identify.campaign_run import (
     campaign_plots,
     samples_of,
     summarise_rows,
+    tester_mean_prior,
 )
 from capper_tune.identify.cases import Case, fit_loss
 from capper_tune.identify.testspec import parse_tests, spec_label
@@ -125,21 +126,6 @@ TESTER_PRIOR_VERSION = "+mean-prior+nominal-start+two-grids"
 TESTER_PRIOR_TRIALS = 2
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
-
-
-def tester_mean_prior(lab: Lab, prior_cv: float) -> tuple[float, float]:
-    """The tester curves' prior on the population's alpha_mean: N(1, (cv / sqrt(n))^2).
-
-    The characteristic f is fitted to the n tester curves with their alphas normalised to
-    mean 1 (:mod:`capper_tune.twin.characteristic`), and the tester's samples are of the
-    campaign's lot: the lot's mean alpha is 1 within the standard error of a mean of n
-    samples of relative spread cv. Without it the mean takes up any torque the model lacks
-    (an extra friction moves alpha_mean, not the effect) and trades against the
-    engagement offset along a ridge of the loss."""
-    from capper_tune.twin.config import characteristic_for_lab
-
-    n = max(len(characteristic_for_lab(lab).alphas), 1)
-    return 1.0, max(prior_cv, 1e-3) / math.sqrt(n)
 
 
 def diagnose_loss(m: Mapping[str, float]) -> float:

@@ -159,6 +159,21 @@ def campaign_cases(lab: Lab, tests: Sequence[int], *, progress: bool, log: Any, 
     return cases, left_out, prior_cv
 
 
+def tester_mean_prior(lab: Lab, prior_cv: float) -> tuple[float, float]:
+    """The tester curves' prior on the population's alpha_mean: N(1, (cv / sqrt(n))^2).
+
+    The characteristic f is fitted to the n tester curves with their alphas normalised to
+    mean 1 (:mod:`capper_tune.twin.characteristic`), and the tester's samples are of the
+    campaign's lot: the lot's mean alpha is 1 within the standard error of a mean of n
+    samples of relative spread cv. Without it the mean takes up any torque the model lacks
+    (an extra friction moves alpha_mean, not the effect) and trades against the
+    engagement offset along a ridge of the loss."""
+    from capper_tune.twin.config import characteristic_for_lab
+
+    n = max(len(characteristic_for_lab(lab).alphas), 1)
+    return 1.0, max(prior_cv, 1e-3) / math.sqrt(n)
+
+
 def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, folds: int = DEFAULT_FOLDS, storage: str | None = None,
                  study: str | None = None, seed: int = 0, fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
     """The whole campaign fit: full fit, K-fold predictions, intervals; returns the report."""
