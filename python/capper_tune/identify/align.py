@@ -476,6 +476,14 @@ def align_lab(lab: Lab) -> dict[int, Alignment | InputError]:
     return out
 
 
+def _or_error(f: Any, row: Any) -> Any:
+    """``f(row)``, or the InputError it raises (a test that cannot be aligned keeps its reason)."""
+    try:
+        return f(row)
+    except InputError as e:
+        return e
+
+
 def align_series(lab: Lab, series: str) -> dict[int, Alignment | InputError]:
     """The alignments of the tests of one series, as :func:`align_lab` gives them.
 
@@ -491,22 +499,14 @@ def align_series(lab: Lab, series: str) -> dict[int, Alignment | InputError]:
     tests = [n for n in lab.tests if lab.plan.row(n).series == series]
     first: dict[int, tuple[Alignment, dict[int, complex]] | InputError] = {}
     for n in tests:
-        row = lab.plan.row(n)
-        try:
-            first[n] = _align(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], None)
-        except InputError as e:
-            first[n] = e
+        first[n] = _or_error(lambda row, n=n: _align(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], None), lab.plan.row(n))
     out: dict[int, Alignment | InputError] = {n: v if isinstance(v, InputError) else v[0] for n, v in first.items()}
     ok = [n for n in tests if not isinstance(first[n], InputError)]
     per = contact_periodic([first[n][1] for n in ok], [first[n][0].engagement_angle_rad for n in ok])
     lab.derived.setdefault("contact_periodic", {})[series] = per
     if per:
         for n in ok:
-            row = lab.plan.row(n)
-            try:
-                out[n] = align_trace(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], per)
-            except InputError as e:
-                out[n] = e
+            out[n] = _or_error(lambda row, n=n: align_trace(lab.trace(n), row, lab.machine, lab.cams[row.cam_sheet], per), lab.plan.row(n))
     by_series[series] = out
     return out
 
