@@ -86,7 +86,7 @@ def _capper_tune() -> str:
 
 
 def test_two_workers_share_one_postgres_study(pg_server: dict[str, object], tmp_path: Path) -> None:
-    total = 16
+    total = 80  # long enough that both workers are running before it ends (16 ended within the first worker's start-up once fits got faster)
     url = _url(pg_server)  # what a user types; the driver is the project's business
     argv = [_capper_tune(), "fit", "--trials", str(total), "--no-validate",
             "--storage", url, "--study", "pg-two-workers"]
