@@ -113,6 +113,42 @@ def test_warm_points_put_new_parameters_inside_their_range() -> None:
     assert all(p["slowing_torque_Nm"] == 0.6 and p["engagement_offset_deg"] == 3.0 for p in pts)
 
 
+def test_off_point_is_the_model_with_the_new_effect_off() -> None:
+    sp = camp.space_for(["axial_load", "top_load_friction", "slowing_latency", "torque_constant_scale"])
+    best = {"slowing_torque_Nm": 0.6, "engagement_offset_deg": 3.0, "axial_load.stiffness_N_per_m": 2e4, "axial_load.preload_N": 50.0}
+    (p,) = cd._off_point(best, sp)
+    assert {k: p[k] for k in best} == best
+    # off inside the range: exactly off; off outside it (mu_r = 0 on a log range): its bound
+    assert p["slowing_latency.delay_s"] == 0.0 and p["slowing_latency.filter_s"] == 0.0
+    assert p["torque_constant_scale.scale"] == 1.0
+    assert p["top_load_friction.mu_r_m"] == sp["top_load_friction.mu_r_m"][0]
+    assert cd._off_point(best, camp.space_for(["axial_load"])) == []
+
+
+@pytest.mark.parametrize("effect", ["slowing_latency", "viscous_friction"])
+def test_a_candidate_started_at_its_off_point_is_never_worse_than_the_model(effect: str, tmp_path: Path) -> None:
+    """The screening's nesting: a candidate's fit holds the model's own optimum (the new
+    effect off) among its start points, so its value is at most the model's on the same
+    alpha grids, and at the off point it is the model's exactly. (Without that point the
+    lab's slowing_latency scored Delta BIC +183 against the model it extends.)"""
+    from capper_tune.io.campaign import load_lab
+
+    lab = load_lab(LAB)
+    cases, _, prior_cv = cd.campaign_cases(lab, [2, 6, 12, 16], progress=False, log=lambda *_: None, need=3, what="the test")
+    st = f"sqlite:///{tmp_path / 's.db'}"
+    base = camp.fit_campaign(lab, cases, trials=4, prior_cv=prior_cv, storage=st, study_name="base", progress=False, vert=True)
+    centers = list(base.profile.alpha)
+    model_value = camp.CampaignFit(base.cases, prior_cv, "averaged", centers=centers, vert=True).profile(base.shared).value
+    sp = camp.space_for([effect])
+    warm = cd._off_point(base.shared, sp) + cd._warm_points(base.shared, sp)
+    fo = camp.fit_campaign(lab, cases, trials=len(warm), prior_cv=prior_cv, storage=st, study_name=effect, progress=False,
+                           space=sp, warm=warm, centers=centers, explore=0, settings=base.settings, vert=True)
+    first = fo.study.trials[0]
+    assert all(first.params[k] == pytest.approx(v, abs=0) for k, v in warm[0].items())
+    assert first.value == model_value
+    assert fo.profile.value <= model_value
+
+
 @pytest.mark.parametrize(
     ("argv", "flag"),
     [

@@ -57,7 +57,6 @@ import json
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -66,7 +65,6 @@ import numpy as np
 from capper_tune.errors import InputError
 from capper_tune.identify.campaign import (
     ALPHA_BOUNDS,
-    BOUND_MARGIN,
     DEFAULT_FOLDS,
     PRIOR_NU,
     FitOutcome,
@@ -95,6 +93,7 @@ from capper_tune.identify.campaign_run import (
     tester_mean_prior,
 )
 from capper_tune.identify.cases import Case, fit_loss
+from capper_tune.identify.jackknife import Jackknife
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name, write_text
@@ -120,6 +119,11 @@ DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
 LOSS_VERSION = "fit3+vert+spin"
+#: the version of the search's start points (part of every study's key): "+off-start", the
+#: model's own optimum (the new effect off, :func:`_off_point`) is the first start point
+SEARCH_VERSION = "+off-start"
+#: trials added to a candidate's budget for that start point
+OFF_TRIALS = 1
 #: what ``--tester-prior`` adds to the loss's version (its studies are other studies)
 TESTER_PRIOR_VERSION = "+mean-prior+nominal-start+two-grids"
 #: trials added to each candidate's budget by ``--tester-prior`` (its second traced start point)
@@ -178,6 +182,22 @@ def _requires(name: str) -> tuple[str, ...]:
     return tuple(getattr(EFFECTS[name], "requires", ()) or ())
 
 
+def _off_point(best: Mapping[str, float], space: Mapping[str, tuple]) -> list[dict[str, float]]:
+    """The model's optimum with the new parameters where their effect does nothing (each
+    parameter's ``off``, clipped into its range): the model the candidate extends, so that
+    a candidate's optimum is never worse than the model's (its Delta BIC at most
+    p ln(5 n)) where ``off`` is inside the range, and close to it where it is not."""
+    from capper_tune.twin.effects import EFFECTS
+
+    p = dict(best)
+    for k, v in space.items():
+        if k not in best and "." in k:
+            e, name = k.split(".", 1)
+            off = next(q.off for q in EFFECTS[e].params if q.name == name)
+            p[k] = float(np.clip(off, float(v[0]), float(v[1])))
+    return [p] if len(p) > len(best) else []
+
+
 def _warm_points(best: Mapping[str, float], space: Mapping[str, tuple]) -> list[dict[str, float]]:
     """The model's optimum with the new parameters at 10 %, 35 % and 65 % of their ranges
     (on the log for log parameters)."""
@@ -191,74 +211,6 @@ def _warm_points(best: Mapping[str, float], space: Mapping[str, tuple]) -> list[
                 p[k] = math.exp(math.log(lo) + u * math.log(hi / lo)) if lg else lo + u * (hi - lo)
         out.append(p)
     return out
-
-
-@dataclass
-class Jackknife:
-    """The delete-a-fold jackknife of a model's parameters (module docstring, item 4):
-    in the searched coordinates (the log of a log parameter)."""
-
-    names: list[str]
-    logs: np.ndarray
-    center: np.ndarray  # the full fit's optimum, searched coordinates
-    cov: np.ndarray
-    k: int
-
-    @classmethod
-    def of(cls, full: FitOutcome, folds: Sequence[FitOutcome], space: Mapping[str, tuple]) -> Jackknife:
-        names = list(full.shared)
-        logs = np.array([bool(space[n][2]) if len(space[n]) > 2 else False for n in names])
-
-        def coords(p: Mapping[str, float]) -> np.ndarray:
-            x = np.array([p[n] for n in names], dtype=np.float64)
-            return np.where(logs, np.log(np.maximum(x, 1e-300)), x)
-
-        th = np.array([coords(f.shared) for f in folds])
-        k = len(folds)
-        d = th - th.mean(axis=0)
-        cov = (k - 1) / k * d.T @ d
-        return cls(names, logs, coords(full.shared), cov, k)
-
-    def intervals(self, space: Mapping[str, tuple]) -> dict[str, dict[str, Any]]:
-        from scipy.stats import t as student
-
-        q = float(student.ppf(0.975, self.k - 1))
-        out = {}
-        for j, n in enumerate(self.names):
-            lo_b, hi_b = float(space[n][0]), float(space[n][1])
-            sd = math.sqrt(max(self.cov[j, j], 0.0))
-            lo, hi = self.center[j] - q * sd, self.center[j] + q * sd
-            if self.logs[j]:
-                m = BOUND_MARGIN * math.log(hi_b / lo_b)
-                inside = lo > math.log(lo_b) + m and hi < math.log(hi_b) - m
-                lo, hi, val = math.exp(lo), math.exp(hi), math.exp(self.center[j])
-            else:
-                m = BOUND_MARGIN * (hi_b - lo_b)
-                inside = lo > lo_b + m and hi < hi_b - m
-                val = self.center[j]
-            key = n if "." in n else f"base.{n}"
-            out[key] = {"value": val, "lo95": lo, "hi95": hi, "identifiable": bool(inside),
-                        "method": f"delete-a-fold jackknife over tests ({self.k} folds), t(0.975, {self.k - 1}) = {q:.3g}"
-                                  + (", on the log" if self.logs[j] else "")}
-        return out
-
-    def correlation(self) -> dict[str, Any]:
-        sd = np.sqrt(np.maximum(np.diag(self.cov), 0.0))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            corr = self.cov / np.outer(sd, sd)
-        return {"names": self.names, "matrix": [[float(c) if math.isfinite(c) else None for c in row] for row in corr],
-                "method": f"delete-a-fold jackknife covariance over {self.k} folds (log parameters on their log)"}
-
-    def draw(self, center: Mapping[str, float], space: Mapping[str, tuple], n: int, rng: np.random.Generator) -> list[dict[str, float]]:
-        """``n`` parameter sets from N(center, cov) in the searched coordinates, clipped to the bounds."""
-        c = np.array([center[nm] for nm in self.names], dtype=np.float64)
-        c = np.where(self.logs, np.log(np.maximum(c, 1e-300)), c)
-        x = rng.multivariate_normal(c, self.cov, size=n, method="eigh")
-        x = np.where(self.logs, np.exp(x), x)
-        lo = np.array([float(space[nm][0]) for nm in self.names])
-        hi = np.array([float(space[nm][1]) for nm in self.names])
-        x = np.clip(x, lo, hi)
-        return [dict(zip(self.names, map(float, row), strict=True)) for row in x]
 
 
 def predict_with_draws(held: Sequence[Case], fo: FitOutcome, jk: Jackknife, space: Mapping[str, tuple], fidelity: str, n_draws: int,
@@ -306,7 +258,7 @@ class _Search:
         # the studies are keyed by what defines them (the tests as measured and aligned, the
         # budget, the loss), so a stored one is resumed only by the same search, never
         # reused for another campaign in the same storage
-        key = json.dumps([LOSS_VERSION + (TESTER_PRIOR_VERSION if tester_prior else ""), str(lab.root.resolve()), [(c.test, c.alignment.engagement_angle_rad, c.measured[1].final_wrap_deg)
+        key = json.dumps([LOSS_VERSION + SEARCH_VERSION + (TESTER_PRIOR_VERSION if tester_prior else ""), str(lab.root.resolve()), [(c.test, c.alignment.engagement_angle_rad, c.measured[1].final_wrap_deg)
                           for c in cases], folds, seed, fidelity, trials], default=str)
         self.key = hashlib.sha1(key.encode()).hexdigest()[:8]
 
@@ -314,7 +266,7 @@ class _Search:
         d = _n_effect_dims(space)
         if fold and d == 0:
             return self.trials if self.trials is not None else FOLD_BASE
-        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
+        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + OFF_TRIALS + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
         return base + TRIALS_PER_DIM * d
 
     def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple], tester: bool = False) -> list[dict[str, float]]:
@@ -420,7 +372,7 @@ class _Search:
             warm = []
             if prev is not None:
                 traced = (self.traced_point(prev[k], group, space) + self.nominal_point(prev[k], group, space)) if group else []
-                warm = traced + _warm_points(prev[k].shared, space)
+                warm = _off_point(prev[k].shared, space) + traced + _warm_points(prev[k].shared, space)
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
@@ -497,7 +449,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         for c in open_c:
             group = [r for r in _requires(c) if r not in model] + [c]
             sp_g = space_for(model + group)
-            warm = s.traced_point(full, group, sp_g) + s.nominal_point(full, group, sp_g) + _warm_points(full.shared, sp_g)
+            warm = _off_point(full.shared, sp_g) + s.traced_point(full, group, sp_g) + s.nominal_point(full, group, sp_g) + _warm_points(full.shared, sp_g)
             fo = s.fit_full(model + group, warm=warm, centers=centers)
             p_new = _n_effect_dims(space_for(group))
             dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)

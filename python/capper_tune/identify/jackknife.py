@@ -1,0 +1,85 @@
+"""The delete-a-fold jackknife of a campaign diagnose's parameters over tests (item 4 of
+:mod:`capper_tune.identify.campaign_diagnose`): the K fold refits of the cross-validation
+are K estimates, each without one fold's tests; their spread gives the covariance, the
+95 % intervals, the correlation matrix and the parameter draws of the predictions."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from capper_tune.identify.campaign import BOUND_MARGIN, FitOutcome
+
+__all__ = ["Jackknife"]
+
+
+@dataclass
+class Jackknife:
+    """The delete-a-fold jackknife of a model's parameters (module docstring, item 4):
+    in the searched coordinates (the log of a log parameter)."""
+
+    names: list[str]
+    logs: np.ndarray
+    center: np.ndarray  # the full fit's optimum, searched coordinates
+    cov: np.ndarray
+    k: int
+
+    @classmethod
+    def of(cls, full: FitOutcome, folds: Sequence[FitOutcome], space: Mapping[str, tuple]) -> Jackknife:
+        names = list(full.shared)
+        logs = np.array([bool(space[n][2]) if len(space[n]) > 2 else False for n in names])
+
+        def coords(p: Mapping[str, float]) -> np.ndarray:
+            x = np.array([p[n] for n in names], dtype=np.float64)
+            return np.where(logs, np.log(np.maximum(x, 1e-300)), x)
+
+        th = np.array([coords(f.shared) for f in folds])
+        k = len(folds)
+        d = th - th.mean(axis=0)
+        cov = (k - 1) / k * d.T @ d
+        return cls(names, logs, coords(full.shared), cov, k)
+
+    def intervals(self, space: Mapping[str, tuple]) -> dict[str, dict[str, Any]]:
+        from scipy.stats import t as student
+
+        q = float(student.ppf(0.975, self.k - 1))
+        out = {}
+        for j, n in enumerate(self.names):
+            lo_b, hi_b = float(space[n][0]), float(space[n][1])
+            sd = math.sqrt(max(self.cov[j, j], 0.0))
+            lo, hi = self.center[j] - q * sd, self.center[j] + q * sd
+            if self.logs[j]:
+                m = BOUND_MARGIN * math.log(hi_b / lo_b)
+                inside = lo > math.log(lo_b) + m and hi < math.log(hi_b) - m
+                lo, hi, val = math.exp(lo), math.exp(hi), math.exp(self.center[j])
+            else:
+                m = BOUND_MARGIN * (hi_b - lo_b)
+                inside = lo > lo_b + m and hi < hi_b - m
+                val = self.center[j]
+            key = n if "." in n else f"base.{n}"
+            out[key] = {"value": val, "lo95": lo, "hi95": hi, "identifiable": bool(inside),
+                        "method": f"delete-a-fold jackknife over tests ({self.k} folds), t(0.975, {self.k - 1}) = {q:.3g}"
+                                  + (", on the log" if self.logs[j] else "")}
+        return out
+
+    def correlation(self) -> dict[str, Any]:
+        sd = np.sqrt(np.maximum(np.diag(self.cov), 0.0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = self.cov / np.outer(sd, sd)
+        return {"names": self.names, "matrix": [[float(c) if math.isfinite(c) else None for c in row] for row in corr],
+                "method": f"delete-a-fold jackknife covariance over {self.k} folds (log parameters on their log)"}
+
+    def draw(self, center: Mapping[str, float], space: Mapping[str, tuple], n: int, rng: np.random.Generator) -> list[dict[str, float]]:
+        """``n`` parameter sets from N(center, cov) in the searched coordinates, clipped to the bounds."""
+        c = np.array([center[nm] for nm in self.names], dtype=np.float64)
+        c = np.where(self.logs, np.log(np.maximum(c, 1e-300)), c)
+        x = rng.multivariate_normal(c, self.cov, size=n, method="eigh")
+        x = np.where(self.logs, np.exp(x), x)
+        lo = np.array([float(space[nm][0]) for nm in self.names])
+        hi = np.array([float(space[nm][1]) for nm in self.names])
+        x = np.clip(x, lo, hi)
+        return [dict(zip(self.names, map(float, row), strict=True)) for row in x]
