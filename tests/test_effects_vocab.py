@@ -125,3 +125,29 @@ def test_engaged_forms_reach_the_core():
         r = ct.simulate(cfg.replace(effects={name: values}), fidelity="averaged")
         # an engaged-only torque: a slower closure (more resistance) than the base
         assert r.summary["final_wrap_angle_deg"] < base.summary["final_wrap_angle_deg"] - 0.1, name
+
+
+def test_stribeck_friction_is_the_velocity_weakening_torque_whenever_turning():
+    """stribeck_friction adds T_S exp(-omega / omega_S) to the spindle's resistant torque
+    while it turns (the free spin before contact at the head speed, rows where the speed
+    is steady), and nothing else before contact; given twice (also as coulomb_friction's
+    Stribeck part) it is an InputError naming the key."""
+    e = {"stribeck_friction": {"stribeck_Nm": 0.1, "stribeck_speed_rad_s": 20.0}}
+    assert effect_core_params(validate_effects(e))[0] == {"stribeck_T": 0.1, "stribeck_omega": 20.0}
+    cfg = ct.config_for_test(ct.load_lab(), 6)
+    a = ct.simulate(cfg.replace(effects=e), fidelity="averaged")
+    b = ct.simulate(cfg, fidelity="averaged")
+    sp = a.frame.head_speed_rpm.to_numpy()
+    steady = np.r_[False, np.abs(np.diff(sp)) < 0.05]
+    spin = (a.frame.time_s.to_numpy() < a.summary["t_contact_s"] - 0.01) & (sp > 1.0) & steady
+    assert spin.sum() > 100
+    omega = sp[spin] * 2 * np.pi / 60
+    extra = (a.frame.load_torque_Nm - b.frame.load_torque_Nm).to_numpy()[spin]
+    np.testing.assert_allclose(extra, 0.1 * np.exp(-omega / 20.0), rtol=1e-5)
+    before = a.frame.time_s.to_numpy() < a.summary["t_contact_s"]
+    still = before & (np.abs(sp) < 1e-9)
+    assert still.sum() > 10
+    assert np.array_equal(a.frame.load_torque_Nm.to_numpy()[still], b.frame.load_torque_Nm.to_numpy()[still])
+    with pytest.raises(InputError) as err:
+        validate_effects({"coulomb_friction": {"torque_Nm": 0.05, "stribeck_Nm": 0.1}, **e})
+    assert err.value.key == "effects.coulomb_friction.stribeck_Nm"

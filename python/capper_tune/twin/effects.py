@@ -90,6 +90,17 @@ EFFECTS: dict[str, EffectSpec] = {
             ),
         ),
         EffectSpec(
+            "stribeck_friction",
+            "Velocity-weakening dry friction on the spindle while it turns, T_S exp(-omega / "
+            "omega_S): the Stribeck part of coulomb_friction on its own (a lubricated seal or "
+            "bearing). Highest at low speed, so it tells the two speed series apart where a "
+            "constant friction or a viscous drag cannot.",
+            (
+                ParamSpec("stribeck_Nm", "stribeck_T", 0.0, 0.5, 0.0, "Nm"),
+                ParamSpec("stribeck_speed_rad_s", "stribeck_omega", 0.5, 100.0, 1.0, "rad/s", log=True),
+            ),
+        ),
+        EffectSpec(
             "engaged_viscous_friction",
             "Viscous friction b_e omega on the spindle only while the thread is engaged.",
             (ParamSpec("b_Nms_per_rad", "engaged_viscous_b", 0.0, 0.03, 0.0, "Nm s/rad"),),
@@ -195,6 +206,10 @@ def validate_effects(effects: Mapping[str, Mapping[str, object]], path: object =
                 raise InputError(f"unknown parameter; known: {', '.join(known)}", path=path, key=f"effects.{name}.{k}")
             clean[k] = _num(v, path, f"effects.{name}.{k}")
         out[name] = clean
+    both = [k for k in ("stribeck_Nm", "stribeck_speed_rad_s") if k in out.get("coulomb_friction", {})]
+    if both and "stribeck_friction" in out:
+        raise InputError("the Stribeck part is given twice: here and as stribeck_friction (keep one)", path=path,
+                         key=f"effects.coulomb_friction.{both[0]}")
     for name in out:
         missing = [r for r in EFFECTS[name].requires if r not in out]
         if missing:
