@@ -274,11 +274,10 @@ def test_tester_prior_is_off_by_default_and_on_with_its_flag() -> None:
 
 
 def test_jackknife_takes_each_folds_best_point_on_its_own_objective(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A fold whose search stopped short (b = 0.0047 where its own objective is lowest at
-    0.0079) stands in the jackknife for a Nelder-Mead of its own objective started from the
-    best of the other folds' optima and the full fit's (fold 1's 0.0080): it moves to its
-    own optimum, not onto fold 1's point; a fold whose own optimum is best keeps it. The
-    values are each fold's own closed-form objective, never another fold's."""
+    """A fold whose search stopped short (b = 0.0047 where its own objective is lowest near
+    0.0082) stands in the jackknife for the best point on its own objective among the other
+    folds' optima and the full fit's; a fold whose own optimum is best keeps it. The values
+    are each fold's own closed-form objective, never another fold's."""
     centre = {0: 0.0081, 1: 0.0080, 2: 0.0079, 3: 0.0085}  # each fold's true argmin (0: the full fit)
 
     class _Fit:
@@ -286,8 +285,7 @@ def test_jackknife_takes_each_folds_best_point_on_its_own_objective(monkeypatch:
             self.k = cases
 
         def profile(self, q: dict[str, float]) -> SimpleNamespace:
-            return SimpleNamespace(value=1e6 * (q["engaged_viscous_friction.b_Nms_per_rad"] - centre[self.k]) ** 2
-                                   + (q["slowing_torque_Nm"] - 0.6) ** 2)
+            return SimpleNamespace(value=1e6 * (q["engaged_viscous_friction.b_Nms_per_rad"] - centre[self.k]) ** 2)
 
     monkeypatch.setattr(camp, "CampaignFit", _Fit)
 
@@ -297,25 +295,9 @@ def test_jackknife_takes_each_folds_best_point_on_its_own_objective(monkeypatch:
 
     fits = [fit(1, 0.0080), fit(2, 0.0047), fit(3, 0.0084)]
     full = fit(0, 0.0070)
-    space = {"slowing_torque_Nm": (0.2, 1.6, False), "engaged_viscous_friction.b_Nms_per_rad": (0.0, 0.03, False)}
     s = SimpleNamespace(prior_cv=0.05, fidelity="averaged", mean_prior=None)
-    out = cd._Search.jackknife_fits(s, full, fits, [[1.0]] * 3, space)  # type: ignore[arg-type]
+    out = cd._Search.jackknife_fits(s, full, fits, [[1.0]] * 3)  # type: ignore[arg-type]
     assert [src for _, src in out] == ["own", "fold 1", "own"]
     assert out[0][0] is fits[0] and out[2][0] is fits[2]
-    b2 = out[1][0].shared["engaged_viscous_friction.b_Nms_per_rad"]
-    assert abs(b2 - 0.0079) < abs(0.0080 - 0.0079) and out[1][0].cases == 2
+    assert out[1][0].shared["engaged_viscous_friction.b_Nms_per_rad"] == 0.0080 and out[1][0].cases == 2
     assert fits[1].shared["engaged_viscous_friction.b_Nms_per_rad"] == 0.0047  # the fold's own fit is untouched
-
-
-def test_polish_is_bounded_and_never_worse_than_its_start() -> None:
-    space = {"a": (0.0, 1.0, False), "b": (1e-3, 1.0, True)}
-    seen = []
-
-    def f(q: dict[str, float]) -> float:
-        seen.append(q)
-        return (q["a"] - 0.3) ** 2 + (math.log(q["b"]) - math.log(0.05)) ** 2 + q["c"]
-
-    x0 = {"a": 0.5, "b": 0.2, "c": 1.0}
-    got = camp.polish(f, x0, space, 40)
-    assert len(seen) <= 40 and all(0.0 <= q["a"] <= 1.0 and 1e-3 <= q["b"] <= 1.0 and q["c"] == 1.0 for q in seen)
-    assert f(got) < f(x0) and abs(got["a"] - 0.3) < 0.05 and got["c"] == 1.0

@@ -566,46 +566,6 @@ def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any, dim
         pass
 
 
-def polish(f: Any, x0: Mapping[str, float], space: Space, evals: int) -> dict[str, float]:
-    """Nelder-Mead (scipy, bounded) of ``f`` over the parameters of ``space`` from ``x0``
-    for at most ``evals`` evaluations, on the box scaled to [0, 1] (log parameters on their
-    log), the simplex of :func:`_nelder_mead`; the best point evaluated (``x0`` if none is
-    better). No study: the points are not trials of any."""
-    from scipy.optimize import minimize
-
-    dims = _dims(space)
-    names = [d[0] for d in dims]
-    logs = np.array([d[3] for d in dims])
-    lo = np.array([math.log(d[1]) if d[3] else d[1] for d in dims])
-    span = np.array([math.log(d[2]) if d[3] else d[2] for d in dims]) - lo
-    b0 = np.array([x0[k] for k in names], dtype=np.float64)
-    u0 = np.clip((np.where(logs, np.log(np.maximum(b0, 1e-300)), b0) - lo) / span, 0.0, 1.0)
-    seen: list[tuple[float, np.ndarray]] = []
-
-    def to_param(u: np.ndarray) -> dict[str, float]:
-        v = lo + span * np.clip(u, 0.0, 1.0)
-        return {k: float(x) for k, x in zip(names, np.where(logs, np.exp(v), v), strict=True)}
-
-    def g(u: np.ndarray) -> float:
-        if len(seen) >= evals:
-            raise _Budget
-        v = float(f({**x0, **to_param(u)}))
-        seen.append((v if math.isfinite(v) else math.inf, np.array(u)))
-        return seen[-1][0]
-
-    simplex = np.array([u0] + [np.clip(u0 + NM_STEP * e, 0.0, 1.0) if u0 @ e + NM_STEP <= 1.0 else np.clip(u0 - NM_STEP * e, 0.0, 1.0)
-                               for e in np.eye(len(names))])
-    try:
-        minimize(g, u0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * len(names),
-                 options={"initial_simplex": simplex, "maxfev": evals, "xatol": 1e-3, "fatol": 1e-3})
-    except _Budget:
-        pass
-    if not seen:
-        return dict(x0)
-    v, u = min(seen, key=lambda t: t[0])
-    return {**x0, **to_param(u)}
-
-
 class _Budget(Exception):
     """The study holds its trials."""
 

@@ -133,9 +133,6 @@ OFF_TRIALS = 1
 TESTER_PRIOR_VERSION = "+mean-prior+nominal-start+two-grids"
 #: trials added to each candidate's budget by ``--tester-prior`` (its second traced start point)
 TESTER_PRIOR_TRIALS = 2
-#: evaluations of a fold's own objective in the jackknife's Nelder-Mead from a better start
-#: point (:meth:`_Search.jackknife_fits`)
-JK_POLISH_EVALS = 16
 #: Monte Carlo draws per held-out test for its 90 % intervals
 N_DRAWS = 40
 
@@ -393,26 +390,23 @@ class _Search:
             per_fold.append({"fold": k + 1, "held_out": [c.test for c in held], **fo.shared, "alpha_mean": fo.profile.mean,
                              "alpha_sd": fo.profile.sd})
             fits.append(fo)
-        jk = self.jackknife_fits(full, fits, [[alpha_of[c.test] for c in self.cases if self.fold_of[c.test] != k] for k in range(self.folds)], space)
+        jk = self.jackknife_fits(full, fits, [[alpha_of[c.test] for c in self.cases if self.fold_of[c.test] != k] for k in range(self.folds)])
         for row, (_, src) in zip(per_fold, jk, strict=True):
             row["jackknife_point"] = src
         return pred, per_fold, fits, [f for f, _ in jk]
 
-    def jackknife_fits(self, full: FitOutcome, fits: Sequence[FitOutcome], centers: Sequence[Sequence[float]],
-                       space: Mapping[str, tuple]) -> list[tuple[FitOutcome, str]]:
+    def jackknife_fits(self, full: FitOutcome, fits: Sequence[FitOutcome], centers: Sequence[Sequence[float]]
+                       ) -> list[tuple[FitOutcome, str]]:
         """The jackknife's estimates (module docstring, item 4): each fold's optimum of its
-        own objective (its training tests, its alpha grids). The estimate a fold stands for
+        own objective (its training tests, its alpha grids) over the points of its own
+        search, the other folds' optima and the full fit's. The estimate a fold stands for
         is the argmin of that objective; a search of a few dozen trials can stop short of
         it (on ``../shared/campaigns/viscous`` one fold stopped at b = 0.0047 with 2785,
         where another fold's b = 0.0084 scores 2354 on the same objective), and that
-        scatter would be taken for the data's. So where another fold's optimum or the full
-        fit's scores better on a fold's own objective, the fold's estimate is a Nelder-Mead
-        of :data:`JK_POLISH_EVALS` evaluations of its own objective started there (it moves
-        to the fold's own optimum nearby: the folds do not collapse onto one point, which
-        would give a zero variance). Only the intervals use these: the held-out predictions
-        and the next round's start points stay each fold's own search. Each with where its
-        start came from ("own", "fold j", "full")."""
-        from capper_tune.identify.campaign import CampaignFit, polish
+        scatter would be taken for the data's. Only the intervals use these: the held-out
+        predictions and the next round's start points stay each fold's own search. Each
+        with where its point came from ("own", "fold j", "full")."""
+        from capper_tune.identify.campaign import CampaignFit
 
         pts = [dict(f.shared) for f in fits] + [dict(full.shared)]
         out: list[tuple[FitOutcome, str]] = []
@@ -425,8 +419,6 @@ class _Search:
                 v = cf.profile(q).value
                 if v < best_v:
                     best, best_v, src = q, v, ("full" if j == len(fits) else f"fold {j + 1}")
-            if src != "own":
-                best = polish(lambda q, cf=cf: cf.profile(q).value, best, space, JK_POLISH_EVALS)
             out.append((fo if src == "own" else dataclasses.replace(fo, shared=dict(best)), src))
         return out
 
