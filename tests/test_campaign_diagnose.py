@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
 
 import numpy as np
 import pytest
@@ -258,7 +257,7 @@ def test_free_spin_term_sees_a_friction_whenever_turning() -> None:
 
 def test_tester_prior_is_off_by_default_and_on_with_its_flag() -> None:
     """Without ``--tester-prior`` the search has no prior on the mean, no nominal start point
-    and the default budget (the off point's trial on top of the trials of before); with it, the prior N(1, (cv/sqrt(n))^2)
+    and the budgets of before (studies keyed as before); with it, the prior N(1, (cv/sqrt(n))^2)
     of the bundled lab's five tester curves and two more trials per candidate."""
     from capper_tune.io.campaign import load_lab
 
@@ -267,37 +266,7 @@ def test_tester_prior_is_off_by_default_and_on_with_its_flag() -> None:
     off = cd._Search(lab, cases, 3, cv, None, "t", 0, "averaged", False, None, print)
     on = cd._Search(lab, cases, 3, cv, None, "t", 0, "averaged", False, None, print, tester_prior=True)
     sp = camp.space_for(["coulomb_friction"])
-    assert off.mean_prior is None and off._budget(sp) == cd.TRIALS_BASE + cd.OFF_TRIALS + cd.TRIALS_PER_DIM
+    assert off.mean_prior is None and off._budget(sp) == cd.TRIALS_BASE + cd.TRIALS_PER_DIM
     assert on.mean_prior == pytest.approx((1.0, cv / 5**0.5))
     assert on._budget(sp) == off._budget(sp) + cd.TESTER_PRIOR_TRIALS
     assert on.key != off.key
-
-
-def test_jackknife_takes_each_folds_best_point_on_its_own_objective(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A fold whose search stopped short (b = 0.0047 where its own objective is lowest near
-    0.0082) stands in the jackknife for the best point on its own objective among the other
-    folds' optima and the full fit's; a fold whose own optimum is best keeps it. The values
-    are each fold's own closed-form objective, never another fold's."""
-    centre = {0: 0.0081, 1: 0.0080, 2: 0.0079, 3: 0.0085}  # each fold's true argmin (0: the full fit)
-
-    class _Fit:
-        def __init__(self, cases: Any, *_: Any, **__: Any) -> None:
-            self.k = cases
-
-        def profile(self, q: dict[str, float]) -> SimpleNamespace:
-            return SimpleNamespace(value=1e6 * (q["engaged_viscous_friction.b_Nms_per_rad"] - centre[self.k]) ** 2)
-
-    monkeypatch.setattr(camp, "CampaignFit", _Fit)
-
-    def fit(k: int, b: float) -> camp.FitOutcome:
-        sh = {"slowing_torque_Nm": 0.6, "engaged_viscous_friction.b_Nms_per_rad": b}
-        return camp.FitOutcome(sh, None, SimpleNamespace(best_value=_Fit(k).profile(sh).value), {}, k, [])  # type: ignore[arg-type]
-
-    fits = [fit(1, 0.0080), fit(2, 0.0047), fit(3, 0.0084)]
-    full = fit(0, 0.0070)
-    s = SimpleNamespace(prior_cv=0.05, fidelity="averaged", mean_prior=None)
-    out = cd._Search.jackknife_fits(s, full, fits, [[1.0]] * 3)  # type: ignore[arg-type]
-    assert [src for _, src in out] == ["own", "fold 1", "own"]
-    assert out[0][0] is fits[0] and out[2][0] is fits[2]
-    assert out[1][0].shared["engaged_viscous_friction.b_Nms_per_rad"] == 0.0080 and out[1][0].cases == 2
-    assert fits[1].shared["engaged_viscous_friction.b_Nms_per_rad"] == 0.0047  # the fold's own fit is untouched

@@ -33,14 +33,11 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    than the model's, and every one of its parameters is identifiable.
 4. **Uncertainty of every parameter**: a delete-a-fold jackknife over tests. The K fold
    refits of the cross-validation are K estimates theta_k, each without one fold's
-   tests (theta_k the best point on fold k's own objective among its search's optimum,
-   the other folds' and the full fit's: :meth:`_Search.jackknife_fits`; the held-out
-   predictions keep the fold's own); var = (K - 1) / K sum (theta_k - mean)^2, the 95 % interval theta_hat +-
+   tests; var = (K - 1) / K sum (theta_k - mean)^2, the 95 % interval theta_hat +-
    t(0.975, K - 1) sd (log parameters on their log), and the correlation matrix from the
    same covariance. A parameter whose interval reaches its search bound (within 2 % of the
    range) is not identifiable, and its effect is not accepted on its strength. The spread
-   holds what is left of the optimiser's own scatter (each fold is a search of a few
-   dozen trials).
+   holds the optimiser's own scatter too (each fold is a search of a few dozen trials).
 5. **The predictions with intervals**: each held-out test's 90 % interval of the final
    wrap angle and the closure time is the 5-95 % range of :data:`N_DRAWS` Monte Carlo
    runs drawing alpha from its fold's population N(alpha_mean, alpha_sd) and the shared
@@ -55,7 +52,6 @@ the tests.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import json
 import math
@@ -355,7 +351,7 @@ class _Search:
                             explore=4 if warm else None, kind="diagnose-tests", vert=True, mean_prior=self.mean_prior)
 
     def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None, group: Sequence[str] = ()
-           ) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome], list[FitOutcome]]:
+           ) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
         """K-fold predictions of ``model`` at each fold's alpha_mean; also the per-fold rows
         and the fold fits.
 
@@ -390,43 +386,12 @@ class _Search:
             per_fold.append({"fold": k + 1, "held_out": [c.test for c in held], **fo.shared, "alpha_mean": fo.profile.mean,
                              "alpha_sd": fo.profile.sd})
             fits.append(fo)
-        jk = self.jackknife_fits(full, fits, [[alpha_of[c.test] for c in self.cases if self.fold_of[c.test] != k] for k in range(self.folds)])
-        for row, (_, src) in zip(per_fold, jk, strict=True):
-            row["jackknife_point"] = src
-        return pred, per_fold, fits, [f for f, _ in jk]
+        return pred, per_fold, fits
 
-    def jackknife_fits(self, full: FitOutcome, fits: Sequence[FitOutcome], centers: Sequence[Sequence[float]]
-                       ) -> list[tuple[FitOutcome, str]]:
-        """The jackknife's estimates (module docstring, item 4): each fold's optimum of its
-        own objective (its training tests, its alpha grids) over the points of its own
-        search, the other folds' optima and the full fit's. The estimate a fold stands for
-        is the argmin of that objective; a search of a few dozen trials can stop short of
-        it (on ``../shared/campaigns/viscous`` one fold stopped at b = 0.0047 with 2785,
-        where another fold's b = 0.0084 scores 2354 on the same objective), and that
-        scatter would be taken for the data's. Only the intervals use these: the held-out
-        predictions and the next round's start points stay each fold's own search. Each
-        with where its point came from ("own", "fold j", "full")."""
-        from capper_tune.identify.campaign import CampaignFit
-
-        pts = [dict(f.shared) for f in fits] + [dict(full.shared)]
-        out: list[tuple[FitOutcome, str]] = []
-        for k, (fo, cen) in enumerate(zip(fits, centers, strict=True)):
-            cf = CampaignFit(fo.cases, self.prior_cv, self.fidelity, centers=cen, vert=True, mean_prior=self.mean_prior)
-            best, best_v, src = fo.shared, float(fo.study.best_value), "own"
-            for j, q in enumerate(pts):
-                if j == k or set(q) != set(fo.shared):
-                    continue
-                v = cf.profile(q).value
-                if v < best_v:
-                    best, best_v, src = q, v, ("full" if j == len(fits) else f"fold {j + 1}")
-            out.append((fo if src == "own" else dataclasses.replace(fo, shared=dict(best)), src))
-        return out
-
-    def intervals(self, model: Sequence[str], full: FitOutcome, fits: Sequence[FitOutcome], pred: dict[int, dict[str, Any]],
-                  jk_fits: Sequence[FitOutcome]) -> Jackknife:
+    def intervals(self, model: Sequence[str], full: FitOutcome, fits: Sequence[FitOutcome], pred: dict[int, dict[str, Any]]) -> Jackknife:
         """Add each held-out test's 90 % intervals to ``pred`` (module docstring, item 5)."""
         space = space_for(model)
-        jk = Jackknife.of(full, jk_fits, space)
+        jk = Jackknife.of(full, fits, space)
         for k, fo in enumerate(fits):
             held = _with_settings([c for c in self.cases if self.fold_of[c.test] == k], fo.settings)
             for c, p in zip(held, predict_with_draws(held, fo, jk, space, self.fidelity, N_DRAWS, self.seed + k), strict=True):
@@ -461,7 +426,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     full = s.fit_full(model)
     kappa = dispersion(full.profile.loss, len(full.shared), terms=5)
     base_full = full
-    pred_base, folds_base, fits_base, jkf_base = s.cv(model, full)
+    pred_base, folds_base, fits_base = s.cv(model, full)
     cur_cv = s.heldout(pred_base)
     centers = list(full.profile.alpha)
     # the model's value on the local grids the candidates are profiled on
@@ -473,7 +438,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     cur_value = local_value(full, centers)
     log(f"base: value {cur_value:.4g}, dispersion {kappa:.3g}, typical held-out loss {cur_cv:.4g}")
     history: list[dict[str, Any]] = []
-    pred, per_fold, fits, jk_fits = pred_base, folds_base, fits_base, jkf_base
+    pred, per_fold, fits = pred_base, folds_base, fits_base
     for rnd in range(rounds):
         # an effect whose requires the model lacks is tried with them (top_load_friction
         # with axial_load); the requires alone are candidates of their own, so the effect
@@ -499,9 +464,9 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         accepted = None
         for _dbic, group, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
             c = group[-1]
-            p_c, f_c, fits_c, jkf_c = s.cv(model + group, fo, prev=fits, group=group)
+            p_c, f_c, fits_c = s.cv(model + group, fo, prev=fits, group=group)
             h = s.heldout(p_c)
-            unc = Jackknife.of(fo, jkf_c, space_for(model + group)).intervals(space_for(model + group))
+            unc = Jackknife.of(fo, fits_c, space_for(model + group)).intervals(space_for(model + group))
             row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.split(".", 1)[0] in group)
             row["intervals"] = {k: [u["lo95"], u["hi95"]] for k, u in unc.items() if k.split(".", 1)[0] in group}
             row["heldout_loss"] = h
@@ -510,19 +475,19 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
                 + ("" if row["identifiable"] else ", not identifiable") + ": " + ("accepted" if ok else "rejected"))
             if ok:
                 row["accepted"] = True
-                accepted = (group, fo, p_c, f_c, fits_c, jkf_c, h)
+                accepted = (group, fo, p_c, f_c, fits_c, h)
                 break
         if accepted is None:
             break
-        group, full, pred, per_fold, fits, jk_fits, cur_cv = accepted
+        group, full, pred, per_fold, fits, cur_cv = accepted
         model.extend(group)
         kappa = dispersion(full.profile.loss, len(full.shared), terms=5)
         centers = list(full.profile.alpha)
         cur_value = full.profile.value
 
     log("the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters)")
-    jk_base = s.intervals([], base_full, fits_base, pred_base, jkf_base)
-    jk = jk_base if not model else s.intervals(model, full, fits, pred, jk_fits)
+    jk_base = s.intervals([], base_full, fits_base, pred_base)
+    jk = jk_base if not model else s.intervals(model, full, fits, pred)
     return _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
 
 
