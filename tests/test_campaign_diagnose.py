@@ -126,10 +126,10 @@ def test_off_point_is_the_model_with_the_new_effect_off() -> None:
 
 
 @pytest.mark.parametrize("effect", ["slowing_latency", "viscous_friction"])
-def test_a_candidate_started_at_its_off_point_is_never_worse_than_the_model(effect: str, tmp_path: Path) -> None:
-    """The screening's nesting: a candidate's fit holds the model's own optimum (the new
-    effect off) among its start points, so its value is at most the model's on the same
-    alpha grids, and at the off point it is the model's exactly. (Without that point the
+def test_a_candidate_with_its_off_point_is_never_worse_than_the_model(effect: str, tmp_path: Path) -> None:
+    """The screening's nesting: a candidate's fit evaluates the model's own optimum (the new
+    effect off) after its search, so its value is at most the model's on the same alpha
+    grids, and at the off point it is the model's exactly. (Without that point the
     lab's slowing_latency scored Delta BIC +183 against the model it extends.)"""
     from capper_tune.io.campaign import load_lab
 
@@ -140,13 +140,18 @@ def test_a_candidate_started_at_its_off_point_is_never_worse_than_the_model(effe
     centers = list(base.profile.alpha)
     model_value = camp.CampaignFit(base.cases, prior_cv, "averaged", centers=centers, vert=True).profile(base.shared).value
     sp = camp.space_for([effect])
-    warm = cd._off_point(base.shared, sp) + cd._warm_points(base.shared, sp)
-    fo = camp.fit_campaign(lab, cases, trials=len(warm), prior_cv=prior_cv, storage=st, study_name=effect, progress=False,
-                           space=sp, warm=warm, centers=centers, explore=0, settings=base.settings, vert=True)
-    first = fo.study.trials[0]
-    assert all(first.params[k] == pytest.approx(v, abs=0) for k, v in warm[0].items())
-    assert first.value == model_value
+    warm, off = cd._warm_points(base.shared, sp), cd._off_point(base.shared, sp)
+    fo = camp.fit_campaign(lab, cases, trials=len(warm) + 1, prior_cv=prior_cv, storage=st, study_name=effect, progress=False,
+                           space=sp, warm=warm, centers=centers, explore=0, settings=base.settings, vert=True, last=off)
+    assert len(fo.study.trials) == len(warm) + 1
+    final = fo.study.trials[-1]
+    assert final.params == {k: v for k, v in off[0].items() if k in sp}
+    assert final.value == model_value
     assert fo.profile.value <= model_value
+    # resumed, the study evaluates nothing again
+    again = camp.fit_campaign(lab, cases, trials=len(warm) + 1, prior_cv=prior_cv, storage=st, study_name=effect, progress=False,
+                              space=sp, warm=warm, centers=centers, explore=0, settings=base.settings, vert=True, last=off)
+    assert len(again.study.trials) == len(warm) + 1 and again.shared == fo.shared
 
 
 @pytest.mark.parametrize(

@@ -483,14 +483,17 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
                  seed: int = 0, fidelity: str = "averaged", progress: bool = True, desc: str = "", space: Space | None = None,
                  warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None,
                  explore: int | None = None, kind: str = "fit-tests", settings: Mapping[str, float] | None = None,
-                 vert: bool = False, mean_prior: tuple[float, float] | None = None) -> FitOutcome:
+                 vert: bool = False, mean_prior: tuple[float, float] | None = None,
+                 last: Sequence[Mapping[str, float]] = ()) -> FitOutcome:
     """Fit the shared parameters and the population on ``cases`` (see the module docstring).
 
     ``space``: the searched parameters (default :data:`SHARED_PARAMS`; effect parameters as
     ``"<effect>.<param>"``, see :func:`space_for`); ``warm``: points enqueued as the first
     trials (a previous fit's optimum); ``centers``: each case's alpha centre for the local
     profile (:meth:`CampaignFit.profile_local`); ``explore``: trials of the Sobol stage;
-    ``settings``: the measured settings (default: read off ``cases``)."""
+    ``settings``: the measured settings (default: read off ``cases``); ``last``: points
+    evaluated once each after the search, within ``trials`` (the search's Nelder-Mead
+    starts from the best of the search, not from them)."""
     settings = dict(settings) if settings is not None else campaign_settings(lab, cases)
     cs = _with_settings(cases, settings)
     dims = _dims(space if space is not None else SHARED_PARAMS)
@@ -513,17 +516,23 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
         return p.value
 
     done = count_trials(study)
-    if done < trials:
-        bar = progress_bar(total=trials, initial=done, desc=desc or f"fit {study_name}", unit="trial", enabled=progress, leave=False)
+    n_search = max(trials - len(last), 1)
+    if done < n_search:
+        bar = progress_bar(total=n_search, initial=done, desc=desc or f"fit {study_name}", unit="trial", enabled=progress, leave=False)
         try:
-            n_explore = explore if explore is not None else min(EXPLORE_TRIALS, max(trials // 3, 1))
-            n_explore = min(max(n_explore + len(warm) if done == 0 else n_explore, 1), trials)
+            n_explore = explore if explore is not None else min(EXPLORE_TRIALS, max(n_search // 3, 1))
+            n_explore = min(max(n_explore + len(warm) if done == 0 else n_explore, 1), n_search)
             if done < n_explore:
                 study.optimize(objective, n_trials=n_explore - done, callbacks=[TrialCounter(n_explore, bar)])
-            if count_trials(study) < trials:
-                _nelder_mead(study, objective, trials, bar, dims)
+            if count_trials(study) < n_search:
+                _nelder_mead(study, objective, n_search, bar, dims)
         finally:
             bar.close()
+    for w in last:
+        q = {k: float(np.clip(w[k], lo, hi)) for k, lo, hi, _ in dims if k in w}
+        if not any(t.params == q for t in study.get_trials(deepcopy=False)):
+            study.enqueue_trial(q, skip_if_exists=False)
+            study.optimize(objective, n_trials=1)
     best = study.best_trial
     shared = {k: float(best.params[k]) for k, *_ in dims}
     prof = cf.profile(shared)  # the best point's alphas (the bracket centred on them)

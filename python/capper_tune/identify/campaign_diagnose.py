@@ -115,15 +115,21 @@ TRIALS_PER_DIM = 6
 #: model with effects has the full fit's budget
 FOLD_BASE = 20
 FOLD_EXPLORE = 8
+#: a fold of a model with effects searches this many times the full fit's budget (its
+#: optimum is one of the jackknife's estimates, which decide identifiability)
+FOLD_BUDGET_FACTOR = 1
 #: rounds of the greedy search, candidates cross-validated per round at most
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
 #: the version of the diagnose loss (part of every study's key)
 LOSS_VERSION = "fit3+vert+spin"
-#: the version of the search's start points (part of every study's key): "+off-start", the
-#: model's own optimum (the new effect off, :func:`_off_point`) is the first start point
-SEARCH_VERSION = "+off-start"
-#: trials added to a candidate's budget for that start point
+#: the version of the search's points (part of every study's key): "+off-last", the
+#: model's own optimum (the new effect off, :func:`_off_point`) is evaluated after the
+#: search (first, it was the Nelder-Mead's start wherever the other start points scored
+#: worse, and the search stayed by it: on ``../shared/campaigns/viscous`` b = 0.0004
+#: against 0.0039 without it)
+SEARCH_VERSION = "+off-last"
+#: trials added to a candidate's budget for that point
 OFF_TRIALS = 1
 #: what ``--tester-prior`` adds to the loss's version (its studies are other studies)
 TESTER_PRIOR_VERSION = "+mean-prior+nominal-start+two-grids"
@@ -268,7 +274,7 @@ class _Search:
         if fold and d == 0:
             return self.trials if self.trials is not None else FOLD_BASE
         base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + OFF_TRIALS + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
-        return base + TRIALS_PER_DIM * d
+        return (base + TRIALS_PER_DIM * d) * (FOLD_BUDGET_FACTOR if fold else 1)
 
     def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple], tester: bool = False) -> list[dict[str, float]]:
         """A start point for the group's new effect traced from the residuals of the current
@@ -343,12 +349,13 @@ class _Search:
     def label(self, model: Sequence[str]) -> str:
         return ("__".join(model) if model else "base") + f"-{self.key}"
 
-    def fit_full(self, model: Sequence[str], warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None) -> FitOutcome:
+    def fit_full(self, model: Sequence[str], warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None,
+                 last: Sequence[Mapping[str, float]] = ()) -> FitOutcome:
         space = space_for(model)
         return fit_campaign(self.lab, self.cases, trials=self._budget(space), prior_cv=self.prior_cv, storage=self.storage,
                             study_name=check_study_name(f"{self.name}-{self.label(model)}"), seed=self.seed, fidelity=self.fidelity,
                             progress=self.progress, desc=f"fit {'+'.join(model) or 'base'}", space=space, warm=warm, centers=centers,
-                            explore=4 if warm else None, kind="diagnose-tests", vert=True, mean_prior=self.mean_prior)
+                            explore=4 if warm else None, kind="diagnose-tests", vert=True, mean_prior=self.mean_prior, last=last)
 
     def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None, group: Sequence[str] = ()
            ) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
@@ -373,12 +380,13 @@ class _Search:
             warm = []
             if prev is not None:
                 traced = (self.traced_point(prev[k], group, space) + self.nominal_point(prev[k], group, space)) if group else []
-                warm = _off_point(prev[k].shared, space) + traced + _warm_points(prev[k].shared, space)
+                warm = traced + _warm_points(prev[k].shared, space)
             fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
                               space=space, warm=warm, centers=[alpha_of[c.test] for c in train], explore=4 if warm else FOLD_EXPLORE,
-                              kind="diagnose-tests", vert=True, mean_prior=self.mean_prior)
+                              kind="diagnose-tests", vert=True, mean_prior=self.mean_prior,
+                              last=_off_point(prev[k].shared, space) if prev is not None else ())
             held_s = _with_settings(held, fo.settings)
             res = _full_runs(held_s, [_changes(fo.shared, fo.profile.mean) for _ in held_s], self.fidelity)
             for c, r in zip(held, res, strict=True):
@@ -450,8 +458,8 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         for c in open_c:
             group = [r for r in _requires(c) if r not in model] + [c]
             sp_g = space_for(model + group)
-            warm = _off_point(full.shared, sp_g) + s.traced_point(full, group, sp_g) + s.nominal_point(full, group, sp_g) + _warm_points(full.shared, sp_g)
-            fo = s.fit_full(model + group, warm=warm, centers=centers)
+            warm = s.traced_point(full, group, sp_g) + s.nominal_point(full, group, sp_g) + _warm_points(full.shared, sp_g)
+            fo = s.fit_full(model + group, warm=warm, centers=centers, last=_off_point(full.shared, sp_g))
             p_new = _n_effect_dims(space_for(group))
             dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)
             row = {"round": rnd + 1, "effect": c, "with": group[:-1], "value": fo.profile.value, "delta_bic": dbic, "identifiable": None,
