@@ -15,7 +15,9 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    ``requires`` when the model lacks them) is fitted on all the tests together with the
    model's effects, warm started from the model's optimum (the candidate's parameters
    traced from the residuals, :meth:`_Search.traced_point`, and at three points of their
-   range, then a Sobol stage and Nelder-Mead). Its score is the BIC over all tests:
+   range, then a Sobol stage and Nelder-Mead, and last the model's optimum with the new
+   effect off, :func:`_off_point`, so that a candidate is never scored worse than the
+   model it extends). Its score is the BIC over all tests:
    Delta BIC = (V_cand - V_model) / kappa + p ln(5 n), V the joint -2 log posterior at the
    optimum (the loss's scales taken as standard deviations), kappa the model's
    overdispersion (:func:`~capper_tune.identify.campaign.dispersion`), p the candidate's
