@@ -530,7 +530,7 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
             bar.close()
     for w in last:
         q = {k: float(np.clip(w[k], lo, hi)) for k, lo, hi, _ in dims if k in w}
-        if not any(t.params == q for t in study.get_trials(deepcopy=False)):
+        if not any(t.params == q for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))):
             study.enqueue_trial(q, skip_if_exists=False)
             study.optimize(objective, n_trials=1)
     best = study.best_trial
