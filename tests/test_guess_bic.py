@@ -196,3 +196,60 @@ def test_initial_guess_with_alpha_held_gives_the_effect_the_rest(lab, base):
     low = initial_guess(case, res, lab, "coulomb_friction", {}, alpha_fixed=0.9 * cfg.cap.alpha)
     assert low is not None and low["base.alpha"] == 0.9 * cfg.cap.alpha
     assert low["coulomb_friction.torque_Nm"] > 0.12 * 1.05
+
+
+# A drive whose speed PI is soft (the gains the shared campaigns' and the lab's drives log:
+# K_p 0.0177 A/(rad/s), K_i 1.12 A/rad) passes a ripple at four times the rotation
+# frequency on to the motor torque attenuated and delayed; the inertia torque takes the
+# rest. The load torque T_meas - J theta'' sees the ripple whole.
+SOFT_PI = {"rot_kp": 0.0177, "rot_ki": 1.12}
+RIPPLE = {"amplitude_Nm": 0.08, "harmonic_per_rev": 4.0, "phase_rad": 0.3, "mean_Nm": 0.05}
+
+
+@pytest.fixture(scope="module")
+def soft(lab):
+    cfg = ct.config_for_test(lab, 6).replace(**SOFT_PI)
+    return cfg, ct.simulate(cfg, fidelity="averaged")
+
+
+def test_load_torque_estimate_is_the_runs_resistant_torque(lab, soft):
+    """T_meas - J theta'' on a run with the ripple equals the run's own resistant torque
+    where the head turns steadily (contact + 20 ms to the slowing - 20 ms), to 5 % of the
+    ripple's amplitude in RMS: Newton's law for the spindle, J omega' = T_m - T_load.
+    Measured: 0.0019 Nm (2.4 %); with the run's own speed differentiated instead of the
+    filtered angle, 0.0018 Nm: what is left is the 1 ms sampling of the outputs, not the
+    filter. The motor torque alone misses it by 0.029 Nm (asserted: at least 10 times as
+    much)."""
+    from capper_tune.identify.diagnose.residuals import load_torque_estimate
+
+    cfg, res = soft
+    case = _case(cfg, {"engagement_periodic_torque": RIPPLE})
+    meas = ct.simulate(cfg.replace(effects={"engagement_periodic_torque": RIPPLE}), fidelity="averaged")
+    cm, em = case.measured
+    t = cm["t_s"].to_numpy()
+    m = (t > em.t_contact_s + 0.02) & (t < em.t_slowing_s - 0.02)
+    load = np.interp(t, meas.si("time_s"), meas.si("load_torque_Nm"))
+    est = load_torque_estimate(case, res)
+    err = float(np.sqrt(np.mean((est[m] - load[m]) ** 2)))
+    err_motor = float(np.sqrt(np.mean((cm["torque_Nm"].to_numpy()[m] - load[m]) ** 2)))
+    assert err < 0.05 * RIPPLE["amplitude_Nm"]
+    assert err_motor > 10 * err
+
+
+def test_load_torque_regression_traces_a_ripple_the_speed_loop_filters(lab, soft):
+    """The engagement-locked ripple traced from the load torque has its planted amplitude
+    (5 %) and phase (0.1 rad); traced from the motor torque, the same run gives an
+    amplitude or a phase off by more than those tolerances (what the load torque is for)."""
+    cfg, res = soft
+    case = _case(cfg, {"engagement_periodic_torque": RIPPLE})
+    name = "engagement_periodic_torque"
+    fixed = {"harmonic_per_rev": 4.0}
+    g = initial_guess(case, res, lab, name, fixed, load_torque=True)
+    assert g is not None
+    assert g[f"{name}.amplitude_Nm"] == pytest.approx(RIPPLE["amplitude_Nm"], rel=0.05)
+    assert math.remainder(g[f"{name}.phase_rad"] - RIPPLE["phase_rad"], 2 * math.pi) == pytest.approx(0.0, abs=0.1)
+    g0 = initial_guess(case, res, lab, name, fixed)
+    assert g0 is not None
+    amp_off = abs(g0[f"{name}.amplitude_Nm"] / RIPPLE["amplitude_Nm"] - 1.0) > 0.05
+    phase_off = abs(math.remainder(g0[f"{name}.phase_rad"] - RIPPLE["phase_rad"], 2 * math.pi)) > 0.1
+    assert amp_off or phase_off

@@ -14,8 +14,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
 2. **Screening** (each round): every candidate effect not yet in the model (with its
    ``requires`` when the model lacks them) is fitted on all the tests together with the
    model's effects, warm started from the model's optimum (the candidate's parameters
-   traced from the residuals, :meth:`_Search.traced_point`, and at three points of their
-   range, then a Sobol stage and Nelder-Mead, and last the model's optimum with the new
+   traced from the residuals, :meth:`_Search.traced_point`, there also at slowing torques
+   of :data:`SLOWING_LINE` times the model's, and at three points of their range, then a Sobol stage and Nelder-Mead, and last the model's optimum with the new
    effect off, :func:`_off_point`, so that a candidate is never scored worse than the
    model it extends). Its score is the BIC over all tests:
    Delta BIC = (V_cand - V_model) / kappa + p ln(5 n), V the joint -2 log posterior at the
@@ -130,7 +130,11 @@ LOSS_VERSION = "fit3+vert+spin"
 #: search (first, it was the Nelder-Mead's start wherever the other start points scored
 #: worse, and the search stayed by it: on ``../shared/campaigns/viscous`` b = 0.0004
 #: against 0.0039 without it)
-SEARCH_VERSION = "+off-last"
+SEARCH_VERSION = "+off-last+load-traced+slowing-line"
+#: the traced start point is also tried at these multiples of its slowing torque
+#: (:meth:`_Search.traced_point`; on ``../shared/campaigns/ripple`` the engagement-locked
+#: ripple lowered the loss only with the slowing torque moved with it, from 0.76 to 0.68 Nm)
+SLOWING_LINE = (0.9, 1.1)
 #: trials added to a candidate's budget for that point
 OFF_TRIALS = 1
 #: what ``--tester-prior`` adds to the loss's version (its studies are other studies)
@@ -275,7 +279,7 @@ class _Search:
         d = _n_effect_dims(space)
         if fold and d == 0:
             return self.trials if self.trials is not None else FOLD_BASE
-        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + OFF_TRIALS + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
+        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + OFF_TRIALS + len(SLOWING_LINE) + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
         return (base + TRIALS_PER_DIM * d) * (FOLD_BUDGET_FACTOR if fold else 1)
 
     def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple], tester: bool = False) -> list[dict[str, float]]:
@@ -304,7 +308,8 @@ class _Search:
         def traced(fixed: Mapping[str, float]) -> list[dict[str, float]]:
             out = []
             for c, r in ok:
-                g = initial_guess(c, r, self.lab, name, fixed, alpha_fixed=self.mean_prior[0] if tester and self.mean_prior else None)
+                g = initial_guess(c, r, self.lab, name, fixed, alpha_fixed=self.mean_prior[0] if tester and self.mean_prior else None,
+                                  load_torque=True)
                 if g:
                     out.append(g)
             return out
@@ -342,7 +347,13 @@ class _Search:
                 out[key] = float(np.clip(v, float(space[key][0]), float(space[key][1])))
         for key in space:
             out.setdefault(key, _warm_points(full.shared, space)[0][key])
-        return [out]
+        if tester or "slowing_torque_Nm" not in space:
+            return [out]
+        # the traced effect changes the motor torque the slowing trigger sees (a ripple's
+        # crest, a friction's offset), so the model's slowing torque no longer fires where
+        # the traces slow down: the same point at slowing torques either side of it
+        lo, hi = float(space["slowing_torque_Nm"][0]), float(space["slowing_torque_Nm"][1])
+        return [out] + [{**out, "slowing_torque_Nm": float(np.clip(out["slowing_torque_Nm"] * f, lo, hi))} for f in SLOWING_LINE]
 
     def nominal_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple]) -> list[dict[str, float]]:
         """The second traced start point (``traced_point(tester=True)``), with ``--tester-prior`` only."""

@@ -104,8 +104,30 @@ def axial_force_estimate(case: Case, res: SimResult, lab: Lab) -> tuple[np.ndarr
     return f, win
 
 
+def load_torque_estimate(ref: Case, res: SimResult) -> np.ndarray:
+    """The resistant torque on the spindle as the measured trace shows it [Nm]: the drive's
+    torque estimate minus the inertia torque, T_load = T_meas - J d^2 theta / dt^2, with J
+    the current model's spindle inertia (rotor plus head, times its ``inertia_scale``) and
+    theta the drive's angle counter (second derivative by a Savitzky-Golay filter, 9
+    samples, cubic; the counter carries no speed-sensor disturbance). Below the speed
+    loop's bandwidth the two are equal; above it (a torque ripple at a few times the
+    rotation frequency) the motor torque shows the load attenuated and delayed, and the
+    load torque does not."""
+    from scipy.signal import savgol_filter
+
+    cm, _ = ref.measured
+    t = cm["t_s"].to_numpy()
+    th = np.radians(cm["wrap_deg"].to_numpy())
+    rot = res.config.machine.rotational
+    j = (rot.motor.rotor_inertia_kgm2 + rot.mechanics.head_inertia_kgm2) * float(res.config.effects.get("inertia_scale", {}).get("scale", 1.0))
+    if len(t) < 9:
+        return cm["torque_Nm"].to_numpy()
+    acc = savgol_filter(th, 9, 3, deriv=2, delta=float(np.median(np.diff(t))))
+    return cm["torque_Nm"].to_numpy() - j * acc
+
+
 def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping[str, float],
-                  alpha_fixed: float | None = None) -> dict[str, float] | None:
+                  alpha_fixed: float | None = None, load_torque: bool = False) -> dict[str, float] | None:
     """A start point for ``name`` traced from the residuals of the current model on the
     reference test, by linear least squares on measured signals (``None`` where the effect
     has no linear signature). The measured torque while the head turns steadily (contact to
@@ -127,7 +149,13 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
 
     ``alpha_fixed``: alpha is not regressed but held at this value (the campaign
     diagnose's second start point: the cap as the tester curves say, every torque beyond
-    alpha f the effect's), on the detector's own engagement angle."""
+    alpha f the effect's), on the detector's own engagement angle.
+
+    ``load_torque``: regress the load torque the trace shows (:func:`load_torque_estimate`)
+    rather than the drive's torque estimate (the campaign diagnose: the speed loop passes
+    a ripple at a few times the rotation frequency on to the motor torque attenuated and
+    delayed, so the motor torque's regression traces it too small and at the wrong
+    phase)."""
     feats, _ = _features(ref, lab)
     cm, em = ref.measured
     t = cm["t_s"].to_numpy()
@@ -148,7 +176,7 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
         f_sim = np.where(ts >= res.summary["t_contact_s"], characteristic_for_lab(lab).evaluate(res.si("wrap_angle_rad") - theta_eng), 0.0)
         extra = res.si("load_torque_Nm") - res.config.cap.alpha * f_sim - np.where(ts < res.summary["t_slowing_s"], t_nl, 0.0)
         other = other + np.interp(t, ts, np.where(res.si("head_speed_rad_s") > 0.5, extra, 0.0))
-    y = cm["torque_Nm"].to_numpy() - other
+    y = (load_torque_estimate(ref, res) if load_torque else cm["torque_Nm"].to_numpy()) - other
     f = feats["f_theta"].to_numpy()
     engaged = th >= math.radians(ref.config.cap.engagement_angle_deg)
     out: dict[str, float] = {}
