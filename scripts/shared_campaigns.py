@@ -23,7 +23,9 @@ from pathlib import Path
 TRUTH_MAP: dict[str, tuple[tuple[str, ...], str, float]] = {
     "coulomb_extra": (("coulomb_friction", "engaged_friction"), "torque_Nm", 1.0),
     "visc_cap": (("engaged_viscous_friction", "viscous_friction"), "b_Nms_per_rad", 1.0),
-    "ripple_amp": (("engagement_periodic_torque", "angle_periodic_torque"), "amplitude_Nm", 1.0),
+    # "peak of a torque periodic in the wrap angle": the crest of m + A sin(...), the mean
+    # part plus the amplitude (the angle-locked form has no mean part)
+    "ripple_amp": (("engagement_periodic_torque", "angle_periodic_torque"), "amplitude_Nm+mean_Nm", 1.0),
     "ripple_n": (("engagement_periodic_torque", "angle_periodic_torque"), "harmonic_per_rev", 1.0),
     "topload_mu_r": (("top_load_friction",), "mu_r_m", 1.0),
     "topload_F0": (("axial_load", "top_load_friction"), "preload_N", 1.0),
@@ -57,6 +59,16 @@ def _pearson(a: list[float], b: list[float]) -> float:
     return sum((x - ma) * (y - mb) for x, y in zip(a, b, strict=True)) / (sa * sb) if sa > 0 and sb > 0 else float("nan")
 
 
+def _fitted(eff: dict, effs: tuple[str, ...], param: str) -> float | None:
+    """The fitted value of ``param`` in the first of ``effs`` the model has; "a+b" is the
+    sum of the parameters of that effect (those it lacks count 0, the first it must have)."""
+    parts = param.split("+")
+    for e in effs:
+        if e in eff and parts[0] in eff[e]:
+            return sum(float(eff[e].get(q, 0.0)) for q in parts)
+    return None
+
+
 def rows(camp: Path, rep: dict) -> list[str]:
     truth = json.loads((camp / "truth.json").read_text())
     planted = truth.get("planted") or {}
@@ -70,7 +82,7 @@ def rows(camp: Path, rep: dict) -> list[str]:
     for key, val in planted.items():
         effs, param, factor = TRUTH_MAP.get(key, ((), "", 1.0))
         want = float(val) * factor
-        got = next((eff[e][param] for e in effs if e in eff and param in eff[e]), None)
+        got = _fitted(eff, effs, param)
         if got is None:
             out.append(f"| {camp.name} | {key} = {val} | {named} | not fitted | | missed |")
             continue

@@ -113,6 +113,33 @@ def test_warm_points_put_new_parameters_inside_their_range() -> None:
     assert all(p["slowing_torque_Nm"] == 0.6 and p["engagement_offset_deg"] == 3.0 for p in pts)
 
 
+def test_rescore_takes_each_candidate_against_the_best_model_point_known() -> None:
+    """Two candidates whose searches, with their effect taken out, score the model at 990
+    and 1010 against its own fit's 1000: both are scored against 990, so the first one's
+    10 (its search moved the model's parameters) is not counted as its effect's. Where no
+    such point beats the model's fit, the Delta BIC stays as it was."""
+    from capper_tune.identify.screening import rescore
+
+    kappa, n_obs = 2.0, 100
+    def cand(name: str, value: float) -> tuple[float, list[str], SimpleNamespace, dict]:
+        p = len(camp.space_for([name])) - len(camp.SHARED_PARAMS)
+        d = (value - 1000.0) / kappa + p * math.log(n_obs)
+        return (d, [name], SimpleNamespace(profile=SimpleNamespace(value=value), name=name), {"delta_bic": d})
+
+    scr = [cand("coulomb_friction", 970.0), cand("axial_load", 960.0)]
+    without = {"coulomb_friction": 990.0, "axial_load": 1010.0}
+    ref = rescore(scr, 1000.0, kappa, n_obs, lambda fo: without[fo.name])
+    assert ref == 990.0
+    assert scr[0][0] == pytest.approx((970.0 - 990.0) / kappa + 1 * math.log(n_obs))
+    assert scr[1][0] == pytest.approx((960.0 - 990.0) / kappa + 2 * math.log(n_obs))
+    assert all(row["delta_bic"] == d for d, _g, _f, row in scr)
+    assert [row["model_value_without"] for *_, row in scr] == [990.0, 1010.0]
+    scr2 = [cand("coulomb_friction", 970.0)]
+    before = scr2[0][0]
+    assert rescore(scr2, 1000.0, kappa, n_obs, lambda fo: 1005.0) == 1000.0
+    assert scr2[0][0] == before
+
+
 def test_off_point_is_the_model_with_the_new_effect_off() -> None:
     sp = camp.space_for(["axial_load", "top_load_friction", "slowing_latency", "torque_constant_scale"])
     best = {"slowing_torque_Nm": 0.6, "engagement_offset_deg": 3.0, "axial_load.stiffness_N_per_m": 2e4, "axial_load.preload_N": 50.0}

@@ -54,6 +54,7 @@ the tests.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -96,6 +97,10 @@ from capper_tune.identify.campaign_run import (
 )
 from capper_tune.identify.cases import Case, fit_loss
 from capper_tune.identify.jackknife import Jackknife
+from capper_tune.identify.screening import n_effect_dims as _n_effect_dims
+from capper_tune.identify.screening import off_point as _off_point
+from capper_tune.identify.screening import rescore
+from capper_tune.identify.screening import warm_points as _warm_points
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import Lab, load_lab
 from capper_tune.paths import check_output, check_study_name, write_text
@@ -169,10 +174,6 @@ def _dmetrics(case: Case, r: Any) -> dict[str, float]:
     return m
 
 
-def _n_effect_dims(space: Mapping[str, Any]) -> int:
-    return sum(1 for k in space if "." in k)
-
-
 def _changes(params: Mapping[str, float], alpha: float) -> dict[str, Any]:
     base, eff = split_params(params)
     return {**base, "effects": eff, "alpha": float(alpha)}
@@ -193,37 +194,6 @@ def _requires(name: str) -> tuple[str, ...]:
     from capper_tune.twin.effects import EFFECTS
 
     return tuple(getattr(EFFECTS[name], "requires", ()) or ())
-
-
-def _off_point(best: Mapping[str, float], space: Mapping[str, tuple]) -> list[dict[str, float]]:
-    """The model's optimum with the new parameters where their effect does nothing (each
-    parameter's ``off``, clipped into its range): the model the candidate extends, so that
-    a candidate's optimum is never worse than the model's (its Delta BIC at most
-    p ln(5 n)) where ``off`` is inside the range, and close to it where it is not."""
-    from capper_tune.twin.effects import EFFECTS
-
-    p = dict(best)
-    for k, v in space.items():
-        if k not in best and "." in k:
-            e, name = k.split(".", 1)
-            off = next(q.off for q in EFFECTS[e].params if q.name == name)
-            p[k] = float(np.clip(off, float(v[0]), float(v[1])))
-    return [p] if len(p) > len(best) else []
-
-
-def _warm_points(best: Mapping[str, float], space: Mapping[str, tuple]) -> list[dict[str, float]]:
-    """The model's optimum with the new parameters at 10 %, 35 % and 65 % of their ranges
-    (on the log for log parameters)."""
-    out = []
-    for u in (0.1, 0.35, 0.65):
-        p = dict(best)
-        for k, v in space.items():
-            if k not in best:
-                lo, hi = float(v[0]), float(v[1])
-                lg = bool(v[2]) if len(v) > 2 else False
-                p[k] = math.exp(math.log(lo) + u * math.log(hi / lo)) if lg else lo + u * (hi - lo)
-        out.append(p)
-    return out
 
 
 def predict_with_draws(held: Sequence[Case], fo: FitOutcome, jk: Jackknife, space: Mapping[str, tuple], fidelity: str, n_draws: int,
@@ -481,6 +451,12 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
             screened.append((dbic, group, fo, row))
             history.append(row)
             log(f"round {rnd + 1}: {'+'.join(group)}: Delta BIC {dbic:+.2f}, params " + ", ".join(f"{k} = {v:.4g}" for k, v in row["params"].items()))
+        sp_m = space_for(model)
+        ref_value = rescore(screened, cur_value, kappa, s.n_obs,
+                            lambda fo, sp_m=sp_m, cen=centers: local_value(dataclasses.replace(fo, shared={k: fo.shared[k] for k in sp_m}), cen))
+        if ref_value < cur_value:
+            log(f"round {rnd + 1}: the model's value {cur_value:.4g} improved to {ref_value:.4g} by a candidate's search with its effect out; "
+                "Delta BIC against that point: " + ", ".join(f"{'+'.join(g)} {r['delta_bic']:+.2f}" for _d, g, _f, r in screened))
         screened.sort(key=lambda x: x[0])
         accepted = None
         for _dbic, group, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
