@@ -140,6 +140,43 @@ def test_rescore_takes_each_candidate_against_the_best_model_point_known() -> No
     assert scr2[0][0] == before
 
 
+def test_a_fold_whose_search_failed_takes_the_better_point_for_the_jackknife(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Three folds of a one-parameter candidate (coulomb_friction): on every fold's own
+    objective, V(T_c) = 100 (T_c - 0.08)^2 / 0.01^2 (a fake of the profile). Folds 1 and
+    3 found 0.080 and 0.081; fold 2 stopped at 0.02 (V = 3600 against 0 at fold 1's
+    optimum: a search failure). Fold 2's jackknife estimate becomes fold 1's optimum, its
+    own optimum stays; folds 1 and 3 (1.0 apart, within the margin of 2 ln(5 n)) keep
+    theirs, and the jackknife's spread is the data's."""
+    from capper_tune.identify.jackknife import Jackknife
+
+    class FakeFit:
+        def __init__(self, cases, *a, **k) -> None:
+            pass
+
+        def profile(self, shared):
+            return SimpleNamespace(value=100.0 * (shared["coulomb_friction.torque_Nm"] - 0.08) ** 2 / 0.01**2)
+
+    monkeypatch.setattr(camp, "CampaignFit", FakeFit)
+    cases = [SimpleNamespace(test=t) for t in range(1, 7)]
+    s = SimpleNamespace(cases=cases, fold_of={c.test: (c.test - 1) % 3 for c in cases}, prior_cv=0.1, fidelity="averaged",
+                        mean_prior=None, n_obs=30, log=lambda *a: None)
+    tc = [0.080, 0.02, 0.081]
+    fits = [camp.FitOutcome({"slowing_torque_Nm": 0.6, "engagement_offset_deg": 0.0, "coulomb_friction.torque_Nm": v}, None, None, {}, [], [])
+            for v in tc]  # type: ignore[arg-type]
+    per_fold: list[dict] = [{} for _ in fits]
+    cd._Search._mend_failed_folds(s, fits, per_fold, ["coulomb_friction"], {c.test: 1.0 for c in cases})  # type: ignore[arg-type]
+    assert fits[1].shared["coulomb_friction.torque_Nm"] == 0.02
+    assert fits[1].jackknife_shared is not None and fits[1].jackknife_shared["coulomb_friction.torque_Nm"] == 0.080
+    assert per_fold[1]["jackknife_point"]["fold"] == 1
+    assert fits[0].jackknife_shared is None and fits[2].jackknife_shared is None
+    assert "jackknife_point" not in per_fold[0] and "jackknife_point" not in per_fold[2]
+    sp = camp.space_for(["coulomb_friction"])
+    jk = Jackknife.of(fits[0], fits, sp)
+    j = jk.names.index("coulomb_friction.torque_Nm")
+    th = np.array([0.080, 0.080, 0.081])
+    assert jk.cov[j, j] == pytest.approx(2 / 3 * np.sum((th - th.mean()) ** 2))
+
+
 def test_off_point_is_the_model_with_the_new_effect_off() -> None:
     sp = camp.space_for(["axial_load", "top_load_friction", "slowing_latency", "torque_constant_scale"])
     best = {"slowing_torque_Nm": 0.6, "engagement_offset_deg": 3.0, "axial_load.stiffness_N_per_m": 2e4, "axial_load.preload_N": 50.0}

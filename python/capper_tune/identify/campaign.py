@@ -477,6 +477,10 @@ class FitOutcome:
     settings: dict[str, float]
     cases: list[Case]
     trials: list[tuple[dict[str, float], float]]
+    #: the fold's jackknife estimate where it is not ``shared`` (a search failure: another
+    #: fold's optimum scores better on this fold's own objective, see
+    #: :meth:`capper_tune.identify.campaign_diagnose._Search.cv`)
+    jackknife_shared: dict[str, float] | None = None
 
 
 def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: float, storage: str | None, study_name: str,

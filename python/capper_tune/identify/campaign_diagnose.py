@@ -140,6 +140,9 @@ SEARCH_VERSION = "+off-last+load-traced+slowing-line"
 #: (:meth:`_Search.traced_point`; on ``../shared/campaigns/ripple`` the engagement-locked
 #: ripple lowered the loss only with the slowing torque moved with it, from 0.76 to 0.68 Nm)
 SLOWING_LINE = (0.9, 1.1)
+#: a fold's search failed where another fold's optimum beats its own on its own objective
+#: by more than this many times ln(5 n) per new parameter (:meth:`_Search._mend_failed_folds`)
+FOLD_FAILURE_MARGIN = 1.0
 #: trials added to a candidate's budget for that point
 OFF_TRIALS = 1
 #: what ``--tester-prior`` adds to the loss's version (its studies are other studies)
@@ -377,7 +380,37 @@ class _Search:
             per_fold.append({"fold": k + 1, "held_out": [c.test for c in held], **fo.shared, "alpha_mean": fo.profile.mean,
                              "alpha_sd": fo.profile.sd})
             fits.append(fo)
+        if prev is not None and group:
+            self._mend_failed_folds(fits, per_fold, group, alpha_of)
         return pred, per_fold, fits
+
+    def _mend_failed_folds(self, fits: list[FitOutcome], per_fold: list[dict[str, Any]], group: Sequence[str], alpha_of: Mapping[int, float]) -> None:
+        """The jackknife's estimate of a fold whose search failed.
+
+        Each fold's optimum is evaluated on every other fold's own objective. Where another
+        fold's optimum scores better on fold k's objective than fold k's own optimum by more
+        than :data:`FOLD_FAILURE_MARGIN` times ln(5 n) per new parameter (at least two), fold
+        k's search stopped in a worse basin: its optimum is not its objective's, and the
+        spread it adds is the search's, not the data's. The jackknife then takes the best
+        of those optima as fold k's estimate (``jackknife_shared``); its held-out
+        predictions keep its own optimum (the other folds have seen its tests).
+        Measured on ``../shared/campaigns/ripple`` (engagement-locked ripple): four folds
+        within -4.3 to +6.3 of each other's optima on their own objectives, fold 4 worse
+        by 31.9 to 37.4 (it stopped at 1.3 per rev where the others found 4)."""
+        from capper_tune.identify.campaign import CampaignFit
+
+        margin = FOLD_FAILURE_MARGIN * max(_n_effect_dims(space_for(group)), 2) * math.log(self.n_obs)
+        for k, fo in enumerate(fits):
+            train = [c for c in self.cases if self.fold_of[c.test] != k]
+            cf = CampaignFit(fo.cases, self.prior_cv, self.fidelity, centers=[alpha_of[c.test] for c in train], vert=True,
+                             mean_prior=self.mean_prior)
+            own = cf.profile(fo.shared).value
+            best_v, best_j = min((cf.profile(fits[j].shared).value, j) for j in range(len(fits)) if j != k)
+            if best_v < own - margin:
+                fits[k] = dataclasses.replace(fo, jackknife_shared=dict(fits[best_j].shared))
+                per_fold[k]["jackknife_point"] = {"fold": best_j + 1, "own_value": own, "value": best_v}
+                self.log(f"  fold {k + 1}: fold {best_j + 1}'s optimum scores {best_v:.4g} on its objective against its own {own:.4g}: "
+                         "a search failure; the jackknife takes that point")
 
     def intervals(self, model: Sequence[str], full: FitOutcome, fits: Sequence[FitOutcome], pred: dict[int, dict[str, Any]]) -> Jackknife:
         """Add each held-out test's 90 % intervals to ``pred`` (module docstring, item 5)."""

@@ -37,7 +37,7 @@ class Jackknife:
             x = np.array([p[n] for n in names], dtype=np.float64)
             return np.where(logs, np.log(np.maximum(x, 1e-300)), x)
 
-        th = np.array([coords(f.shared) for f in folds])
+        th = np.array([coords(f.jackknife_shared if getattr(f, "jackknife_shared", None) else f.shared) for f in folds])
         k = len(folds)
         d = th - th.mean(axis=0)
         cov = (k - 1) / k * d.T @ d
