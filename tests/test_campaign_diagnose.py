@@ -77,6 +77,35 @@ def test_an_interval_that_reaches_its_bound_is_not_identifiable() -> None:
     assert iv["base.slowing_torque_Nm"]["identifiable"] is True
 
 
+def test_a_phase_is_an_angle_on_the_circle_for_the_jackknife() -> None:
+    """Fold phases of 3.10, -3.12, 3.12, -3.10 and 3.14 rad around a full fit's 3.13 are
+    0.08 rad apart on the circle, not 6.2: the interval is the circle's (width well under
+    pi, identifiable, though its centre sits by the range's end); linear, the same five
+    estimates would span the whole range. The draws stay on the circle, inside the range."""
+    from capper_tune.identify.jackknife import Jackknife
+
+    key = "engagement_periodic_torque.phase_rad"
+    base = {"slowing_torque_Nm": 0.6, "engagement_offset_deg": 0.0}
+    sp = camp.space_for(["engagement_periodic_torque"])
+    others = {"engagement_periodic_torque.amplitude_Nm": 0.08, "engagement_periodic_torque.harmonic_per_rev": 4.0,
+              "engagement_periodic_torque.mean_Nm": 0.07}
+    full = _fo(**base, **others, **{key: 3.13})
+    phases = [3.10, -3.12, 3.12, -3.10, 3.14]
+    folds = [_fo(**base, **others, **{key: p}) for p in phases]
+    jk = Jackknife.of(full, folds, sp)  # type: ignore[arg-type]
+    iv = jk.intervals(sp)[key]
+    unwrapped = np.array([3.10, 2 * math.pi - 3.12, 3.12, 2 * math.pi - 3.10, 3.14])
+    sd = math.sqrt(4 / 5 * np.sum((unwrapped - unwrapped.mean()) ** 2))
+    q = float(student.ppf(0.975, 4))
+    assert iv["lo95"] == pytest.approx(3.13 - q * sd) and iv["hi95"] == pytest.approx(3.13 + q * sd)
+    assert iv["identifiable"]
+    draws = jk.draw(full.shared, sp, 500, np.random.default_rng(0))
+    ph = np.array([d[key] for d in draws])
+    assert ph.min() >= sp[key][0] and ph.max() <= sp[key][1]
+    assert (ph < 0).any() and (ph > 3.0).any()  # both ends of the range: round the circle
+    assert abs(np.angle(np.mean(np.exp(1j * ph))) - 3.13) < 0.05
+
+
 def test_jackknife_draws_have_its_moments_and_stay_in_bounds() -> None:
     jk = cd.Jackknife.of(_fo(**FULL), _folds(ROWS), SPACE)
     rng = np.random.default_rng(0)

@@ -24,7 +24,9 @@ class ParamSpec:
     ``core`` is the Rust parameter name; ``low``/``high`` the search range; ``off`` the
     value at which the effect does nothing; ``log`` whether to search on a log scale;
     ``searched`` whether ``diagnose`` fits it (a parameter that is not stays at its
-    configured value, "off" by default, and can still be set in a config).
+    configured value, "off" by default, and can still be set in a config); ``circular``
+    whether it is an angle whose range is the whole circle (``low`` and ``high`` are one
+    point: an estimate near them is not at a bound).
     """
 
     name: str
@@ -35,6 +37,7 @@ class ParamSpec:
     unit: str
     log: bool = False
     searched: bool = True
+    circular: bool = False
 
 
 @dataclass(frozen=True)
@@ -118,7 +121,7 @@ EFFECTS: dict[str, EffectSpec] = {
             (
                 ParamSpec("amplitude_Nm", "periodic_amp", 0.0, 0.3, 0.0, "Nm"),
                 ParamSpec("harmonic_per_rev", "periodic_harmonic", 1.0, 6.0, 1.0, "1/rev"),
-                ParamSpec("phase_rad", "periodic_phase", -3.14159, 3.14159, 0.0, "rad"),
+                ParamSpec("phase_rad", "periodic_phase", -3.14159, 3.14159, 0.0, "rad", circular=True),
             ),
         ),
         EffectSpec(
@@ -129,7 +132,7 @@ EFFECTS: dict[str, EffectSpec] = {
             (
                 ParamSpec("amplitude_Nm", "eng_periodic_amp", 0.0, 0.3, 0.0, "Nm"),
                 ParamSpec("harmonic_per_rev", "eng_periodic_harmonic", 1.0, 6.0, 1.0, "1/rev"),
-                ParamSpec("phase_rad", "eng_periodic_phase", -3.14159, 3.14159, 0.0, "rad"),
+                ParamSpec("phase_rad", "eng_periodic_phase", -3.14159, 3.14159, 0.0, "rad", circular=True),
                 ParamSpec("mean_Nm", "eng_periodic_mean", 0.0, 0.3, 0.0, "Nm"),
             ),
         ),
