@@ -175,7 +175,8 @@ def test_a_fold_whose_search_failed_takes_the_better_point_for_the_jackknife(mon
     3 found 0.080 and 0.081; fold 2 stopped at 0.02 (V = 3600 against 0 at fold 1's
     optimum: a search failure). Fold 2's jackknife estimate becomes fold 1's optimum, its
     own optimum stays; folds 1 and 3 (1.0 apart, within the margin of 2 ln(5 n)) keep
-    theirs, and the jackknife's spread is the data's."""
+    theirs, and the jackknife's spread is the data's. At a dispersion of 1000 the margin
+    is 1000 times wider and nothing is mended; nor where two folds of three lose."""
     from capper_tune.identify.jackknife import Jackknife
 
     class FakeFit:
@@ -204,6 +205,17 @@ def test_a_fold_whose_search_failed_takes_the_better_point_for_the_jackknife(mon
     j = jk.names.index("coulomb_friction.torque_Nm")
     th = np.array([0.080, 0.080, 0.081])
     assert jk.cov[j, j] == pytest.approx(2 / 3 * np.sum((th - th.mean()) ** 2))
+
+    def run(tcs: list[float], kappa: float = 1.0) -> list:
+        fs = [camp.FitOutcome({"slowing_torque_Nm": 0.6, "engagement_offset_deg": 0.0, "coulomb_friction.torque_Nm": v}, None, None, {}, [], [])
+              for v in tcs]  # type: ignore[arg-type]
+        cd._Search._mend_failed_folds(s, fs, [{} for _ in fs], ["coulomb_friction"], {c.test: 1.0 for c in cases}, kappa)  # type: ignore[arg-type]
+        return [f.jackknife_shared for f in fs]
+
+    # the margin scales with the model's dispersion: at kappa 1000 a gap of 3600 is noise
+    assert run(tc, kappa=1000.0) == [None, None, None]
+    # two folds of three lose to fold 1: not a minority, every fold keeps its own optimum
+    assert run([0.080, 0.02, 0.03]) == [None, None, None]
 
 
 def test_off_point_is_the_model_with_the_new_effect_off() -> None:

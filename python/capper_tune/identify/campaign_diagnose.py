@@ -343,8 +343,8 @@ class _Search:
                             progress=self.progress, desc=f"fit {'+'.join(model) or 'base'}", space=space, warm=warm, centers=centers,
                             explore=4 if warm else None, kind="diagnose-tests", vert=True, mean_prior=self.mean_prior, last=last)
 
-    def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None, group: Sequence[str] = ()
-           ) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
+    def cv(self, model: Sequence[str], full: FitOutcome, prev: Sequence[FitOutcome] | None = None, group: Sequence[str] = (),
+           kappa: float = 1.0) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome]]:
         """K-fold predictions of ``model`` at each fold's alpha_mean; also the per-fold rows
         and the fold fits.
 
@@ -381,25 +381,32 @@ class _Search:
                              "alpha_sd": fo.profile.sd})
             fits.append(fo)
         if prev is not None and group:
-            self._mend_failed_folds(fits, per_fold, group, alpha_of)
+            self._mend_failed_folds(fits, per_fold, group, alpha_of, kappa)
         return pred, per_fold, fits
 
-    def _mend_failed_folds(self, fits: list[FitOutcome], per_fold: list[dict[str, Any]], group: Sequence[str], alpha_of: Mapping[int, float]) -> None:
+    def _mend_failed_folds(self, fits: list[FitOutcome], per_fold: list[dict[str, Any]], group: Sequence[str], alpha_of: Mapping[int, float],
+                           kappa: float = 1.0) -> None:
         """The jackknife's estimate of a fold whose search failed.
 
         Each fold's optimum is evaluated on every other fold's own objective. Where another
         fold's optimum scores better on fold k's objective than fold k's own optimum by more
-        than :data:`FOLD_FAILURE_MARGIN` times ln(5 n) per new parameter (at least two), fold
+        than the model's dispersion ``kappa`` times :data:`FOLD_FAILURE_MARGIN` ln(5 n) per
+        new parameter (at least two: what the screening would count as evidence), fold
         k's search stopped in a worse basin: its optimum is not its objective's, and the
         spread it adds is the search's, not the data's. The jackknife then takes the best
         of those optima as fold k's estimate (``jackknife_shared``); its held-out
-        predictions keep its own optimum (the other folds have seen its tests).
+        predictions keep its own optimum (the other folds have seen its tests). Only a
+        minority of the folds is mended, each from a fold that is not itself mended: where
+        most folds lose to one, the search disagrees with itself everywhere, and the
+        folds' spread stands (on ``../shared/campaigns/viscous`` four folds of five lost to
+        fold 2 by 2-15 % of their value: mended, the intervals had zero width).
         Measured on ``../shared/campaigns/ripple`` (engagement-locked ripple): four folds
         within -4.3 to +6.3 of each other's optima on their own objectives, fold 4 worse
         by 31.9 to 37.4 (it stopped at 1.3 per rev where the others found 4)."""
         from capper_tune.identify.campaign import CampaignFit
 
-        margin = FOLD_FAILURE_MARGIN * max(_n_effect_dims(space_for(group)), 2) * math.log(self.n_obs)
+        margin = kappa * FOLD_FAILURE_MARGIN * max(_n_effect_dims(space_for(group)), 2) * math.log(self.n_obs)
+        failed: dict[int, tuple[float, int, float]] = {}
         for k, fo in enumerate(fits):
             train = [c for c in self.cases if self.fold_of[c.test] != k]
             cf = CampaignFit(fo.cases, self.prior_cv, self.fidelity, centers=[alpha_of[c.test] for c in train], vert=True,
@@ -407,10 +414,17 @@ class _Search:
             own = cf.profile(fo.shared).value
             best_v, best_j = min((cf.profile(fits[j].shared).value, j) for j in range(len(fits)) if j != k)
             if best_v < own - margin:
-                fits[k] = dataclasses.replace(fo, jackknife_shared=dict(fits[best_j].shared))
-                per_fold[k]["jackknife_point"] = {"fold": best_j + 1, "own_value": own, "value": best_v}
-                self.log(f"  fold {k + 1}: fold {best_j + 1}'s optimum scores {best_v:.4g} on its objective against its own {own:.4g}: "
-                         "a search failure; the jackknife takes that point")
+                failed[k] = (best_v, best_j, own)
+        if not failed or 2 * len(failed) >= len(fits) or any(j in failed for _v, j, _o in failed.values()):
+            if failed:
+                self.log(f"  folds {', '.join(str(k + 1) for k in sorted(failed))} lose to another fold's optimum on their own objectives "
+                         f"by more than {margin:.3g}: not a minority, the jackknife keeps each fold's own optimum")
+            return
+        for k, (best_v, best_j, own) in failed.items():
+            fits[k] = dataclasses.replace(fits[k], jackknife_shared=dict(fits[best_j].shared))
+            per_fold[k]["jackknife_point"] = {"fold": best_j + 1, "own_value": own, "value": best_v}
+            self.log(f"  fold {k + 1}: fold {best_j + 1}'s optimum scores {best_v:.4g} on its objective against its own {own:.4g}: "
+                     "a search failure; the jackknife takes that point")
 
     def intervals(self, model: Sequence[str], full: FitOutcome, fits: Sequence[FitOutcome], pred: dict[int, dict[str, Any]]) -> Jackknife:
         """Add each held-out test's 90 % intervals to ``pred`` (module docstring, item 5)."""
@@ -494,7 +508,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         accepted = None
         for _dbic, group, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
             c = group[-1]
-            p_c, f_c, fits_c = s.cv(model + group, fo, prev=fits, group=group)
+            p_c, f_c, fits_c = s.cv(model + group, fo, prev=fits, group=group, kappa=kappa)
             h = s.heldout(p_c)
             unc = Jackknife.of(fo, fits_c, space_for(model + group)).intervals(space_for(model + group))
             row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.split(".", 1)[0] in group)
