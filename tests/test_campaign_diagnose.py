@@ -367,8 +367,8 @@ def test_free_spin_term_sees_a_friction_whenever_turning() -> None:
 
 def test_tester_prior_is_off_by_default_and_on_with_its_flag() -> None:
     """Without ``--tester-prior`` the search has no prior on the mean, no nominal start point
-    and the default budget (the off point's trial and the traced point's slowing-torque line
-    on top of the trials of before); with it, the prior N(1, (cv/sqrt(n))^2)
+    and the default budget (the off point's trial and the traced point's slowing-torque line, its
+    multiples and the recipe's, on top of the trials of before); with it, the prior N(1, (cv/sqrt(n))^2)
     of the bundled lab's five tester curves and two more trials per candidate."""
     from capper_tune.io.campaign import load_lab
 
@@ -377,7 +377,7 @@ def test_tester_prior_is_off_by_default_and_on_with_its_flag() -> None:
     off = cd._Search(lab, cases, 3, cv, None, "t", 0, "averaged", False, None, print)
     on = cd._Search(lab, cases, 3, cv, None, "t", 0, "averaged", False, None, print, tester_prior=True)
     sp = camp.space_for(["coulomb_friction"])
-    assert off.mean_prior is None and off._budget(sp) == cd.TRIALS_BASE + cd.OFF_TRIALS + len(cd.SLOWING_LINE) + cd.TRIALS_PER_DIM
+    assert off.mean_prior is None and off._budget(sp) == cd.TRIALS_BASE + cd.OFF_TRIALS + cd.SLOWING_TRIALS + cd.TRIALS_PER_DIM
     assert on.mean_prior == pytest.approx((1.0, cv / 5**0.5))
     assert on._budget(sp) == off._budget(sp) + cd.TESTER_PRIOR_TRIALS
     assert on.key != off.key

@@ -15,7 +15,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    ``requires`` when the model lacks them) is fitted on all the tests together with the
    model's effects, warm started from the model's optimum (the candidate's parameters
    traced from the residuals, :meth:`_Search.traced_point`, there also at slowing torques
-   of :data:`SLOWING_LINE` times the model's, and at three points of their range, then a Sobol stage and Nelder-Mead, and last the model's optimum with the new
+   of :data:`SLOWING_LINE` times the model's and at the recipe's, and at three points of
+   their range, then a Sobol stage and Nelder-Mead, and last the model's optimum with the new
    effect off, :func:`_off_point`, so that a candidate is never scored worse than the
    model it extends). Its score is the BIC over all tests:
    Delta BIC = (V_cand - V_model) / kappa + p ln(5 n), V the joint -2 log posterior at the
@@ -135,11 +136,15 @@ LOSS_VERSION = "fit3+vert+spin"
 #: search (first, it was the Nelder-Mead's start wherever the other start points scored
 #: worse, and the search stayed by it: on ``../shared/campaigns/viscous`` b = 0.0004
 #: against 0.0039 without it)
-SEARCH_VERSION = "+off-last+load-traced+slowing-line"
-#: the traced start point is also tried at these multiples of its slowing torque
-#: (:meth:`_Search.traced_point`; on ``../shared/campaigns/ripple`` the engagement-locked
-#: ripple lowered the loss only with the slowing torque moved with it, from 0.76 to 0.68 Nm)
+SEARCH_VERSION = "+off-last+load-traced+slowing-line+recipe"
+#: the traced start point is also tried at these multiples of its slowing torque, and at
+#: the recipe's (:meth:`_Search.traced_point`; on ``../shared/campaigns/ripple`` the
+#: engagement-locked ripple lowered the loss only with the slowing torque moved with it,
+#: from 0.76 to 0.68 Nm; on ``viscous`` the traced drag, 0.0083 Nm s/rad against a planted
+#: 0.008, scored 109,000 at the base model's 0.38 Nm and its multiples)
 SLOWING_LINE = (0.9, 1.1)
+#: trials of the traced point's slowing-torque line: its multiples and the recipe's
+SLOWING_TRIALS = len(SLOWING_LINE) + 1
 #: a fold's search failed where another fold's optimum beats its own on its own objective
 #: by more than this many times ln(5 n) per new parameter (:meth:`_Search._mend_failed_folds`)
 FOLD_FAILURE_MARGIN = 1.0
@@ -252,7 +257,7 @@ class _Search:
         d = _n_effect_dims(space)
         if fold and d == 0:
             return self.trials if self.trials is not None else FOLD_BASE
-        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + OFF_TRIALS + len(SLOWING_LINE) + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
+        base = self.trials if self.trials is not None else (BASE_TRIALS if d == 0 else TRIALS_BASE + OFF_TRIALS + SLOWING_TRIALS + (TESTER_PRIOR_TRIALS if self.mean_prior else 0))
         return (base + TRIALS_PER_DIM * d) * (FOLD_BUDGET_FACTOR if fold else 1)
 
     def traced_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple], tester: bool = False) -> list[dict[str, float]]:
@@ -324,9 +329,12 @@ class _Search:
             return [out]
         # the traced effect changes the motor torque the slowing trigger sees (a ripple's
         # crest, a friction's offset), so the model's slowing torque no longer fires where
-        # the traces slow down: the same point at slowing torques either side of it
+        # the traces slow down: the same point at slowing torques either side of it, and at
+        # the recipe's own (where the model's had moved far to stand in for the effect)
         lo, hi = float(space["slowing_torque_Nm"][0]), float(space["slowing_torque_Nm"][1])
-        return [out] + [{**out, "slowing_torque_Nm": float(np.clip(out["slowing_torque_Nm"] * f, lo, hi))} for f in SLOWING_LINE]
+        recipe = float(np.median([c.config.recipe.slowing_torque_Nm for c in full.cases]))
+        line = [out["slowing_torque_Nm"] * f for f in SLOWING_LINE] + [recipe]
+        return [out] + [{**out, "slowing_torque_Nm": float(np.clip(v, lo, hi))} for v in line]
 
     def nominal_point(self, full: FitOutcome, group: Sequence[str], space: Mapping[str, tuple]) -> list[dict[str, float]]:
         """The second traced start point (``traced_point(tester=True)``), with ``--tester-prior`` only."""
