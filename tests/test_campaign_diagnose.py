@@ -218,6 +218,31 @@ def test_a_fold_whose_search_failed_takes_the_better_point_for_the_jackknife(mon
     assert run([0.080, 0.02, 0.03]) == [None, None, None]
 
 
+def test_traced_point_comes_with_its_slowing_torque_line() -> None:
+    """The traced start point of a candidate (a dry friction on two bundled tests) and the
+    same point at SLOWING_LINE times the model's slowing torque and at the recipe's,
+    clipped into the range: four points that differ in the slowing torque only."""
+    from capper_tune.io.campaign import load_lab
+
+    lab = load_lab(LAB)
+    cases, _, cv = cd.campaign_cases(lab, [6, 16], progress=False, log=lambda *_: None, need=2, what="x")
+    s = cd._Search(lab, cases, 2, cv, None, "t", 0, "averaged", False, None, lambda *_: None)
+    shared = {"slowing_torque_Nm": 0.5, "engagement_offset_deg": 0.0}
+    full = SimpleNamespace(cases=camp._with_settings(cases, camp.campaign_settings(lab, cases)), shared=shared,
+                           profile=SimpleNamespace(alpha=np.array([1.0, 1.0])))
+    sp = camp.space_for(["coulomb_friction"])
+    pts = s.traced_point(full, ["coulomb_friction"], sp)  # type: ignore[arg-type]
+    recipe = float(np.median([c.config.recipe.slowing_torque_Nm for c in cases]))
+    assert [p["slowing_torque_Nm"] for p in pts] == pytest.approx([0.5, *(0.5 * f for f in cd.SLOWING_LINE), recipe])
+    assert len(pts) == 1 + cd.SLOWING_TRIALS
+    for p in pts[1:]:
+        assert {k: v for k, v in p.items() if k != "slowing_torque_Nm"} == {k: v for k, v in pts[0].items() if k != "slowing_torque_Nm"}
+    assert 0.0 < pts[0]["coulomb_friction.torque_Nm"] <= sp["coulomb_friction.torque_Nm"][1]
+    lo, hi = sp["slowing_torque_Nm"][:2]
+    full.shared = {"slowing_torque_Nm": hi, "engagement_offset_deg": 0.0}
+    assert max(p["slowing_torque_Nm"] for p in s.traced_point(full, ["coulomb_friction"], sp)) == hi  # type: ignore[arg-type]
+
+
 def test_off_point_is_the_model_with_the_new_effect_off() -> None:
     sp = camp.space_for(["axial_load", "top_load_friction", "slowing_latency", "torque_constant_scale"])
     best = {"slowing_torque_Nm": 0.6, "engagement_offset_deg": 3.0, "axial_load.stiffness_N_per_m": 2e4, "axial_load.preload_N": 50.0}
