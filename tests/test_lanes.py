@@ -1,8 +1,8 @@
 """Lockstep lanes in the core: a run's results depend only on the run.
 
 Mixed batches (runs that stop at different times, early ends, a drive switch-off, an
-engagement angle, an effect of the library and a speed disturbance that run alone, a run
-that fails its checks) must give, bit for bit, the same outputs and summaries with
+engagement angle, effects of the library in lanes of their own, a speed disturbance that
+runs alone, a run that fails its checks) must give, bit for bit, the same outputs and summaries with
 ``lanes=1`` (the scalar path), ``lanes=None`` (automatic), other thread counts and
 another grouping (the batch reversed). ``wall_time_s`` is a timing and is left out.
 """
@@ -62,6 +62,41 @@ def test_mixed_batch_is_bit_identical_in_any_lanes(run6: dict) -> None:
         assert auto == one, f"lanes=None, threads={threads}"
     back = [_key(r) for r in _core.simulate_batch(runs[::-1], "averaged", 1, True, _core.LANES)]
     assert back[::-1] == one, "another grouping"
+
+
+#: effect parameter sets of the library's forms (core names), one run each
+_EFFECTS = (
+    {"top_load_k": 3.0e4, "top_load_preload": 50.0},
+    {"top_load_k": 3.7e4, "top_load_preload": 60.0, "top_load_mu_r": 1.5e-3},
+    {"viscous_b": 8e-3},
+    {"coulomb_T": 0.08},
+    {"stribeck_T": 0.05, "stribeck_omega": 5.0},
+    {"periodic_amp": 0.15, "periodic_harmonic": 4.0, "periodic_phase": 0.4},
+    {"engaged_viscous_b": 8e-3},
+    {"eng_periodic_amp": 0.1, "eng_periodic_harmonic": 4.0, "eng_periodic_phase": -0.5, "eng_periodic_mean": 0.05},
+    {"kt_scale": 0.9},
+    {"inertia_scale": 1.3, "coulomb_T": 0.03},
+)
+
+
+def test_effects_in_lanes_are_bit_identical(run6: dict) -> None:
+    """Test 6 with each effect of the library (and the lab's speed-sensor disturbance on
+    half of them), at different alphas, beside a plain run: the same bits whatever the
+    lanes and threads; one chunk of eight effect runs runs in lockstep (its time loop
+    divided among them: one wall time for all); every effect changes its run."""
+    runs = [_with(run6, alpha=0.9 + 0.05 * i, **e) for i, e in enumerate(_EFFECTS)]
+    runs += [_with(r, speed_dist_amp=1.0, speed_dist_per_rev=2.0) for r in runs[::2]]
+    runs.insert(3, _with(run6))
+    one = [_key(r) for r in _core.simulate_batch(runs, "averaged", 1, True, 1)]
+    for threads in (1, 2):
+        auto = [_key(r) for r in _core.simulate_batch(runs, "averaged", threads, True, None)]
+        assert auto == one, f"lanes=None, threads={threads}"
+    chunk = [_with(run6, alpha=0.9 + 0.05 * i, **e) for i, e in enumerate(_EFFECTS[:_core.LANES])]
+    res = _core.simulate_batch(chunk, "averaged", 1, True, None)
+    assert len({r["summary"]["wall_time_s"] for r in res}) == 1, "one lockstep chunk"
+    plain = [_core.simulate_batch([_with(run6, alpha=0.9 + 0.05 * i)], "averaged", 1, True, 1)[0] for i in range(len(chunk))]
+    for e, r, p in zip(_EFFECTS, res, plain, strict=False):
+        assert not np.array_equal(r["data"], p["data"]), f"{e} changes the run"
 
 
 def test_switching_lanes_are_bit_identical(run6: dict) -> None:

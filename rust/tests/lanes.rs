@@ -236,7 +236,7 @@ fn assert_same(
 
 /// A mixed averaged batch: different slowing torques and alphas (different stop times),
 /// early ends at different times, a drive switch-off, engagement angles (the engagement
-/// path), an effect (which runs alone), speed disturbances (in time, alone in its key;
+/// path), an effect (the general path, in lanes of its own), speed disturbances (in time, alone in its key;
 /// per revolution, as the lab's, with early ends and a switch-off, in lockstep), a shorter
 /// run, a run that fails its checks and one that diverges.
 fn mixed_averaged() -> Vec<RunInputs> {
@@ -361,12 +361,12 @@ fn averaged_mixed_batch_is_bit_identical_in_any_lanes() {
 }
 
 /// The engaged-only effects (engaged viscous and dry friction, the engagement-locked
-/// periodic torque and its mean part) each send their run to the scalar path: in a batch
-/// beside plain and engagement-path runs of the same recipe they give the scalar
-/// results bit for bit, and each differs from the run without it (so a lanes kernel that
-/// ignored it would fail the comparison).
+/// periodic torque and its mean part) run on the general path: in a batch beside plain
+/// and engagement-path runs of the same recipe they give the scalar results bit for
+/// bit, and each differs from the run without it (so a lanes kernel that ignored it
+/// would fail the comparison).
 #[test]
-fn engaged_effects_run_alone_as_in_scalar() {
+fn engaged_effects_in_lanes_are_the_scalar_results() {
     let base: Vec<(&'static str, f64)> = vec![("dt", 5e-5), ("theta_eng", 0.3)];
     let mut runs = vec![inputs(params(&base)), inputs(params(&[("dt", 5e-5)]))];
     for (name, v) in [
@@ -394,6 +394,179 @@ fn engaged_effects_run_alone_as_in_scalar() {
         let got = simulate_batch_lanes(&runs, fid, Some(threads), None).unwrap();
         assert_same(&scalar, &got, &format!("threads={threads}"));
     }
+}
+
+/// Runs on the general path, each with a different effect of the library (the axial force
+/// through the head-cap compliance, with and without its friction; viscous, dry and
+/// Stribeck friction; the contact- and engagement-locked periodic torques; the engaged
+/// frictions; the torque-constant and inertia scales), at different alphas, some with the
+/// lab's per-revolution speed disturbance, a drive switch-off or an early end, beside
+/// plain runs: in lanes, on either kernel and at `T = f64`, each is the scalar run bit
+/// for bit; each effect changes its run; and eight of them run in one lockstep chunk
+/// (the chunk's time loop divided among its runs: one `wall_time_s` for all).
+fn fx_runs() -> Vec<RunInputs> {
+    let effects: [&[(&'static str, f64)]; 12] = [
+        &[("top_load_k", 3.0e4), ("top_load_preload", 50.0)],
+        &[
+            ("top_load_k", 2.0e4),
+            ("top_load_preload", 60.0),
+            ("top_load_mu_r", 1.5e-3),
+        ],
+        &[("viscous_b", 1.0e-3)],
+        &[("coulomb_T", 0.05)],
+        &[("stribeck_T", 0.05), ("stribeck_omega", 5.0)],
+        &[
+            ("periodic_amp", 0.03),
+            ("periodic_harmonic", 4.0),
+            ("periodic_phase", 0.3),
+        ],
+        &[("engaged_viscous_b", 2.0e-3), ("theta_eng", 0.3)],
+        &[("engaged_coulomb_T", 0.04), ("theta_eng", 0.2)],
+        &[
+            ("eng_periodic_amp", 0.03),
+            ("eng_periodic_harmonic", 4.0),
+            ("eng_periodic_phase", -0.5),
+            ("eng_periodic_mean", 0.02),
+            ("theta_eng", 0.25),
+        ],
+        &[("kt_scale", 0.9)],
+        &[
+            ("kt_scale", 1.05),
+            ("inertia_scale", 1.2),
+            ("coulomb_T", 0.02),
+        ],
+        &[
+            ("top_load_k", 3.0e4),
+            ("top_load_preload", 40.0),
+            ("viscous_b", 5.0e-4),
+        ],
+    ];
+    let mut runs = Vec::new();
+    for (i, fx) in effects.iter().enumerate() {
+        let x = i as f64;
+        let mut over: Vec<(&'static str, f64)> = vec![("dt", 5e-5), ("alpha", 0.8 + 0.05 * x)];
+        over.extend_from_slice(fx);
+        match i % 4 {
+            1 => over.push(("end_after_stop_s", 0.04)),
+            2 => over.push(("stall_release", 0.05)),
+            _ => {}
+        }
+        runs.push(inputs(params(&over)));
+        if i % 3 == 0 {
+            // the lab's per-revolution disturbance: a key of its own
+            over.extend_from_slice(&[("speed_dist_amp", 1.0), ("speed_dist_per_rev", 2.0)]);
+            runs.push(inputs(params(&over)));
+        }
+    }
+    runs.insert(2, inputs(params(&[("dt", 5e-5)])));
+    runs.push(inputs(params(&[("dt", 5e-5), ("theta_eng", 0.3)])));
+    runs
+}
+
+#[test]
+fn effects_in_lanes_are_the_scalar_results() {
+    let runs = fx_runs();
+    let fid = Fidelity::Averaged;
+    let scalar: Vec<_> = runs.iter().map(|r| simulate(r, fid)).collect();
+    assert!(scalar.iter().all(|r| r.is_ok()));
+    // Every effect changes its run (against the same run without effects).
+    for (i, (r, out)) in runs.iter().zip(&scalar).enumerate() {
+        let mut plain = r.clone();
+        plain.params.top_load_k = 0.0;
+        plain.params.top_load_preload = 0.0;
+        plain.params.top_load_mu_r = 0.0;
+        plain.params.viscous_b = 0.0;
+        plain.params.coulomb_t = 0.0;
+        plain.params.stribeck_t = 0.0;
+        plain.params.periodic_amp = 0.0;
+        plain.params.engaged_viscous_b = 0.0;
+        plain.params.engaged_coulomb_t = 0.0;
+        plain.params.eng_periodic_amp = 0.0;
+        plain.params.eng_periodic_mean = 0.0;
+        plain.params.kt_scale = 1.0;
+        plain.params.inertia_scale = 1.0;
+        if plain.params.bits() == r.params.bits() {
+            continue;
+        }
+        let p = simulate(&plain, fid).unwrap();
+        let o = out.as_ref().unwrap();
+        assert!(
+            o.data.iter().zip(&p.data).any(|(a, b)| a != b),
+            "run {i}: the effect changes the output"
+        );
+    }
+    let one = simulate_batch_lanes(&runs, fid, Some(1), Some(1)).unwrap();
+    assert_same(&scalar, &one, "effects lanes=1");
+    for threads in [1, 2] {
+        let auto = simulate_batch_lanes(&runs, fid, Some(threads), None).unwrap();
+        assert_same(
+            &scalar,
+            &auto,
+            &format!("effects lanes=None threads={threads}"),
+        );
+    }
+    let generic: Vec<_> = runs.iter().map(|r| simulate_generic_f64(r, fid)).collect();
+    assert_same(&scalar, &generic, "effects, generic step at f64");
+    // Eight general-path runs without the disturbance in one chunk, on both kernels.
+    let fx: Vec<&RunInputs> = runs
+        .iter()
+        .filter(|r| {
+            r.params.speed_dist_amp == 0.0
+                && (r.params.kt_scale != 1.0
+                    || r.params.top_load_k != 0.0
+                    || r.params.viscous_b != 0.0
+                    || r.params.coulomb_t != 0.0
+                    || r.params.stribeck_t != 0.0
+                    || r.params.periodic_amp != 0.0
+                    || r.params.engaged_viscous_b != 0.0
+                    || r.params.engaged_coulomb_t != 0.0
+                    || r.params.eng_periodic_amp != 0.0)
+        })
+        .take(capper_core::model::LANES)
+        .collect();
+    assert_eq!(fx.len(), capper_core::model::LANES);
+    let want: Vec<_> = fx.iter().map(|r| simulate(r, fid)).collect();
+    for force_base in [false, true] {
+        let got = simulate_lanes(&fx, fid, force_base);
+        assert_same(
+            &want,
+            &got,
+            &format!("one chunk of effects, baseline kernel {force_base}"),
+        );
+        let walls: Vec<u64> = got
+            .iter()
+            .map(|r| r.as_ref().unwrap().summary.wall_time_s.to_bits())
+            .collect();
+        assert!(
+            walls.iter().all(|w| *w == walls[0]),
+            "one lockstep chunk: {walls:?}"
+        );
+    }
+    // The switching fidelity: the axial force with its friction, and a scaled torque.
+    let sw: Vec<RunInputs> = [
+        vec![
+            ("top_load_k", 2.0e4),
+            ("top_load_preload", 60.0),
+            ("top_load_mu_r", 1.5e-3),
+        ],
+        vec![("kt_scale", 0.9), ("viscous_b", 1.0e-3)],
+    ]
+    .into_iter()
+    .map(|mut o| {
+        o.extend_from_slice(&[("t_end", 0.75), ("T_slow", 0.35)]);
+        inputs(params(&o))
+    })
+    .collect();
+    let refs: Vec<&RunInputs> = sw.iter().collect();
+    let want: Vec<_> = sw
+        .iter()
+        .map(|r| simulate(r, Fidelity::Switching))
+        .collect();
+    assert_same(
+        &want,
+        &simulate_lanes(&refs, Fidelity::Switching, false),
+        "switching effects",
+    );
 }
 
 #[test]

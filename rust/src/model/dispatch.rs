@@ -63,49 +63,61 @@ fn has_avx2_fma() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
-unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
+unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
+    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume)
 }
 
 /// The kernel for the baseline instruction set (SSE2 on x86-64).
 #[inline(never)]
-fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool>(
+fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST>(runs, resume)
+    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume)
 }
 
-/// `f::<.., ENG, DIST>(args)` for the run-time switches `(eng, dist)`: one call per
-/// combination, so the match picks a monomorphised function.
+/// `f::<.., ENG, DIST, FX>(args)` for the run-time switches `(path, dist)` (`path`:
+/// [`PATH_PLAIN`], [`PATH_ENG`] or [`PATH_FX`]): one call per combination, so the match
+/// picks a monomorphised function.
 macro_rules! by_switches {
-    ($eng:expr, $dist:expr, $f:ident::<$($g:ty),*>($($a:expr),*)) => {
-        match ($eng, $dist) {
-            (false, false) => $f::<$($g,)* false, false>($($a),*),
-            (false, true) => $f::<$($g,)* false, true>($($a),*),
-            (true, false) => $f::<$($g,)* true, false>($($a),*),
-            (true, true) => $f::<$($g,)* true, true>($($a),*),
+    ($path:expr, $dist:expr, $f:ident::<$($g:ty),*>($($a:expr),*)) => {
+        match ($path, $dist) {
+            ($crate::model::dispatch::PATH_PLAIN, false) => $f::<$($g,)* false, false, false>($($a),*),
+            ($crate::model::dispatch::PATH_PLAIN, true) => $f::<$($g,)* false, true, false>($($a),*),
+            ($crate::model::dispatch::PATH_ENG, false) => $f::<$($g,)* true, false, false>($($a),*),
+            ($crate::model::dispatch::PATH_ENG, true) => $f::<$($g,)* true, true, false>($($a),*),
+            (_, false) => $f::<$($g,)* true, false, true>($($a),*),
+            (_, true) => $f::<$($g,)* true, true, true>($($a),*),
         }
     };
 }
+
+/// The resistant-torque path of a lockstep chunk ([`super::lanes::LaneKey`]): alpha
+/// f(theta_wrap) alone.
+pub(crate) const PATH_PLAIN: u8 = 0;
+/// alpha f(theta_wrap - theta_eng): an engagement angle, no effect.
+pub(crate) const PATH_ENG: u8 = 1;
+/// The general path: the effect library (axial force, spindle effect torques), the
+/// torque-constant scale.
+pub(crate) const PATH_FX: u8 = 2;
 pub(crate) use by_switches;
 
 /// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU),
-/// for the runs' [`LaneKey`] switches `eng` and `dist`.
+/// for the runs' [`LaneKey`] switches `path` and `dist`.
 pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
-    (eng, dist): (bool, bool),
+    (path, dist): (u8, bool),
     force_base: bool,
 ) -> Vec<CoreResult<SimOutput>> {
     #[cfg(target_arch = "x86_64")]
     if !force_base && has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
-        return unsafe { by_switches!(eng, dist, kernel_avx2::<L>(runs, resume)) };
+        return unsafe { by_switches!(path, dist, kernel_avx2::<L>(runs, resume)) };
     }
     let _ = force_base;
-    by_switches!(eng, dist, kernel_base::<L>(runs, resume))
+    by_switches!(path, dist, kernel_base::<L>(runs, resume))
 }

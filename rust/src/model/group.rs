@@ -180,7 +180,8 @@ pub fn simulate_group_lanes(
             Err(_) => return alone(),
         }
     }
-    let switches = super::lanes::lane_key(&inputs[0]).map_or((false, false), |k| (k.0, k.1));
+    let switches = super::lanes::lane_key(&inputs[0])
+        .map_or((super::dispatch::PATH_PLAIN, false), |k| (k.0, k.1));
     match fidelity {
         Fidelity::Averaged => {
             let ls: Option<Vec<LagLoop>> = prepared
@@ -223,7 +224,7 @@ fn lanes_from_fork<L>(
     inputs: &[RunInputs],
     prepared: &[(CamProfile, Characteristic, Loop)],
     loops: Vec<L::Scalar>,
-    switches: (bool, bool),
+    switches: (u8, bool),
     force_base: bool,
 ) -> Option<Vec<CoreResult<SimOutput>>>
 where

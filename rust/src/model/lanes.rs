@@ -11,17 +11,20 @@
 //! `T = f64`).
 //!
 //! Covered: both fidelities, the plain and the engagement-angle resistant-torque paths,
+//! the general path (`FX`: the effect library's axial force through the head-cap
+//! compliance, its spindle torques, each switch a per-lane mask, each sine or
+//! exponential the scalar libm call per lane; the torque-constant and inertia scales),
 //! the drive switch-off, the early end, resuming from a shared fork, the speed-sensor
 //! disturbance (its sine per lane, the same libm call, kept while its argument repeats
-//! bit for bit as the scalar loop keeps it). Runs with an effect of the library or a
-//! torque-constant scale run alone ([`lane_key`] is `None`).
+//! bit for bit as the scalar loop keeps it). Runs with a data-driven term run alone
+//! ([`lane_key`] is `None`).
 //!
 //! Which compiled copy of the step runs (AVX2+FMA or the baseline) is chosen at run time
 //! in [`super::dispatch`].
 
 use super::current::{lag_coeff, motor_params, HysteresisLoop, LagLoop};
-use super::dispatch::by_switches;
 pub(crate) use super::dispatch::kernel;
+use super::dispatch::{by_switches, PATH_ENG, PATH_FX, PATH_PLAIN};
 pub use super::dispatch::{lane_isa, LaneF64, LANES};
 use super::events::{first_step_at, NEVER};
 use super::output::{check_row, row_ok, summarise};
@@ -44,22 +47,25 @@ use std::time::Instant;
 pub(crate) trait Real: SimdRealField<Element = f64> + Scalar + Lane + Copy {}
 impl<T: SimdRealField<Element = f64> + Scalar + Lane + Copy> Real for T {}
 
-/// What runs must share to run in lockstep: the torque path (`eng`: the engagement
-/// angle), whether the speed-sensor disturbance is on (`dist`), the step and the output
-/// interval. `None`: the run runs alone (an effect or a torque-constant scale).
-pub(crate) type LaneKey = (bool, bool, u64, u64);
+/// What runs must share to run in lockstep: the torque path ([`PATH_PLAIN`],
+/// [`PATH_ENG`]: the engagement angle, [`PATH_FX`]: the effect library), whether the
+/// speed-sensor disturbance is on (`dist`), the step and the output interval. `None`: the
+/// run runs alone (a data-driven term).
+pub(crate) type LaneKey = (u8, bool, u64, u64);
 
 /// The [`LaneKey`] of a run, if it can run in lockstep.
 pub(crate) fn lane_key(inp: &RunInputs) -> Option<LaneKey> {
     let p = &inp.params;
     let dist = p.speed_dist_amp != 0.0;
-    let eng = match torque_path(p, &Effects::new(p, &inp.dd_coeffs)) {
-        TorquePath::Plain => false,
-        TorquePath::Engagement => true,
-        TorquePath::General => return None,
+    let path = match torque_path(p, &Effects::new(p, &inp.dd_coeffs)) {
+        TorquePath::Plain => PATH_PLAIN,
+        TorquePath::Engagement => PATH_ENG,
+        // The data-driven term's ten features stay on the scalar path.
+        TorquePath::General if inp.dd_coeffs.iter().any(|c| *c != 0.0) => return None,
+        TorquePath::General => PATH_FX,
     };
     let out_every = ((p.out_dt / p.dt).round() as usize).max(1) as u64;
-    Some((eng, dist, p.dt.to_bits(), out_every))
+    Some((path, dist, p.dt.to_bits(), out_every))
 }
 
 /// A SIMD value whose lane i is `f(i)` for i < n (lanes from n on repeat lane n - 1).
@@ -411,12 +417,108 @@ struct LaneCtl<'a> {
     err: Option<CoreError>,
 }
 
+/// The general path's per-lane constants ([`run_lanes`] with `FX`): the torque-constant
+/// scale, the cap geometry, the effect library's coefficients (named as in
+/// [`Effects`]) and its constant switches as 0/1 lanes (`m_*`).
+struct FxLanes<T> {
+    kt_scale: T,
+    y_contact: T,
+    pitch_per_rad: T,
+    k: T,
+    preload: T,
+    mu_r: T,
+    coulomb: T,
+    viscous: T,
+    stribeck_t: T,
+    stribeck_omega: T,
+    eng_t: T,
+    eng_b: T,
+    ep_amp: T,
+    ep_k: T,
+    ep_phase: T,
+    ep_mean: T,
+    p_amp: T,
+    p_k: T,
+    p_phase: T,
+    m_stribeck: T,
+    m_eng_fric: T,
+    m_eng_per: T,
+    m_per: T,
+}
+
+impl<T: Real> FxLanes<T> {
+    /// [`Effects::spindle_torque`] lane for lane [Nm], in its operations and order: each
+    /// `tau += x` of a lane whose condition holds is an add, a lane whose condition fails
+    /// keeps its value (a select, so no +0 is added where the scalar path adds nothing);
+    /// each exponential and sine is the scalar libm call of the lanes that need it.
+    /// `omega`: head speed [rad/s]; `wrap`: theta_wrap [rad]; `arg`: theta_wrap -
+    /// theta_eng [rad]; `f_ax`: axial force [N]; `(rotating, contact, engaged)` masks;
+    /// `any`: whether any lane has the Stribeck, engaged-friction, engagement-periodic and
+    /// contact-periodic switch on; `nl` live lanes.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn spindle_torque(
+        &self,
+        omega: T,
+        wrap: T,
+        arg: T,
+        f_ax: T,
+        (rotating, contact, engaged): (T::SimdBool, T::SimdBool, T::SimdBool),
+        (any_st, any_ef, any_ep, any_p): (bool, bool, bool, bool),
+        nl: usize,
+    ) -> T {
+        let zero = T::zero();
+        let per_lane = |m: T::SimdBool, f: &dyn Fn(usize) -> f64| -> T {
+            let mut v = zero;
+            for i in 0..nl {
+                if (m.bitmask() >> i) & 1 == 1 {
+                    v.replace(i, f(i));
+                }
+            }
+            v
+        };
+        let mut tau = zero;
+        tau = (tau + (self.coulomb + self.viscous * omega)).select(rotating, tau);
+        if any_st {
+            let m = rotating & on(self.m_stribeck);
+            let e = per_lane(m, &|i| {
+                (-omega.extract(i) / self.stribeck_omega.extract(i)).exp()
+            });
+            tau = (tau + self.stribeck_t * e).select(m, tau);
+        }
+        tau = (tau + self.mu_r * f_ax).select(engaged, tau);
+        if any_ef {
+            let m = engaged & on(self.m_eng_fric);
+            tau = (tau + (self.eng_t + self.eng_b * omega)).select(m, tau);
+        }
+        if any_ep {
+            let m = engaged & on(self.m_eng_per);
+            let x = self.ep_k * arg + self.ep_phase;
+            let sn = per_lane(m, &|i| x.extract(i).sin());
+            tau = (tau + (self.ep_mean + self.ep_amp * sn)).select(m, tau);
+        }
+        if any_p {
+            let m = contact & on(self.m_per);
+            let x = self.p_k * wrap + self.p_phase;
+            let sn = per_lane(m, &|i| x.extract(i).sin());
+            tau = (tau + self.p_amp * sn).select(m, tau);
+        }
+        tau
+    }
+}
+
 /// Runs up to `T::LANES` runs in lockstep, each exactly as [`super::simulate`] runs it
 /// (or, given `resume`, as its group's runs continue from the shared fork). The runs share
 /// [`lane_key`]. A run's `wall_time_s` is the group's time loop divided among its runs
 /// (plus the shared steps of a fork).
 #[inline(always)]
-pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bool>(
+pub(crate) fn run_lanes<
+    T: Real,
+    L: LaneLoop<T>,
+    const ENG: bool,
+    const DIST: bool,
+    const FX: bool,
+>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
@@ -521,6 +623,44 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
     let t_noload = g(&|inp| inp.params.rot_t_noload);
     let kt_nom = g(&|inp| inp.params.rot_kt_nominal);
     let theta_eng = g(&|inp| inp.params.theta_eng);
+    // The general path's constants per lane (FX), as `Effects::new` and the scalar loop
+    // take them from the parameters; each constant switch of `Effects::spindle_torque` a
+    // 0/1 lane, and whether any lane has it on.
+    let flag = |b: bool| if b { 1.0 } else { 0.0 };
+    let fx = FxLanes::<T> {
+        kt_scale: g(&|inp| inp.params.kt_scale),
+        y_contact: g(&|inp| inp.params.y_contact),
+        pitch_per_rad: g(&|inp| inp.params.thread_pitch / TAU),
+        k: g(&|inp| inp.params.top_load_k),
+        preload: g(&|inp| inp.params.top_load_preload),
+        mu_r: g(&|inp| inp.params.top_load_mu_r),
+        coulomb: g(&|inp| inp.params.coulomb_t),
+        viscous: g(&|inp| inp.params.viscous_b),
+        stribeck_t: g(&|inp| inp.params.stribeck_t),
+        stribeck_omega: g(&|inp| inp.params.stribeck_omega),
+        eng_t: g(&|inp| inp.params.engaged_coulomb_t),
+        eng_b: g(&|inp| inp.params.engaged_viscous_b),
+        ep_amp: g(&|inp| inp.params.eng_periodic_amp),
+        ep_k: g(&|inp| inp.params.eng_periodic_harmonic),
+        ep_phase: g(&|inp| inp.params.eng_periodic_phase),
+        ep_mean: g(&|inp| inp.params.eng_periodic_mean),
+        p_amp: g(&|inp| inp.params.periodic_amp),
+        p_k: g(&|inp| inp.params.periodic_harmonic),
+        p_phase: g(&|inp| inp.params.periodic_phase),
+        m_stribeck: g(&|inp| flag(inp.params.stribeck_t != 0.0)),
+        m_eng_fric: g(&|inp| {
+            flag(inp.params.engaged_viscous_b != 0.0 || inp.params.engaged_coulomb_t != 0.0)
+        }),
+        m_eng_per: g(&|inp| {
+            flag(inp.params.eng_periodic_amp != 0.0 || inp.params.eng_periodic_mean != 0.0)
+        }),
+        m_per: g(&|inp| flag(inp.params.periodic_amp != 0.0)),
+    };
+    let any = |f: &dyn Fn(&Params) -> bool| ctl.iter().any(|c| f(&c.inp.params));
+    let fx_stribeck = FX && any(&|p| p.stribeck_t != 0.0);
+    let fx_eng_fric = FX && any(&|p| p.engaged_viscous_b != 0.0 || p.engaged_coulomb_t != 0.0);
+    let fx_eng_per = FX && any(&|p| p.eng_periodic_amp != 0.0 || p.eng_periodic_mean != 0.0);
+    let fx_per = FX && any(&|p| p.periodic_amp != 0.0);
     let b1 = g(&|inp| lag_coeff(dt, inp.params.torque_filter));
     let b2 = g(&|inp| lag_coeff(dt, inp.params.slowing_filter));
     let ramp = g(&|inp| {
@@ -569,12 +709,14 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
     let mut f_noload = T::zero();
     let mut f_triggered = T::zero();
     let mut f_released = T::zero();
+    let mut f_rotating = T::zero();
     let mut pi_r = pi_of(0, &|i| pis[i].integ.0[0]);
     let mut pi_v = pi_of(1, &|i| pis[i].integ.0[1]);
     let mut cl: L;
     // Sums of the mean channels: est rot/vert, shaft, load, i_q refs, i_q, i_d rot.
     let zero = T::zero();
-    let mut sums = [zero; 9];
+    // ... and the axial force (FX).
+    let mut sums = [zero; 10];
     let mut until_out = out_every;
     let mut k_start = 1;
     let mut wall_before = 0.0;
@@ -623,6 +765,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
             s[3].rot(),
             s[3].vert(),
             s[4].vert(),
+            s[4].rot(),
         ]
         .map(<T as SimdValue>::splat);
         until_out = f.until_out;
@@ -648,10 +791,10 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                 0.0,
                 v.g_hold,
                 0.0,
+                0.0,
             ];
             let row = row_of(
                 0.0,
-                1.0,
                 &s0.map(|x| x / 1.0),
                 [0.0, th_v],
                 [
@@ -670,6 +813,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
         f_noload.replace(i, on(c.rotating && !c.slowed));
         f_triggered.replace(i, on(c.triggered));
         f_released.replace(i, on(c.released));
+        f_rotating.replace(i, on(c.rotating));
     }
     let mut next_any = ctl
         .iter()
@@ -768,6 +912,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                 );
                 f_contact.replace(i, if c.contact { 1.0 } else { 0.0 });
                 f_noload.replace(i, if c.rotating && !c.slowed { 1.0 } else { 0.0 });
+                f_rotating.replace(i, if c.rotating { 1.0 } else { 0.0 });
             }
             armed_any = ctl.iter().any(|c| !c.done && c.armed);
             release_any = ctl
@@ -880,6 +1025,8 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                 tq_c1[1] * (tq_lambda[1] + tq_dl[1] * id[1]) * iq[1],
             ]
         };
+        // The torque-constant scale (FX): [k_t,scale, 1] x [T_rot, T_vert], 1 x T being T.
+        let tq = if FX { [fx.kt_scale * tq[0], tq[1]] } else { tq };
         let t_shaft = tq[0];
         let est = [kt_nom * iq[0], vax.k_t * iq[1]];
         let trig = on(f_triggered);
@@ -891,7 +1038,33 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
         // --- resistant torque: alpha f(theta_wrap - theta_eng) + no-load, >= 0 ---
         let mut f_theta = zero;
         let in_contact = on(f_contact);
-        if in_contact.any() {
+        let mut f_ax = zero;
+        let mut tau_fx = zero;
+        if FX {
+            // The scalar general path: theta_wrap (0 before contact), f(theta_wrap -
+            // theta_eng), the head-cap compression and the axial force, the effect torques.
+            let wrap = (th[0] - th_at_contact).select(in_contact, zero);
+            let arg = wrap - theta_eng;
+            if in_contact.any() {
+                if let Some(ch) = &charac {
+                    f_theta = ch.eval(arg).select(in_contact, zero);
+                } else {
+                    for (i, c) in ctl.iter().enumerate() {
+                        if c.contact {
+                            f_theta.replace(i, c.charac.eval(arg.extract(i)));
+                        }
+                    }
+                }
+            }
+            let y = vax.s_screw * th[1];
+            let cap = max0(fx.y_contact - fx.pitch_per_rad * max0(arg));
+            let compression = max0(cap - y);
+            f_ax = (fx.preload + fx.k * compression).select(in_contact, zero);
+            let engaged = in_contact & wrap.simd_ge(theta_eng);
+            let flags = (on(f_rotating), in_contact, engaged);
+            let switches = (fx_stribeck, fx_eng_fric, fx_eng_per, fx_per);
+            tau_fx = fx.spindle_torque(om[0], wrap, arg, f_ax, flags, switches, nl);
+        } else if in_contact.any() {
             let wrap = th[0] - th_at_contact;
             let arg = if ENG { wrap - theta_eng } else { wrap };
             if let Some(ch) = &charac {
@@ -904,7 +1077,9 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                 }
             }
         }
-        let tau = if ENG {
+        let tau = if FX {
+            alpha * f_theta + tau_fx
+        } else if ENG {
             alpha * f_theta + zero
         } else {
             alpha * f_theta
@@ -914,7 +1089,12 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
 
         // --- mechanics (semi-implicit Euler); resistive loads hold instead of reversing ---
         let om_new_r = om[0] + dt_j_rot * (tq[0] - tau_res);
-        let om_new_v = om[1] + vax.dt_j * (tq[1] - vax.neg_gravity_torque);
+        let load_v = if FX {
+            vax.neg_load_torque(f_ax)
+        } else {
+            vax.neg_gravity_torque
+        };
+        let om_new_v = om[1] + vax.dt_j * (tq[1] - load_v);
         let hold = om_new_r.simd_lt(zero);
         om = [zero.select(hold, om_new_r), om_new_v];
         let load = clamp_lanes(t_shaft, zero, tau_res).select(hold, tau_res);
@@ -950,6 +1130,9 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
         {
             *s += x;
         }
+        if FX {
+            sums[9] += f_ax;
+        }
         until_out -= 1;
         if until_out == 0 {
             until_out = out_every;
@@ -964,7 +1147,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                 if c.done || k > c.n {
                     continue;
                 }
-                let s: [f64; 9] = [
+                let s: [f64; 10] = [
                     means[0].extract(i),
                     means[1].extract(i),
                     means[2].extract(i),
@@ -974,6 +1157,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                     means[6].extract(i),
                     means[7].extract(i),
                     means[8].extract(i),
+                    means[9].extract(i),
                 ];
                 let wrap = if c.contact {
                     th[0].extract(i) - th_at_contact.extract(i)
@@ -982,7 +1166,6 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                 };
                 let row = row_of(
                     t,
-                    out_every as f64,
                     &s,
                     [th[0].extract(i), th[1].extract(i)],
                     [
@@ -1033,7 +1216,7 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
                     }
                 }
             }
-            sums = [zero; 9];
+            sums = [zero; 10];
         }
         // A lane ends on its last step, or ended on a row (early end, divergence).
         if k >= next_end || until_out == out_every {
@@ -1105,18 +1288,11 @@ pub(crate) fn run_lanes<T: Real, L: LaneLoop<T>, const ENG: bool, const DIST: bo
 }
 
 /// One output row of a lane, as the scalar loop's `emit` builds it. `m`: the channel
-/// means, each sum divided by `n_avg` (est rot, est vert, shaft, load, i_q ref rot/vert,
-/// i_q rot/vert, i_d rot); `om`: [rot, vert, the rotational speed sensor's reading];
+/// means, each sum divided by the rows' step count (est rot, est vert, shaft, load, i_q ref rot/vert,
+/// i_q rot/vert, i_d rot, axial force: 0 / n_avg off the general path); `om`: [rot, vert, the rotational speed sensor's reading];
 /// `geo`: [s_screw, y_ref, wrap angle, om_ref].
 #[inline(always)]
-fn row_of(
-    t: f64,
-    n_avg: f64,
-    m: &[f64; 9],
-    th: [f64; 2],
-    om: [f64; 3],
-    geo: [f64; 4],
-) -> [f64; N_OUT] {
+fn row_of(t: f64, m: &[f64; 10], th: [f64; 2], om: [f64; 3], geo: [f64; 4]) -> [f64; N_OUT] {
     let [s_screw, y_ref, wrap, om_ref] = geo;
     [
         t,
@@ -1136,7 +1312,7 @@ fn row_of(
         m[6],
         m[7],
         om_ref,
-        0.0 / n_avg,
+        m[9],
         m[8],
     ]
 }
