@@ -343,6 +343,11 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
             assert lo is not None and lo <= hi
             assert k in r["measured"]
     assert set(rep["cv"]) >= {"folds", "heldout_loss_before", "heldout_loss_after"}
+    for side in ("before", "after"):  # the intervals' draws: weighted, a discrepancy per output
+        d = rep["interval_draws"][side]
+        assert [f["fold"] for f in d] == [1, 2, 3, 4]
+        assert all(1.0 <= f["effective_sample_size"] <= f["draws"] and set(f["discrepancy_sd"]) == {"final_wrap_angle_deg", "closure_time_ms"}
+                   and min(f["discrepancy_sd"].values()) >= 0.0 for f in d)
 
 
 def test_fast_vertical_rms_equals_the_diagnose_residual() -> None:

@@ -42,10 +42,11 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    range) is not identifiable, and its effect is not accepted on its strength. The spread
    holds the optimiser's own scatter too (each fold is a search of a few dozen trials).
 5. **The predictions with intervals**: each held-out test's 90 % interval of the final
-   wrap angle and the closure time is the 5-95 % range of :data:`N_DRAWS` Monte Carlo
-   runs drawing alpha from its fold's population N(alpha_mean, alpha_sd) and the shared
-   parameters from N(fold optimum, jackknife covariance), clipped to the search bounds:
-   the population and the parameter uncertainty together.
+   wrap angle and the closure time is the 5-95 % range of its predictive mixture
+   (:mod:`capper_tune.identify.predictive`): the shared parameters drawn from the
+   jackknife normal around the fold's optimum and importance-weighted by the fold's
+   quasi-likelihood, alpha from the population profiled at each draw, and the model's
+   discrepancy, its variance estimated on the other folds' held-out errors.
 
 The greedy search is the method; its cost is about ``(1 + rounds x candidates + (rounds + 1)
 x folds)`` campaign fits of a few dozen trials, each trial one batch of the core over all
@@ -67,8 +68,8 @@ from typing import Any
 import numpy as np
 
 from capper_tune.errors import InputError
+from capper_tune.identify import predictive
 from capper_tune.identify.campaign import (
-    ALPHA_BOUNDS,
     DEFAULT_FOLDS,
     PRIOR_NU,
     FitOutcome,
@@ -155,7 +156,6 @@ TESTER_PRIOR_VERSION = "+mean-prior+nominal-start+two-grids"
 #: trials added to each candidate's budget by ``--tester-prior`` (its second traced start point)
 TESTER_PRIOR_TRIALS = 2
 #: Monte Carlo draws per held-out test for its 90 % intervals
-N_DRAWS = 40
 
 
 def diagnose_loss(m: Mapping[str, float]) -> float:
@@ -202,35 +202,6 @@ def _requires(name: str) -> tuple[str, ...]:
     from capper_tune.twin.effects import EFFECTS
 
     return tuple(getattr(EFFECTS[name], "requires", ()) or ())
-
-
-def predict_with_draws(held: Sequence[Case], fo: FitOutcome, jk: Jackknife, space: Mapping[str, tuple], fidelity: str, n_draws: int,
-                       seed: int) -> list[dict[str, Any]]:
-    """Per held-out case: the metrics at the fold's optimum and alpha_mean, and the 90 %
-    intervals (5-95 % of ``n_draws`` runs over the population and the parameter draws)."""
-    pf = fo.profile
-    rng = np.random.default_rng(seed)
-    out = []
-    cases: list[Case] = []
-    changes: list[dict[str, Any]] = []
-    for c in held:
-        draws = jk.draw(fo.shared, space, n_draws, rng)
-        alphas = np.clip(rng.normal(pf.mean, pf.sd, n_draws), *ALPHA_BOUNDS)
-        cases += [c] * (1 + n_draws)
-        changes.append(_changes(fo.shared, pf.mean))
-        changes += [_changes(d, a) for d, a in zip(draws, alphas, strict=True)]
-    res = _full_runs(cases, changes, fidelity)
-    w = 1 + n_draws
-    for j, c in enumerate(held):
-        chunk = res[j * w : (j + 1) * w]
-        after = _dmetrics(c, chunk[0])
-        iv: dict[str, list[float | None]] = {}
-        for key in ("final_wrap_angle_deg", "closure_time_ms"):
-            v = np.array([r.summary[key] for r in chunk[1:] if not isinstance(r, Exception)], dtype=np.float64)
-            v = v[np.isfinite(v)]
-            iv[key] = [float(np.quantile(v, 0.05)), float(np.quantile(v, 0.95))] if len(v) >= 5 else [None, None]
-        out.append({"after": after, "interval90": iv})
-    return out
 
 
 class _Search:
@@ -434,15 +405,25 @@ class _Search:
             self.log(f"  fold {k + 1}: fold {best_j + 1}'s optimum scores {best_v:.4g} on its objective against its own {own:.4g}: "
                      "a search failure; the jackknife takes that point")
 
-    def intervals(self, model: Sequence[str], full: FitOutcome, fits: Sequence[FitOutcome], pred: dict[int, dict[str, Any]]) -> Jackknife:
-        """Add each held-out test's 90 % intervals to ``pred`` (module docstring, item 5)."""
+    def intervals(self, model: Sequence[str], full: FitOutcome, fits: Sequence[FitOutcome], pred: dict[int, dict[str, Any]],
+                  kappa: float) -> tuple[Jackknife, list[dict[str, Any]]]:
+        """Add each held-out test's 90 % intervals to ``pred`` (module docstring, item 5;
+        :mod:`capper_tune.identify.predictive`); returns the jackknife and, per fold, the
+        draws' effective sample size and the discrepancy sds."""
         space = space_for(model)
         jk = Jackknife.of(full, fits, space)
+        outcomes: dict[int, Any] = {}
+        draws = []
         for k, fo in enumerate(fits):
+            rng = np.random.default_rng(self.seed + k)
             held = _with_settings([c for c in self.cases if self.fold_of[c.test] == k], fo.settings)
-            for c, p in zip(held, predict_with_draws(held, fo, jk, space, self.fidelity, N_DRAWS, self.seed + k), strict=True):
-                pred[c.test]["interval90"] = p["interval90"]
-        return jk
+            fd = predictive.weighted_draws(fo, jk, space, self.prior_cv, self.fidelity, kappa, predictive.N_DRAWS, rng, self.mean_prior)
+            draws.append(fd)
+            outcomes.update(predictive.draw_outcomes(held, fd, self.fidelity, rng))
+        iv, sds = predictive.fold_intervals(outcomes, {t: pred[t]["after"] for t in outcomes}, self.fold_of)
+        for t, v in iv.items():
+            pred[t]["interval90"] = v
+        return jk, predictive.fold_summary(draws, sds)
 
     def heldout(self, pred: Mapping[int, Mapping[str, Any]]) -> float:
         return _typical([pred[c.test]["after"] for c in self.cases])
@@ -538,9 +519,11 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         cur_value = full.profile.value
 
     log("the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters)")
-    jk_base = s.intervals([], base_full, fits_base, pred_base)
-    jk = jk_base if not model else s.intervals(model, full, fits, pred)
-    return _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
+    jk_base, draws_base = s.intervals([], base_full, fits_base, pred_base, dispersion(base_full.profile.loss, len(base_full.shared), terms=5))
+    jk, draws = (jk_base, draws_base) if not model else s.intervals(model, full, fits, pred, kappa)
+    rep = _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
+    rep["interval_draws"] = {"before": draws_base, "after": draws}
+    return rep
 
 
 def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackknife, pred: Mapping[int, Any], per_fold: list[dict[str, Any]],
@@ -608,8 +591,7 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
             "acceptance": "greedy: Delta BIC over all tests < 0 (quasi-likelihood, the model's dispersion), then a lower typical "
                           "held-out loss over K folds by test and every parameter identifiable",
             "intervals_shared": f"delete-a-fold jackknife over tests ({s.folds} folds), t quantile with {s.folds - 1} dof",
-            "interval90": f"5-95 % of {N_DRAWS} Monte Carlo runs per held-out test: alpha from its fold's population, the shared "
-                          "parameters from N(fold optimum, jackknife covariance) clipped to the bounds",
+            "interval90": predictive.describe(),
         },
         "left_out": {str(n): why for n, why in left_out.items()},
         "wall_time_s": time.perf_counter() - t0,

@@ -107,3 +107,23 @@ class Jackknife:
         hi = np.array([float(space[nm][1]) for nm in self.names])
         x = np.clip(x, lo, hi)
         return [dict(zip(self.names, map(float, row), strict=True)) for row in x]
+
+    def draw_scored(self, center: Mapping[str, float], space: Mapping[str, tuple], n: int, rng: np.random.Generator
+                    ) -> tuple[list[dict[str, float]], np.ndarray]:
+        """``n`` parameter sets from N(center, cov) as :meth:`draw` makes them, and each
+        one's squared Mahalanobis distance from ``center`` before the clip (on the
+        covariance's own span: the jackknife of K folds has rank K - 1 at most), the
+        proposal density of an importance weight."""
+        c = np.array([center[nm] for nm in self.names], dtype=np.float64)
+        c = np.where(self.logs, np.log(np.maximum(c, 1e-300)), c)
+        lam, vec = np.linalg.eigh(self.cov)
+        keep = lam > 1e-12 * max(float(np.max(lam)), 0.0) if lam.size and np.max(lam) > 0 else np.zeros(len(lam), dtype=bool)
+        z = rng.standard_normal((n, int(np.sum(keep))))
+        x = c + (z * np.sqrt(lam[keep])) @ vec[:, keep].T
+        x = np.where(self.logs, np.exp(x), x)
+        if self.circular is not None:
+            x = np.where(self.circular, np.remainder(x + math.pi, 2 * math.pi) - math.pi, x)
+        lo = np.array([float(space[nm][0]) for nm in self.names])
+        hi = np.array([float(space[nm][1]) for nm in self.names])
+        x = np.clip(x, lo, hi)
+        return [dict(zip(self.names, map(float, row), strict=True)) for row in x], np.sum(z * z, axis=1)
