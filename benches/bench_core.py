@@ -17,7 +17,10 @@ Measured side by side in one run, each as the median of ``--reps`` repetitions:
    (target speed-up >= 1.8x);
 5. lockstep lanes, side by side on one thread: ``--batch`` averaged test-6 variants
    with ``lanes=None`` against ``lanes=1`` (target >= 3x), and ``--sw-batch`` switching
-   ones (target >= 2.5x, ``--sw-reps`` repetitions: a switching cycle is 2 M steps).
+   ones (target >= 2.5x, ``--sw-reps`` repetitions: a switching cycle is 2 M steps);
+   and ``--batch`` averaged test-6 variants with the effects a campaign diagnose fits on
+   the lab (:data:`LAB_EFFECTS`: the axial load and its friction, the general path, which
+   is what every diagnose trial runs; no target of its own).
    Each as wall-clock and as process CPU time (on a shared machine the CPU time is the
    steadier of the two).
 
@@ -51,6 +54,9 @@ from capper_tune.twin.reference import simulate_reference  # noqa: E402
 
 _SW_BATCH = 16
 _SW_REPS = 1
+#: the effects of the lanes' general-path figure: near what `diagnose --tests 1-20` fits on
+#: the bundled lab (session 11: k 37 kN/m, F0 60 N, mu_r 1.5 mm)
+LAB_EFFECTS = {"axial_load": {"stiffness_N_per_m": 3.7e4, "preload_N": 60.0}, "top_load_friction": {"mu_r_m": 1.5e-3}}
 
 
 def _median_timed(fn, reps: int) -> tuple[float, Any]:
@@ -79,8 +85,10 @@ def _timed_lanes(runs: list, fid: str, lanes: int | None, reps: int) -> tuple[fl
 def bench_lanes(cfg: Any, n_batch: int, n_sw: int, reps: int, sw_reps: int) -> dict[str, float]:
     """Figure 5: the lanes ratio, lanes=None against lanes=1, one thread."""
     fig: dict[str, float] = {}
-    for tag, fid, n, r in (("averaged", "averaged", n_batch, reps), ("switching", "switching", n_sw, sw_reps)):
-        runs = [cfg.replace(alpha=0.8 + 0.4 * i / n).to_core(fid) for i in range(n)]
+    cases = (("averaged", "averaged", n_batch, reps, cfg), ("switching", "switching", n_sw, sw_reps, cfg),
+             ("effects", "averaged", n_batch, reps, cfg.replace(effects=LAB_EFFECTS)))
+    for tag, fid, n, r, c in cases:
+        runs = [c.replace(alpha=0.8 + 0.4 * i / n).to_core(fid) for i in range(n)]
         w1, c1, o1 = _timed_lanes(runs, fid, 1, r)
         wn, cn, on = _timed_lanes(runs, fid, None, r)
         same = all(
@@ -213,7 +221,7 @@ def _table(fig: dict[str, float], n_batch: int) -> str:
         ("batch speed-up 2 / 1 threads", f"{fig['batch_speedup_2_over_1']:.2f}x", ">= 1.8x",
          ok(fig["batch_speedup_2_over_1"] >= 1.8)),
     ]  # fmt: skip
-    for tag, target in (("averaged", 3.0), ("switching", 2.5)):
+    for tag, target in (("averaged", 3.0), ("switching", 2.5), ("effects", 0.0)):
         n = int(fig[f"lanes_{tag}_n"])
         same = "identical" if fig[f"lanes_{tag}_summaries_identical"] else "DIFFER"
         rows += [
@@ -221,10 +229,10 @@ def _table(fig: dict[str, float], n_batch: int) -> str:
              f"{fig[f'lanes_{tag}_scalar_ms']:.1f} / {fig[f'lanes_{tag}_scalar_cpu_ms']:.1f} ms", "", ""),
             (f"lanes, {n} {tag} runs, 1 thread, lanes=None (wall / cpu)",
              f"{fig[f'lanes_{tag}_lanes_ms']:.1f} / {fig[f'lanes_{tag}_lanes_cpu_ms']:.1f} ms", "", same),
-            (f"lanes ratio, {tag} (wall)", f"{fig[f'lanes_{tag}_ratio_wall']:.2f}x", f">= {target:g}x",
-             ok(fig[f"lanes_{tag}_ratio_wall"] >= target)),
-            (f"lanes ratio, {tag} (cpu)", f"{fig[f'lanes_{tag}_ratio_cpu']:.2f}x", f">= {target:g}x",
-             ok(fig[f"lanes_{tag}_ratio_cpu"] >= target)),
+            (f"lanes ratio, {tag} (wall)", f"{fig[f'lanes_{tag}_ratio_wall']:.2f}x", f">= {target:g}x" if target else "",
+             ok(fig[f"lanes_{tag}_ratio_wall"] >= target) if target else ""),
+            (f"lanes ratio, {tag} (cpu)", f"{fig[f'lanes_{tag}_ratio_cpu']:.2f}x", f">= {target:g}x" if target else "",
+             ok(fig[f"lanes_{tag}_ratio_cpu"] >= target) if target else ""),
         ]  # fmt: skip
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)

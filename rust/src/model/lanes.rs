@@ -453,8 +453,9 @@ impl<T: Real> FxLanes<T> {
     /// each exponential and sine is the scalar libm call of the lanes that need it.
     /// `omega`: head speed [rad/s]; `wrap`: theta_wrap [rad]; `arg`: theta_wrap -
     /// theta_eng [rad]; `f_ax`: axial force [N]; `(rotating, contact, engaged)` masks;
-    /// `any`: whether any lane has the Stribeck, engaged-friction, engagement-periodic and
-    /// contact-periodic switch on; `nl` live lanes.
+    /// `any`: whether any lane has a dry or viscous friction, a top-load friction, the
+    /// Stribeck, engaged-friction, engagement-periodic and contact-periodic switch on (a
+    /// term no lane has adds exactly +0 or nothing: see [`run_lanes`]); `nl` live lanes.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn spindle_torque(
@@ -464,7 +465,7 @@ impl<T: Real> FxLanes<T> {
         arg: T,
         f_ax: T,
         (rotating, contact, engaged): (T::SimdBool, T::SimdBool, T::SimdBool),
-        (any_st, any_ef, any_ep, any_p): (bool, bool, bool, bool),
+        (any_dry, any_mu, any_st, any_ef, any_ep, any_p): (bool, bool, bool, bool, bool, bool),
         nl: usize,
     ) -> T {
         let zero = T::zero();
@@ -478,7 +479,9 @@ impl<T: Real> FxLanes<T> {
             v
         };
         let mut tau = zero;
-        tau = (tau + (self.coulomb + self.viscous * omega)).select(rotating, tau);
+        if any_dry {
+            tau = (tau + (self.coulomb + self.viscous * omega)).select(rotating, tau);
+        }
         if any_st {
             let m = rotating & on(self.m_stribeck);
             let e = per_lane(m, &|i| {
@@ -486,7 +489,9 @@ impl<T: Real> FxLanes<T> {
             });
             tau = (tau + self.stribeck_t * e).select(m, tau);
         }
-        tau = (tau + self.mu_r * f_ax).select(engaged, tau);
+        if any_mu {
+            tau = (tau + self.mu_r * f_ax).select(engaged, tau);
+        }
         if any_ef {
             let m = engaged & on(self.m_eng_fric);
             tau = (tau + (self.eng_t + self.eng_b * omega)).select(m, tau);
@@ -661,6 +666,14 @@ pub(crate) fn run_lanes<
     let fx_eng_fric = FX && any(&|p| p.engaged_viscous_b != 0.0 || p.engaged_coulomb_t != 0.0);
     let fx_eng_per = FX && any(&|p| p.eng_periodic_amp != 0.0 || p.eng_periodic_mean != 0.0);
     let fx_per = FX && any(&|p| p.periodic_amp != 0.0);
+    // Blocks no lane needs are skipped where they add exactly nothing: the axial force
+    // is preload + k x compression = +0 with both zero (compression >= 0), mu_r x F = +0
+    // with mu_r = 0 (F >= 0), T_c + b omega = +0 with both zero (omega >= 0), and a +0
+    // added to the effect torque leaves it as it is (that torque is >= +0 until the
+    // periodic terms, which come after, so never -0).
+    let fx_axial = FX && any(&|p| p.top_load_k != 0.0 || p.top_load_preload != 0.0);
+    let fx_mu = fx_axial && any(&|p| p.top_load_mu_r != 0.0);
+    let fx_dry = FX && any(&|p| p.coulomb_t != 0.0 || p.viscous_b != 0.0);
     let b1 = g(&|inp| lag_coeff(dt, inp.params.torque_filter));
     let b2 = g(&|inp| lag_coeff(dt, inp.params.slowing_filter));
     let ramp = g(&|inp| {
@@ -1043,7 +1056,9 @@ pub(crate) fn run_lanes<
         if FX {
             // The scalar general path: theta_wrap (0 before contact), f(theta_wrap -
             // theta_eng), the head-cap compression and the axial force, the effect torques.
-            let wrap = (th[0] - th_at_contact).select(in_contact, zero);
+            // Before contact theta_wrap is taken as th - 0: every use of it below is
+            // masked by contact (or by the engagement, which needs contact).
+            let wrap = th[0] - th_at_contact;
             let arg = wrap - theta_eng;
             if in_contact.any() {
                 if let Some(ch) = &charac {
@@ -1056,13 +1071,15 @@ pub(crate) fn run_lanes<
                     }
                 }
             }
-            let y = vax.s_screw * th[1];
-            let cap = max0(fx.y_contact - fx.pitch_per_rad * max0(arg));
-            let compression = max0(cap - y);
-            f_ax = (fx.preload + fx.k * compression).select(in_contact, zero);
+            if fx_axial {
+                let y = vax.s_screw * th[1];
+                let cap = max0(fx.y_contact - fx.pitch_per_rad * max0(arg));
+                let compression = max0(cap - y);
+                f_ax = (fx.preload + fx.k * compression).select(in_contact, zero);
+            }
             let engaged = in_contact & wrap.simd_ge(theta_eng);
             let flags = (on(f_rotating), in_contact, engaged);
-            let switches = (fx_stribeck, fx_eng_fric, fx_eng_per, fx_per);
+            let switches = (fx_dry, fx_mu, fx_stribeck, fx_eng_fric, fx_eng_per, fx_per);
             tau_fx = fx.spindle_torque(om[0], wrap, arg, f_ax, flags, switches, nl);
         } else if in_contact.any() {
             let wrap = th[0] - th_at_contact;
