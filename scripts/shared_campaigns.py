@@ -27,7 +27,7 @@ TRUTH_MAP: dict[str, tuple[tuple[str, ...], str, float]] = {
     # part plus the amplitude (the angle-locked form has no mean part)
     "ripple_amp": (("engagement_periodic_torque", "angle_periodic_torque"), "amplitude_Nm+mean_Nm", 1.0),
     "ripple_n": (("engagement_periodic_torque", "angle_periodic_torque"), "harmonic_per_rev", 1.0),
-    "topload_mu_r": (("top_load_friction",), "mu_r_m", 1.0),
+    "topload_mu_r": (("top_load_friction", "compression_friction"), "mu_r_m", 1.0),
     "topload_F0": (("axial_load", "top_load_friction"), "preload_N", 1.0),
     "topload_k": (("axial_load", "top_load_friction"), "stiffness_N_per_m", 1000.0),  # N/mm -> N/m
 }

@@ -107,7 +107,9 @@ def test_candidates_honour_requires():
     assert ready_candidates(["top_load_friction", "axial_load"], ["axial_load"]) == ["top_load_friction"]
     # the single-test default: the library before the engaged-only forms, the split included
     assert "axial_load" in SINGLE_TEST_CANDIDATES and "top_load_friction" in SINGLE_TEST_CANDIDATES
-    assert not {"engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque"} & set(SINGLE_TEST_CANDIDATES)
+    # the campaign's forms only: --test N keeps its candidates and its figures
+    assert not {"engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque",
+                "compression_friction"} & set(SINGLE_TEST_CANDIDATES)
 
 
 def test_engaged_forms_reach_the_core():

@@ -6,7 +6,8 @@
 //! logic. `axial_load` makes the axial force of the head on the cap, which loads the
 //! vertical axis and makes no spindle torque by itself; `top_load_friction` is the
 //! friction mu_r F that this force causes on the engaged thread (so it needs
-//! `axial_load`: without it F = 0). `engaged_viscous_friction`, `engaged_friction` and
+//! `axial_load`: without it F = 0), and `compression_friction` the friction mu_c k x of
+//! its compression part alone, the force beyond the preload. `engaged_viscous_friction`, `engaged_friction` and
 //! `engagement_periodic_torque` act only while the thread is engaged; the last is locked
 //! to the engagement angle, where `angle_periodic_torque` is locked to contact.
 //! `slowing_latency`, `torque_constant_scale` and `inertia_scale` act inside the model
@@ -53,6 +54,7 @@ pub struct EffectState {
 pub struct Effects {
     top_load_k: f64,
     top_load_mu_r: f64,
+    top_load_mu_c: f64,
     top_load_preload: f64,
     viscous_b: f64,
     coulomb_t: f64,
@@ -82,6 +84,7 @@ impl Effects {
         Self {
             top_load_k: p.top_load_k,
             top_load_mu_r: p.top_load_mu_r,
+            top_load_mu_c: p.top_load_mu_c,
             top_load_preload: p.top_load_preload,
             viscous_b: p.viscous_b,
             coulomb_t: p.coulomb_t,
@@ -107,6 +110,7 @@ impl Effects {
     pub fn all_off(&self) -> bool {
         self.top_load_k == 0.0
             && self.top_load_mu_r == 0.0
+            && self.top_load_mu_c == 0.0
             && self.top_load_preload == 0.0
             && self.viscous_b == 0.0
             && self.coulomb_t == 0.0
@@ -157,6 +161,11 @@ impl Effects {
             if s.engaged {
                 // The axial force loads the engaged thread flanks (top_load_friction).
                 tau += self.top_load_mu_r * f_axial;
+                if self.top_load_mu_c != 0.0 {
+                    // mu_c k (z_cap - y)+ [Nm]: the friction of the compression force
+                    // alone, the axial force beyond its preload (compression_friction).
+                    tau += self.top_load_mu_c * (self.top_load_k * s.compression);
+                }
                 if self.engaged_friction_on() {
                     // T_e + b_e omega [Nm]: friction of the engaged thread.
                     tau += self.engaged_coulomb_t + self.engaged_viscous_b * s.omega;

@@ -161,6 +161,10 @@ params! {
     /// Effect top_load_friction (needs axial_load): friction coefficient times effective
     /// radius [m]; mu_r F on the spindle while the thread is engaged.
     top_load_mu_r: "top_load_mu_r" = 0.0, NonNeg;
+    /// Effect compression_friction (needs axial_load): friction coefficient times
+    /// effective radius [m]; mu_c k (z_cap - y)+ on the spindle while the thread is
+    /// engaged, the friction of the axial force beyond its preload.
+    top_load_mu_c: "top_load_mu_c" = 0.0, NonNeg;
     /// Effect axial_load: preload of the head spring, acting from contact [N].
     top_load_preload: "top_load_preload" = 0.0, NonNeg;
     /// Effect viscous_friction: b [Nm s/rad].

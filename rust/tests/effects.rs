@@ -653,6 +653,53 @@ fn top_load_case(f0: f64, k_ax: f64, mu_r: f64, theta_eng: f64) {
     assert!((tv - expect).abs() < 1e-6, "T_v {tv} vs {expect}");
 }
 
+/// compression_friction: with the axial load (F0 = 10 N, k = 2000 N/m) and mu_c = 4 mm,
+/// the resistant torque obeys the law with mu_c k (z_cap - y)+ added while engaged, the
+/// compression that of the axial force's law F0 + k (z_cap - y)+, which the force channel
+/// follows; and the preload alone (k = 0) gives no friction.
+#[test]
+fn compression_friction_is_mu_c_times_the_force_beyond_the_preload() {
+    let (f0, k_ax, mu_c, theta_eng) = (10.0, 2000.0, 0.004, 0.8);
+    let over = |k: f64, mu: f64| {
+        vec![
+            ("top_load_preload", f0),
+            ("top_load_k", k),
+            ("top_load_mu_c", mu),
+            ("theta_eng", theta_eng),
+        ]
+    };
+    let s = steps(&over(k_ax, mu_c), &LAB_POLY, &[]);
+    let t_contact = s.out.summary.t_contact_s;
+    let friction = |s: &Steps, k: usize| {
+        if s.t[k] >= t_contact && s.wrap[k - 1] >= theta_eng {
+            let x = (cap_height(s.wrap[k - 1], theta_eng) - s.y[k - 1]).max(0.0);
+            mu_c * (k_ax * x)
+        } else {
+            0.0
+        }
+    };
+    let (checked, big) = check_load_law(&s, 1.0, theta_eng, &LAB_POLY, LAB_THETA_MAX, &friction);
+    assert!(
+        checked > 1000 && big > 1e-3,
+        "the friction acts ({big} Nm at most)"
+    );
+    // the force is the axial load's law, F0 + k (z_cap - y)+ from contact
+    let mut worst = 0.0f64;
+    for k in 1..s.n() {
+        let expect = if s.t[k] >= t_contact {
+            f0 + k_ax * (cap_height(s.wrap[k - 1], theta_eng) - s.y[k - 1]).max(0.0)
+        } else {
+            0.0
+        };
+        worst = worst.max((s.f_ax[k] - expect).abs());
+    }
+    assert!(worst < 1e-10, "axial force off the law by {worst} N");
+    // the preload alone: no compression force, no friction
+    let pre = steps(&over(0.0, mu_c), &LAB_POLY, &[]);
+    let (_, big0) = check_load_law(&pre, 1.0, theta_eng, &LAB_POLY, LAB_THETA_MAX, &|_, _| 0.0);
+    assert_eq!(big0, 0.0);
+}
+
 // ---------------------------------------------------------------------------------------
 // engaged_viscous_friction, engaged_friction, engagement_periodic_torque
 // ---------------------------------------------------------------------------------------

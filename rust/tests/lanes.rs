@@ -405,7 +405,7 @@ fn engaged_effects_in_lanes_are_the_scalar_results() {
 /// for bit; each effect changes its run; and eight of them run in one lockstep chunk
 /// (the chunk's time loop divided among its runs: one `wall_time_s` for all).
 fn fx_runs() -> Vec<RunInputs> {
-    let effects: [&[(&'static str, f64)]; 12] = [
+    let effects: [&[(&'static str, f64)]; 13] = [
         &[("top_load_k", 3.0e4), ("top_load_preload", 50.0)],
         &[
             ("top_load_k", 2.0e4),
@@ -439,6 +439,11 @@ fn fx_runs() -> Vec<RunInputs> {
             ("top_load_k", 3.0e4),
             ("top_load_preload", 40.0),
             ("viscous_b", 5.0e-4),
+        ],
+        &[
+            ("top_load_k", 3.7e4),
+            ("top_load_preload", 60.0),
+            ("top_load_mu_c", 2.0e-3),
         ],
     ];
     let mut runs = Vec::new();
@@ -475,6 +480,7 @@ fn effects_in_lanes_are_the_scalar_results() {
         plain.params.top_load_k = 0.0;
         plain.params.top_load_preload = 0.0;
         plain.params.top_load_mu_r = 0.0;
+        plain.params.top_load_mu_c = 0.0;
         plain.params.viscous_b = 0.0;
         plain.params.coulomb_t = 0.0;
         plain.params.stribeck_t = 0.0;

@@ -112,7 +112,7 @@ __all__ = ["DEFAULT_CANDIDATES", "run_campaign_diagnose", "campaign_diagnose_com
 
 #: the candidates, in the order they are tried (those of the library that exist)
 DEFAULT_CANDIDATES = (
-    "axial_load", "top_load_friction", "viscous_friction", "engaged_viscous_friction", "coulomb_friction", "stribeck_friction",
+    "axial_load", "top_load_friction", "compression_friction", "viscous_friction", "engaged_viscous_friction", "coulomb_friction", "stribeck_friction",
     "engaged_friction",
     "angle_periodic_torque", "engagement_periodic_torque", "slowing_latency", "torque_constant_scale", "inertia_scale",
 )

@@ -75,6 +75,16 @@ EFFECTS: dict[str, EffectSpec] = {
             requires=("axial_load",),
         ),
         EffectSpec(
+            "compression_friction",
+            "The friction mu_r k (z_cap - y)+ of the axial force's compression part alone, "
+            "the force beyond axial_load's preload, on the spindle while the thread is "
+            "engaged: a preload that the head's spring holds against a stop inside the "
+            "head loads the vertical screw but not the thread flanks until the cap "
+            "compresses the spring. Needs axial_load.",
+            (ParamSpec("mu_r_m", "top_load_mu_c", 1e-4, 2e-2, 0.0, "m", log=True),),
+            requires=("axial_load",),
+        ),
+        EffectSpec(
             "viscous_friction",
             "Viscous friction b omega on the spindle.",
             (ParamSpec("b_Nms_per_rad", "viscous_b", 0.0, 0.02, 0.0, "Nm s/rad"),),

@@ -400,6 +400,8 @@ def _spindle_effects(p: Mapping[str, float], dd: Sequence[float], omega: float, 
     if contact:
         if engaged:  # the axial force loads the engaged thread flanks
             tau += p["top_load_mu_r"] * f_axial
+            if p["top_load_mu_c"] != 0.0:  # the compression force's friction alone
+                tau += p["top_load_mu_c"] * (p["top_load_k"] * compression)
             if p["engaged_viscous_b"] != 0.0 or p["engaged_coulomb_T"] != 0.0:  # T_e + b_e omega
                 tau += p["engaged_coulomb_T"] + p["engaged_viscous_b"] * omega
             if p["eng_periodic_amp"] != 0.0 or p["eng_periodic_mean"] != 0.0:  # locked to engagement
@@ -423,7 +425,7 @@ _DEFAULTS = {
     "torque_filter": 1.0e-3, "rot_ref_ramp": 0.0, "out_dt": 1.0e-3, "alpha": 1.0,
     "theta_eng": 0.0, "speed_dist_amp": 0.0, "speed_dist_freq": 0.0,
     "speed_dist_per_rev": 0.0, "speed_dist_phase": 0.0, "top_load_k": 0.0,
-    "top_load_mu_r": 0.0, "top_load_preload": 0.0, "viscous_b": 0.0, "coulomb_T": 0.0, "stribeck_T": 0.0, "stribeck_omega": 1.0, "periodic_amp": 0.0,
+    "top_load_mu_r": 0.0, "top_load_mu_c": 0.0, "top_load_preload": 0.0, "viscous_b": 0.0, "coulomb_T": 0.0, "stribeck_T": 0.0, "stribeck_omega": 1.0, "periodic_amp": 0.0,
     "periodic_harmonic": 1.0, "periodic_phase": 0.0, "slowing_delay": 0.0,
     "slowing_filter": 0.0, "kt_scale": 1.0, "inertia_scale": 1.0, "engaged_viscous_b": 0.0,
     "engaged_coulomb_T": 0.0, "eng_periodic_amp": 0.0, "eng_periodic_harmonic": 1.0,

@@ -427,6 +427,7 @@ struct FxLanes<T> {
     k: T,
     preload: T,
     mu_r: T,
+    mu_c: T,
     coulomb: T,
     viscous: T,
     stribeck_t: T,
@@ -444,6 +445,7 @@ struct FxLanes<T> {
     m_eng_fric: T,
     m_eng_per: T,
     m_per: T,
+    m_mu_c: T,
 }
 
 impl<T: Real> FxLanes<T> {
@@ -452,8 +454,9 @@ impl<T: Real> FxLanes<T> {
     /// keeps its value (a select, so no +0 is added where the scalar path adds nothing);
     /// each exponential and sine is the scalar libm call of the lanes that need it.
     /// `omega`: head speed [rad/s]; `wrap`: theta_wrap [rad]; `arg`: theta_wrap -
-    /// theta_eng [rad]; `f_ax`: axial force [N]; `(rotating, contact, engaged)` masks;
-    /// `any`: whether any lane has a dry or viscous friction, a top-load friction, the
+    /// theta_eng [rad]; `f_ax`: axial force [N]; `compression`: of the head-cap
+    /// compliance [m]; `(rotating, contact, engaged)` masks; `switches`: whether any lane
+    /// has a dry or viscous friction, a top-load friction, a compression friction, the
     /// Stribeck, engaged-friction, engagement-periodic and contact-periodic switch on (a
     /// term no lane has adds exactly +0 or nothing: see [`run_lanes`]); `nl` live lanes.
     #[allow(clippy::too_many_arguments)]
@@ -463,11 +466,12 @@ impl<T: Real> FxLanes<T> {
         omega: T,
         wrap: T,
         arg: T,
-        f_ax: T,
+        (f_ax, compression): (T, T),
         (rotating, contact, engaged): (T::SimdBool, T::SimdBool, T::SimdBool),
-        (any_dry, any_mu, any_st, any_ef, any_ep, any_p): (bool, bool, bool, bool, bool, bool),
+        switches: (bool, bool, bool, bool, bool, bool, bool),
         nl: usize,
     ) -> T {
+        let (any_dry, any_mu, any_mu_c, any_st, any_ef, any_ep, any_p) = switches;
         let zero = T::zero();
         let per_lane = |m: T::SimdBool, f: &dyn Fn(usize) -> f64| -> T {
             let mut v = zero;
@@ -491,6 +495,10 @@ impl<T: Real> FxLanes<T> {
         }
         if any_mu {
             tau = (tau + self.mu_r * f_ax).select(engaged, tau);
+        }
+        if any_mu_c {
+            let m = engaged & on(self.m_mu_c);
+            tau = (tau + self.mu_c * (self.k * compression)).select(m, tau);
         }
         if any_ef {
             let m = engaged & on(self.m_eng_fric);
@@ -639,6 +647,7 @@ pub(crate) fn run_lanes<
         k: g(&|inp| inp.params.top_load_k),
         preload: g(&|inp| inp.params.top_load_preload),
         mu_r: g(&|inp| inp.params.top_load_mu_r),
+        mu_c: g(&|inp| inp.params.top_load_mu_c),
         coulomb: g(&|inp| inp.params.coulomb_t),
         viscous: g(&|inp| inp.params.viscous_b),
         stribeck_t: g(&|inp| inp.params.stribeck_t),
@@ -660,6 +669,7 @@ pub(crate) fn run_lanes<
             flag(inp.params.eng_periodic_amp != 0.0 || inp.params.eng_periodic_mean != 0.0)
         }),
         m_per: g(&|inp| flag(inp.params.periodic_amp != 0.0)),
+        m_mu_c: g(&|inp| flag(inp.params.top_load_mu_c != 0.0)),
     };
     let any = |f: &dyn Fn(&Params) -> bool| ctl.iter().any(|c| f(&c.inp.params));
     let fx_stribeck = FX && any(&|p| p.stribeck_t != 0.0);
@@ -673,6 +683,7 @@ pub(crate) fn run_lanes<
     // periodic terms, which come after, so never -0).
     let fx_axial = FX && any(&|p| p.top_load_k != 0.0 || p.top_load_preload != 0.0);
     let fx_mu = fx_axial && any(&|p| p.top_load_mu_r != 0.0);
+    let fx_mu_c = fx_axial && any(&|p| p.top_load_mu_c != 0.0);
     let fx_dry = FX && any(&|p| p.coulomb_t != 0.0 || p.viscous_b != 0.0);
     let b1 = g(&|inp| lag_coeff(dt, inp.params.torque_filter));
     let b2 = g(&|inp| lag_coeff(dt, inp.params.slowing_filter));
@@ -1071,16 +1082,26 @@ pub(crate) fn run_lanes<
                     }
                 }
             }
+            let mut compression = zero;
             if fx_axial {
                 let y = vax.s_screw * th[1];
                 let cap = max0(fx.y_contact - fx.pitch_per_rad * max0(arg));
-                let compression = max0(cap - y);
+                compression = max0(cap - y);
                 f_ax = (fx.preload + fx.k * compression).select(in_contact, zero);
             }
             let engaged = in_contact & wrap.simd_ge(theta_eng);
             let flags = (on(f_rotating), in_contact, engaged);
-            let switches = (fx_dry, fx_mu, fx_stribeck, fx_eng_fric, fx_eng_per, fx_per);
-            tau_fx = fx.spindle_torque(om[0], wrap, arg, f_ax, flags, switches, nl);
+            let switches = (
+                fx_dry,
+                fx_mu,
+                fx_mu_c,
+                fx_stribeck,
+                fx_eng_fric,
+                fx_eng_per,
+                fx_per,
+            );
+            let forces = (f_ax, compression);
+            tau_fx = fx.spindle_torque(om[0], wrap, arg, forces, flags, switches, nl);
         } else if in_contact.any() {
             let wrap = th[0] - th_at_contact;
             let arg = if ENG { wrap - theta_eng } else { wrap };

@@ -140,10 +140,11 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     the effect's own signature: omega (viscous), 1 (Coulomb), sin and cos of k theta
     (periodic; for the engagement-locked one of k (theta - theta_eng), and 1 for its mean
     part), each times "engaged" (theta >= theta_eng) for the engaged-only forms, and for
-    the top-load friction the engaged axial force F = F0 + k x. For ``axial_load`` (no
+    the top-load friction the engaged axial force F = F0 + k x (the compression friction:
+    k x alone). For ``axial_load`` (no
     spindle torque of its own) F0 and k come from a regression of the force in the
     vertical torque (see :func:`axial_force_estimate`) on the compression x of the
-    head-cap compliance; ``top_load_friction`` takes them from the current model's
+    head-cap compliance; ``top_load_friction`` and ``compression_friction`` take them from the current model's
     ``axial_load`` (without one it traces them too, as ``axial_load.*`` keys). Returns the effect's parameters and ``base.alpha``, keyed as the
     candidate study's space.
 
@@ -188,9 +189,9 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     elif name == "angle_periodic_torque":
         k = float(fixed.get("harmonic_per_rev", 1.0))
         cols, keys = [np.sin(k * th), np.cos(k * th)], ["_sin", "_cos"]
-    elif name in ("axial_load", "top_load_friction"):
+    elif name in ("axial_load", "top_load_friction", "compression_friction"):
         x = feats["compression"].to_numpy()
-        ax = res.config.effects.get("axial_load") if name == "top_load_friction" else None
+        ax = res.config.effects.get("axial_load") if name != "axial_load" else None
         if ax:  # the force of the current model's axial load
             f0, kk = float(ax.get("preload_N", 0.0)), float(ax.get("stiffness_N_per_m", 0.0))
         else:
@@ -203,7 +204,8 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
             out["preload_N"], out["stiffness_N_per_m"] = float(f0), float(kk)
             cols, keys = [], []
         else:
-            cols, keys = [np.where(engaged, f0 + kk * x, 0.0)], ["mu_r_m"]
+            force = kk * x if name == "compression_friction" else f0 + kk * x  # beyond the preload, or all of it
+            cols, keys = [np.where(engaged, force, 0.0)], ["mu_r_m"]
             if not ax:  # the axial load comes with the friction (diagnose): its start too
                 brought = {"axial_load.preload_N": float(f0), "axial_load.stiffness_N_per_m": float(kk)}
     elif name == "engaged_viscous_friction":
