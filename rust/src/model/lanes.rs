@@ -417,6 +417,27 @@ struct LaneCtl<'a> {
     err: Option<CoreError>,
 }
 
+/// The characteristic f(arg) of the lanes in contact (0 elsewhere): all lanes at once
+/// where they share one, else lane by lane.
+#[inline(always)]
+fn char_lanes<T: Real>(
+    shared: &Option<CharLanes<T>>,
+    ctl: &[LaneCtl],
+    arg: T,
+    in_contact: T::SimdBool,
+) -> T {
+    if let Some(ch) = shared {
+        return ch.eval(arg).select(in_contact, T::zero());
+    }
+    let mut f = T::zero();
+    for (i, c) in ctl.iter().enumerate() {
+        if c.contact {
+            f.replace(i, c.charac.eval(arg.extract(i)));
+        }
+    }
+    f
+}
+
 /// The general path's per-lane constants ([`run_lanes`] with `FX`): the torque-constant
 /// scale, the cap geometry, the effect library's coefficients (named as in
 /// [`Effects`]) and its constant switches as 0/1 lanes (`m_*`).
@@ -1062,26 +1083,19 @@ pub(crate) fn run_lanes<
         // --- resistant torque: alpha f(theta_wrap - theta_eng) + no-load, >= 0 ---
         let mut f_theta = zero;
         let in_contact = on(f_contact);
+        // theta_wrap - theta_eng (the engagement and general paths) or theta_wrap. Before
+        // contact theta_wrap is taken as th - 0: every use of it is masked by contact (or
+        // by the engagement, which needs contact), as the scalar path's 0 is.
+        let wrap = th[0] - th_at_contact;
+        let arg = if FX || ENG { wrap - theta_eng } else { wrap };
+        if in_contact.any() {
+            f_theta = char_lanes(&charac, &ctl, arg, in_contact);
+        }
         let mut f_ax = zero;
         let mut tau_fx = zero;
         if FX {
-            // The scalar general path: theta_wrap (0 before contact), f(theta_wrap -
-            // theta_eng), the head-cap compression and the axial force, the effect torques.
-            // Before contact theta_wrap is taken as th - 0: every use of it below is
-            // masked by contact (or by the engagement, which needs contact).
-            let wrap = th[0] - th_at_contact;
-            let arg = wrap - theta_eng;
-            if in_contact.any() {
-                if let Some(ch) = &charac {
-                    f_theta = ch.eval(arg).select(in_contact, zero);
-                } else {
-                    for (i, c) in ctl.iter().enumerate() {
-                        if c.contact {
-                            f_theta.replace(i, c.charac.eval(arg.extract(i)));
-                        }
-                    }
-                }
-            }
+            // The scalar general path: the head-cap compression and the axial force, the
+            // effect torques.
             let mut compression = zero;
             if fx_axial {
                 let y = vax.s_screw * th[1];
@@ -1102,18 +1116,6 @@ pub(crate) fn run_lanes<
             );
             let forces = (f_ax, compression);
             tau_fx = fx.spindle_torque(om[0], wrap, arg, forces, flags, switches, nl);
-        } else if in_contact.any() {
-            let wrap = th[0] - th_at_contact;
-            let arg = if ENG { wrap - theta_eng } else { wrap };
-            if let Some(ch) = &charac {
-                f_theta = ch.eval(arg).select(in_contact, zero);
-            } else {
-                for (i, c) in ctl.iter().enumerate() {
-                    if c.contact {
-                        f_theta.replace(i, c.charac.eval(arg.extract(i)));
-                    }
-                }
-            }
         }
         let tau = if FX {
             alpha * f_theta + tau_fx
