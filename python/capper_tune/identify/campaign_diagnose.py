@@ -110,9 +110,13 @@ from capper_tune.publish import artifact_dir
 
 __all__ = ["DEFAULT_CANDIDATES", "run_campaign_diagnose", "campaign_diagnose_command"]
 
-#: the candidates, in the order they are tried (those of the library that exist)
+#: the candidates, in the order they are tried (those of the library that exist).
+#: ``compression_friction`` is not among them (``--candidates`` takes it): on the lab it
+#: scored best in round 1 but its preload was not identifiable, and on
+#: ../shared/campaigns/topload it took one of the round's CV_TRIES from ``axial_load``
+#: (README, "Campaign diagnose")
 DEFAULT_CANDIDATES = (
-    "axial_load", "top_load_friction", "compression_friction", "viscous_friction", "engaged_viscous_friction", "coulomb_friction", "stribeck_friction",
+    "axial_load", "top_load_friction", "viscous_friction", "engaged_viscous_friction", "coulomb_friction", "stribeck_friction",
     "engaged_friction",
     "angle_periodic_torque", "engagement_periodic_torque", "slowing_latency", "torque_constant_scale", "inertia_scale",
 )
