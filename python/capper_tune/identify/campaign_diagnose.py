@@ -159,7 +159,6 @@ OFF_TRIALS = 1
 TESTER_PRIOR_VERSION = "+mean-prior+nominal-start+two-grids"
 #: trials added to each candidate's budget by ``--tester-prior`` (its second traced start point)
 TESTER_PRIOR_TRIALS = 2
-#: Monte Carlo draws per held-out test for its 90 % intervals
 
 
 def diagnose_loss(m: Mapping[str, float]) -> float:

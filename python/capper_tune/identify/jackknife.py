@@ -97,23 +97,14 @@ class Jackknife:
     def draw(self, center: Mapping[str, float], space: Mapping[str, tuple], n: int, rng: np.random.Generator) -> list[dict[str, float]]:
         """``n`` parameter sets from N(center, cov) in the searched coordinates, clipped to the
         bounds (an angle on the whole circle wrapped onto it first)."""
-        c = np.array([center[nm] for nm in self.names], dtype=np.float64)
-        c = np.where(self.logs, np.log(np.maximum(c, 1e-300)), c)
-        x = rng.multivariate_normal(c, self.cov, size=n, method="eigh")
-        x = np.where(self.logs, np.exp(x), x)
-        if self.circular is not None:  # an angle drawn past +-pi comes round the circle
-            x = np.where(self.circular, np.remainder(x + math.pi, 2 * math.pi) - math.pi, x)
-        lo = np.array([float(space[nm][0]) for nm in self.names])
-        hi = np.array([float(space[nm][1]) for nm in self.names])
-        x = np.clip(x, lo, hi)
-        return [dict(zip(self.names, map(float, row), strict=True)) for row in x]
+        return self.draw_scored(center, space, n, rng)[0]
 
     def draw_scored(self, center: Mapping[str, float], space: Mapping[str, tuple], n: int, rng: np.random.Generator
                     ) -> tuple[list[dict[str, float]], np.ndarray]:
-        """``n`` parameter sets from N(center, cov) as :meth:`draw` makes them, and each
-        one's squared Mahalanobis distance from ``center`` before the clip (on the
-        covariance's own span: the jackknife of K folds has rank K - 1 at most), the
-        proposal density of an importance weight."""
+        """:meth:`draw`'s ``n`` parameter sets, and each one's squared Mahalanobis
+        distance from ``center`` before the clip (on the covariance's own span: the
+        jackknife of K folds has rank K - 1 at most), the proposal density of an
+        importance weight."""
         c = np.array([center[nm] for nm in self.names], dtype=np.float64)
         c = np.where(self.logs, np.log(np.maximum(c, 1e-300)), c)
         lam, vec = np.linalg.eigh(self.cov)
