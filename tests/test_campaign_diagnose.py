@@ -294,6 +294,8 @@ def test_a_candidate_with_its_off_point_is_never_worse_than_the_model(effect: st
         (["diagnose", "--tests", "1-99"], "--tests"),
         (["diagnose", "--tests", "1-20", "--candidates", "coulomb_friction,warp_drive"], "--candidates"),
         (["diagnose", "--tests", "1-20", "--folds", "1"], "--folds"),
+        (["diagnose", "--interval-draws", "8"], "--interval-draws"),
+        (["diagnose", "--tests", "1-20", "--interval-draws", "2"], "--interval-draws"),
     ],
 )
 def test_cli_errors_exit_2_naming_the_flag(argv: list[str], flag: str, capsys: pytest.CaptureFixture[str], tmp_path: Path,
@@ -307,6 +309,11 @@ def test_cli_errors_exit_2_naming_the_flag(argv: list[str], flag: str, capsys: p
 # --------------------------------------------------------------------------------------
 # slow: an own-model campaign end to end
 # --------------------------------------------------------------------------------------
+
+
+#: the intervals' parameter draws per fold in the slow diagnose tests (the intervals
+#: are tested on their own in test_predictive.py; the draws change nothing else)
+DRAWS = 8
 
 
 @pytest.mark.slow
@@ -324,7 +331,7 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
     generate_campaign(tmp_path / "c", effect="coulomb_friction", effect_params={"torque_Nm": 0.08}, n_low=4, n_high=4, seed=3)
     lab = load_lab(tmp_path / "c")
     rep = cd.run_campaign_diagnose(lab, "all", candidates=["coulomb_friction", "viscous_friction"], folds=4, rounds=2,
-                                   storage=f"sqlite:///{tmp_path / 's.db'}", progress=False, log=lambda *_: None)
+                                   storage=f"sqlite:///{tmp_path / 's.db'}", progress=False, log=lambda *_: None, draws=DRAWS)
     assert rep["accepted"] == ["coulomb_friction"], rep["candidates"]
     got = rep["final_model"]["effects"]["coulomb_friction"]["torque_Nm"]
     assert got == pytest.approx(0.08, rel=0.20)
@@ -346,7 +353,7 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
     for side in ("before", "after"):  # the intervals' draws: weighted, a discrepancy per output
         d = rep["interval_draws"][side]
         assert [f["fold"] for f in d] == [1, 2, 3, 4]
-        assert all(1.0 <= f["effective_sample_size"] <= f["draws"] and set(f["discrepancy_sd"]) == {"final_wrap_angle_deg", "closure_time_ms"}
+        assert all(f["draws"] == DRAWS and 1.0 <= f["effective_sample_size"] <= f["draws"] and set(f["discrepancy_sd"]) == {"final_wrap_angle_deg", "closure_time_ms"}
                    and min(f["discrepancy_sd"].values()) >= 0.0 for f in d)
 
 

@@ -153,7 +153,8 @@ def _diagnose(folder: Path, form: str) -> tuple[dict[str, Any], Any]:
     lab = load_lab(folder)
     rep = run_campaign_diagnose(lab, "all", candidates=_existing(CANDIDATES[form]), folds=3, rounds=ROUNDS[form],
                                 storage=f"sqlite:///{folder / 'studies.db'}",
-                                seed=0, progress=False, log=lambda *_: None)
+                                seed=0, progress=False, log=lambda *_: None,
+                                draws=8)  # the intervals' draws: they change nothing the tests here check
     return rep, lab
 
 

@@ -109,7 +109,7 @@ def test_candidates_honour_requires():
     assert "axial_load" in SINGLE_TEST_CANDIDATES and "top_load_friction" in SINGLE_TEST_CANDIDATES
     # the campaign's forms only: --test N keeps its candidates and its figures
     assert not {"engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque",
-                "compression_friction"} & set(SINGLE_TEST_CANDIDATES)
+                "compression_friction", "thread_speed_weakening"} & set(SINGLE_TEST_CANDIDATES)
 
 
 def test_engaged_forms_reach_the_core():

@@ -75,6 +75,7 @@ _EFFECTS = (
     {"engaged_viscous_b": 8e-3},
     {"eng_periodic_amp": 0.1, "eng_periodic_harmonic": 4.0, "eng_periodic_phase": -0.5, "eng_periodic_mean": 0.05},
     {"top_load_k": 3.7e4, "top_load_preload": 60.0, "top_load_mu_c": 2.0e-3},
+    {"thread_weak_s": 0.3, "thread_weak_omega": 20.0},  # the scalar path, inside a lanes batch
     {"kt_scale": 0.9},
     {"inertia_scale": 1.3, "coulomb_T": 0.03},
 )

@@ -122,6 +122,7 @@ def test_switching_reference_with_effects(lab, forms):
         "axial_load": {"stiffness_N_per_m": 2e4, "preload_N": 20.0},
         "top_load_friction": {"mu_r_m": 5e-3},
         "compression_friction": {"mu_r_m": 4e-3},
+        "thread_speed_weakening": {"weakening": 0.3, "speed_rad_s": 20.0},
         "viscous_friction": {"b_Nms_per_rad": 2e-3},
         "coulomb_friction": {"torque_Nm": 0.02, "stribeck_Nm": 0.03, "stribeck_speed_rad_s": 5.0},
         "angle_periodic_torque": {"amplitude_Nm": 0.05, "harmonic_per_rev": 2.0, "phase_rad": 0.4},

@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5)")
     d.add_argument("--candidates", metavar="E1,E2", default=None, help="candidate effects of --tests (default: the library's)")
     d.add_argument("--study", metavar="NAME", help="study name prefix of --tests (default diagnose-tests-SPEC)")
+    d.add_argument("--interval-draws", type=int, default=None, metavar="N",
+                   help="with --tests: parameter draws per fold of the 90 %% intervals (default 32; more draws, "
+                        "finer intervals, longer run)")
     d.add_argument("--tester-prior", action="store_true", default=None,
                    help="with --tests: the tester curves' prior on the population's alpha_mean, N(1, (cv/sqrt(n))^2), "
                         "and the search's nominal start point (see the README: it helps where the model can explain the "
@@ -145,7 +148,8 @@ def _dispatch(a: argparse.Namespace) -> int:
             from capper_tune.identify.campaign_diagnose import campaign_diagnose_command
 
             return campaign_diagnose_command(a)
-        for flag, v in (("--folds", a.folds), ("--candidates", a.candidates), ("--study", a.study), ("--tester-prior", a.tester_prior)):
+        for flag, v in (("--folds", a.folds), ("--candidates", a.candidates), ("--study", a.study), ("--tester-prior", a.tester_prior),
+                        ("--interval-draws", a.interval_draws)):
             if v is not None:
                 raise InputError("only with --tests SPEC", key=flag)
         a.test = 6 if a.test is None else a.test

@@ -10,6 +10,9 @@
 //! its compression part alone, the force beyond the preload. `engaged_viscous_friction`, `engaged_friction` and
 //! `engagement_periodic_torque` act only while the thread is engaged; the last is locked
 //! to the engagement angle, where `angle_periodic_torque` is locked to contact.
+//! `thread_speed_weakening` takes a part of the cap's own torque alpha f(theta) away at
+//! speed (the thread friction falls with the sliding speed; the tester's curves were
+//! taken at 6 rpm).
 //! `slowing_latency`, `torque_constant_scale` and `inertia_scale` act inside the model
 //! loop (reference generator, motor torque, inertia).
 
@@ -69,6 +72,9 @@ pub struct Effects {
     eng_periodic_k: f64,
     eng_periodic_phase: f64,
     eng_periodic_mean: f64,
+    weak_s: f64,
+    weak_omega: f64,
+    alpha: f64,
     theta_eng: f64,
     dd: Vec<f64>,
     any_dd: bool,
@@ -99,6 +105,9 @@ impl Effects {
             eng_periodic_k: p.eng_periodic_harmonic,
             eng_periodic_phase: p.eng_periodic_phase,
             eng_periodic_mean: p.eng_periodic_mean,
+            weak_s: p.thread_weak_s,
+            weak_omega: p.thread_weak_omega,
+            alpha: p.alpha,
             theta_eng: p.theta_eng,
             dd,
             any_dd,
@@ -116,6 +125,7 @@ impl Effects {
             && self.coulomb_t == 0.0
             && self.stribeck_t == 0.0
             && self.periodic_amp == 0.0
+            && self.weak_s == 0.0
             && !self.engaged_friction_on()
             && !self.eng_periodic_on()
             && !self.any_dd
@@ -169,6 +179,14 @@ impl Effects {
                 if self.engaged_friction_on() {
                     // T_e + b_e omega [Nm]: friction of the engaged thread.
                     tau += self.engaged_coulomb_t + self.engaged_viscous_b * s.omega;
+                }
+                if self.weak_s != 0.0 {
+                    // -s (1 - exp(-omega / omega_w)) alpha f(theta) [Nm]: the cap's torque
+                    // as the tester took it at rest, falling by up to s at speed
+                    // (thread_speed_weakening); 1 - exp(-x) as -expm1(-x).
+                    tau += self.weak_s
+                        * (-s.omega / self.weak_omega).exp_m1()
+                        * (self.alpha * s.f_theta);
                 }
                 if self.eng_periodic_on() {
                     // m + A sin(k (theta_wrap - theta_eng) + phi) [Nm], locked to the

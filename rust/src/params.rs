@@ -165,6 +165,13 @@ params! {
     /// effective radius [m]; mu_c k (z_cap - y)+ on the spindle while the thread is
     /// engaged, the friction of the axial force beyond its preload.
     top_load_mu_c: "top_load_mu_c" = 0.0, NonNeg;
+    /// Effect thread_speed_weakening: the fraction s [-] by which the cap's torque
+    /// alpha f(theta) falls at high head speed; the resistant torque gains
+    /// -s (1 - exp(-omega / omega_w)) alpha f(theta) while the thread is engaged (0: off).
+    thread_weak_s: "thread_weak_s" = 0.0, NonNeg;
+    /// Effect thread_speed_weakening: the speed omega_w over which the cap's torque falls
+    /// [rad/s].
+    thread_weak_omega: "thread_weak_omega" = 1.0, Pos;
     /// Effect axial_load: preload of the head spring, acting from contact [N].
     top_load_preload: "top_load_preload" = 0.0, NonNeg;
     /// Effect viscous_friction: b [Nm s/rad].

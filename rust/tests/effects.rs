@@ -700,6 +700,48 @@ fn compression_friction_is_mu_c_times_the_force_beyond_the_preload() {
     assert_eq!(big0, 0.0);
 }
 
+/// thread_speed_weakening: with s = 0.4 and omega_w = 5 rad/s, the resistant torque
+/// obeys the law with -s (1 - exp(-omega / omega_w)) alpha f(wrap - theta_eng) added while
+/// the thread is engaged: it only takes torque away, by up to s of the cap's torque at
+/// the run-down speed, and at rest (omega = 0) it is zero.
+#[test]
+fn thread_weakening_takes_s_of_the_cap_torque_at_speed() {
+    let (ws, w_w, theta_eng, alpha) = (0.4, 5.0, 0.8, 1.0);
+    let s = steps(
+        &[
+            ("thread_weak_s", ws),
+            ("thread_weak_omega", w_w),
+            ("theta_eng", theta_eng),
+        ],
+        &LAB_POLY,
+        &[],
+    );
+    let weak = |s: &Steps, k: usize| {
+        if engaged(s, k, theta_eng) {
+            let f = charac(&LAB_POLY, LAB_THETA_MAX, s.wrap[k - 1] - theta_eng);
+            ws * (-s.om[k - 1] / w_w).exp_m1() * (alpha * f)
+        } else {
+            0.0
+        }
+    };
+    let (checked, big) = check_load_law(&s, alpha, theta_eng, &LAB_POLY, LAB_THETA_MAX, &weak);
+    assert!(checked > 1000 && big > 1e-2, "the weakening acts ({big} Nm at most)");
+    // it takes torque away and never more than s of the cap's torque
+    let mut ratio = 0.0f64;
+    for k in 1..s.n() {
+        let x = weak(&s, k);
+        assert!(x <= 0.0);
+        if engaged(&s, k, theta_eng) {
+            let f = alpha * charac(&LAB_POLY, LAB_THETA_MAX, s.wrap[k - 1] - theta_eng);
+            if f > 1e-3 {
+                ratio = ratio.max(-x / f);
+            }
+        }
+    }
+    // the head runs down at several omega_w: the cap's torque is down by nearly s there
+    assert!(ratio > 0.9 * ws && ratio < ws, "largest fraction taken {ratio}");
+}
+
 // ---------------------------------------------------------------------------------------
 // engaged_viscous_friction, engaged_friction, engagement_periodic_torque
 // ---------------------------------------------------------------------------------------

@@ -29,7 +29,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    spindle turns shows, apart from the load, at each series' own speed)
    (:func:`diagnose_loss`).
 3. **Acceptance by cross-validation over tests**: the candidates with Delta BIC < 0, best
-   first (at most :data:`CV_TRIES` a round), are refitted in K folds by test, each fold
+   first (at most :data:`CV_TRIES` identifiable ones a round, and :data:`CV_MAX` in all:
+   one found not identifiable does not use up a try), are refitted in K folds by test, each fold
    without its own tests (started from the model's fit of the same fold, never from the
    full fit; local alpha grids around the training tests' alpha_i). Each held-out test is predicted at its fold's alpha_mean,
    never its own alpha_i. A candidate is accepted when its typical held-out loss is lower
@@ -114,7 +115,9 @@ __all__ = ["DEFAULT_CANDIDATES", "run_campaign_diagnose", "campaign_diagnose_com
 #: ``compression_friction`` is not among them (``--candidates`` takes it): on the lab it
 #: scored best in round 1 but its preload was not identifiable, and on
 #: ../shared/campaigns/topload it took one of the round's CV_TRIES from ``axial_load``
-#: (README, "Campaign diagnose")
+#: (README, "Campaign diagnose"). Nor is ``thread_speed_weakening``: on the lab, round 1
+#: fitted it at s = 0 (Delta BIC +9.21, its two parameters' penalty) and round 2 at
+#: s = 0.025 (+9.11 against the best model point known), so it only costs a fit a round.
 DEFAULT_CANDIDATES = (
     "axial_load", "top_load_friction", "viscous_friction", "engaged_viscous_friction", "coulomb_friction", "stribeck_friction",
     "engaged_friction",
@@ -134,6 +137,11 @@ FOLD_BUDGET_FACTOR = 1
 #: rounds of the greedy search, candidates cross-validated per round at most
 DEFAULT_ROUNDS = 2
 CV_TRIES = 2
+#: candidates cross-validated per round at most, counting those found not identifiable
+#: (which do not take one of the CV_TRIES: the search goes on down the list past them)
+CV_MAX = 4
+#: the fewest parameter draws per fold the intervals take (``--interval-draws``)
+MIN_DRAWS = 4
 #: the version of the diagnose loss (part of every study's key)
 LOSS_VERSION = "fit3+vert+spin"
 #: the version of the search's points (part of every study's key): "+off-last", the
@@ -211,8 +219,10 @@ class _Search:
     """The state of one campaign diagnose: the cases, the folds, the fits."""
 
     def __init__(self, lab: Lab, cases: list[Case], folds: int, prior_cv: float, storage: str | None, name: str, seed: int,
-                 fidelity: str, progress: bool, trials: int | None, log: Any, tester_prior: bool = False) -> None:
+                 fidelity: str, progress: bool, trials: int | None, log: Any, tester_prior: bool = False,
+                 draws: int = predictive.N_DRAWS) -> None:
         self.lab, self.cases, self.folds, self.prior_cv = lab, cases, folds, prior_cv
+        self.draws = draws
         # --tester-prior: the tester's prior on alpha_mean, the nominal start point and the
         # alpha grid around the prior's mean (off: the search as before, None throughout)
         self.mean_prior = tester_mean_prior(lab, prior_cv) if tester_prior else None
@@ -420,7 +430,7 @@ class _Search:
         for k, fo in enumerate(fits):
             rng = np.random.default_rng(self.seed + k)
             held = _with_settings([c for c in self.cases if self.fold_of[c.test] == k], fo.settings)
-            fd = predictive.weighted_draws(fo, jk, space, self.prior_cv, self.fidelity, kappa, predictive.N_DRAWS, rng, self.mean_prior)
+            fd = predictive.weighted_draws(fo, jk, space, self.prior_cv, self.fidelity, kappa, self.draws, rng, self.mean_prior)
             draws.append(fd)
             outcomes.update(predictive.draw_outcomes(held, fd, self.fidelity, rng))
         iv, sds = predictive.fold_intervals(outcomes, {t: pred[t]["after"] for t in outcomes}, self.fold_of)
@@ -434,10 +444,13 @@ class _Search:
 
 def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | None = None, trials: int | None = None, folds: int = DEFAULT_FOLDS,
                           rounds: int = DEFAULT_ROUNDS, storage: str | None = None, study: str | None = None, seed: int = 0,
-                          fidelity: str = "averaged", progress: bool = True, log: Any = print, tester_prior: bool = False) -> dict[str, Any]:
+                          fidelity: str = "averaged", progress: bool = True, log: Any = print, tester_prior: bool = False,
+                          draws: int = predictive.N_DRAWS) -> dict[str, Any]:
     """The campaign diagnose (see the module docstring); returns the report. ``tester_prior``
     (``--tester-prior``): the tester curves' prior on alpha_mean (:func:`tester_mean_prior`),
-    with the nominal start point and the alpha grid around the prior's mean."""
+    with the nominal start point and the alpha grid around the prior's mean. ``draws``
+    (``--interval-draws``): the parameter draws per fold of the 90 % intervals (they
+    change the intervals only, never the search, the accepted effects or the fits)."""
     t0 = time.perf_counter()
     tests = parse_tests(spec, lab.plan.tests)
     cands = _candidates(candidates)
@@ -445,11 +458,13 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         raise InputError("must be >= 2", key="--trials")
     if rounds < 0:
         raise InputError("must be >= 0", key="--rounds")
+    if draws < MIN_DRAWS:
+        raise InputError(f"must be >= {MIN_DRAWS}, got {draws}", key="--interval-draws")
     name = check_study_name(study or f"diagnose-tests-{spec_label(spec)}")
     if folds < 2 or folds > len(tests):
         raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
     cases, left_out, prior_cv = campaign_cases(lab, tests, progress=progress, log=log, need=max(3, folds), what="the campaign diagnose")
-    s = _Search(lab, cases, folds, prior_cv, storage, name, seed, fidelity, progress, trials, log, tester_prior=tester_prior)
+    s = _Search(lab, cases, folds, prior_cv, storage, name, seed, fidelity, progress, trials, log, tester_prior=tester_prior, draws=draws)
     log(f"campaign diagnose of {len(cases)} tests, {folds} folds, up to {rounds} effects from: {', '.join(cands)}")
 
     model: list[str] = []
@@ -498,7 +513,10 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
                 "Delta BIC against that point: " + ", ".join(f"{'+'.join(g)} {r['delta_bic']:+.2f}" for _d, g, _f, r in screened))
         screened.sort(key=lambda x: x[0])
         accepted = None
-        for _dbic, group, fo, row in [x for x in screened if x[0] < 0][:CV_TRIES]:
+        tried = 0  # the identifiable candidates cross-validated this round
+        for n_cv, (_dbic, group, fo, row) in enumerate(x for x in screened if x[0] < 0):
+            if tried >= CV_TRIES or n_cv >= CV_MAX:
+                break
             c = group[-1]
             p_c, f_c, fits_c = s.cv(model + group, fo, prev=fits, group=group, kappa=kappa)
             h = s.heldout(p_c)
@@ -506,6 +524,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
             row["identifiable"] = all(u["identifiable"] for k, u in unc.items() if k.split(".", 1)[0] in group)
             row["intervals"] = {k: [u["lo95"], u["hi95"]] for k, u in unc.items() if k.split(".", 1)[0] in group}
             row["heldout_loss"] = h
+            tried += bool(row["identifiable"])
             ok = h < cur_cv and row["identifiable"]
             log(f"round {rnd + 1}: {c}: typical held-out loss {h:.4g} against {cur_cv:.4g}"
                 + ("" if row["identifiable"] else ", not identifiable") + ": " + ("accepted" if ok else "rejected"))
@@ -521,11 +540,13 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         centers = list(full.profile.alpha)
         cur_value = full.profile.value
 
-    log("the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters)")
+    log(f"the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters, {draws} draws a fold)")
+    t_iv = time.perf_counter()
     jk_base, draws_base = s.intervals([], base_full, fits_base, pred_base, dispersion(base_full.profile.loss, len(base_full.shared), terms=5))
-    jk, draws = (jk_base, draws_base) if not model else s.intervals(model, full, fits, pred, kappa)
+    jk, draws_after = (jk_base, draws_base) if not model else s.intervals(model, full, fits, pred, kappa)
     rep = _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
-    rep["interval_draws"] = {"before": draws_base, "after": draws}
+    log(f"the intervals took {time.perf_counter() - t_iv:.1f} s")
+    rep["interval_draws"] = {"before": draws_base, "after": draws_after}
     return rep
 
 
@@ -594,7 +615,7 @@ def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackk
             "acceptance": "greedy: Delta BIC over all tests < 0 (quasi-likelihood, the model's dispersion), then a lower typical "
                           "held-out loss over K folds by test and every parameter identifiable",
             "intervals_shared": f"delete-a-fold jackknife over tests ({s.folds} folds), t quantile with {s.folds - 1} dof",
-            "interval90": predictive.describe(),
+            "interval90": predictive.describe(s.draws),
         },
         "left_out": {str(n): why for n, why in left_out.items()},
         "wall_time_s": time.perf_counter() - t0,
@@ -614,7 +635,8 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
     cands = [c.strip() for c in a.candidates.split(",") if c.strip()] if getattr(a, "candidates", None) else None
     rep = run_campaign_diagnose(lab, a.tests, candidates=cands, trials=a.trials, folds=a.folds if a.folds is not None else DEFAULT_FOLDS,
                                 rounds=a.max_effects, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity,
-                                tester_prior=bool(getattr(a, "tester_prior", False)))
+                                tester_prior=bool(getattr(a, "tester_prior", False)),
+                                draws=a.interval_draws if getattr(a, "interval_draws", None) is not None else predictive.N_DRAWS)
     _print_table(rep)
     print("candidates (Delta BIC over all tests; held-out loss where cross-validated):")
     for r in rep["candidates"]:

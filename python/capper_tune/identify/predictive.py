@@ -167,9 +167,9 @@ def fold_intervals(outcomes: Mapping[int, Mapping[str, tuple[np.ndarray, np.ndar
     return iv, sds
 
 
-def describe() -> str:
-    """The report's line on the method."""
-    return (f"5-95 % of each held-out test's predictive mixture: {N_DRAWS} draws per fold of the shared parameters from the "
+def describe(draws: int = N_DRAWS) -> str:
+    """The report's line on the method, with ``draws`` parameter draws per fold."""
+    return (f"5-95 % of each held-out test's predictive mixture: {draws} draws per fold of the shared parameters from the "
             "jackknife normal around the fold's optimum, importance-weighted by the fold's quasi-likelihood over the proposal "
             "(exp(-dV / 2 kappa) / q, population profiled at each draw; effective sample size per fold in interval_draws), alpha "
             "from that draw's population, plus a model discrepancy N(0, s^2) per output, s^2 the part of the other folds' "

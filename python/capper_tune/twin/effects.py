@@ -85,6 +85,19 @@ EFFECTS: dict[str, EffectSpec] = {
             requires=("axial_load",),
         ),
         EffectSpec(
+            "thread_speed_weakening",
+            "The cap's torque alpha f(theta) falling with the head speed while the thread is "
+            "engaged, -s (1 - exp(-omega / omega_w)) alpha f(theta): the thread's friction "
+            "weakens with its sliding speed (the tester's curves were taken at 6 rpm, the "
+            "machine runs down at hundreds), so the run-down at speed is lighter than the "
+            "curves say while the seating at the closure speed is close to them. It takes "
+            "torque away, where every other friction adds some.",
+            (
+                ParamSpec("weakening", "thread_weak_s", 0.0, 0.9, 0.0, "-"),
+                ParamSpec("speed_rad_s", "thread_weak_omega", 1.0, 200.0, 1.0, "rad/s", log=True),
+            ),
+        ),
+        EffectSpec(
             "viscous_friction",
             "Viscous friction b omega on the spindle.",
             (ParamSpec("b_Nms_per_rad", "viscous_b", 0.0, 0.02, 0.0, "Nm s/rad"),),

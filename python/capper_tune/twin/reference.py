@@ -404,6 +404,8 @@ def _spindle_effects(p: Mapping[str, float], dd: Sequence[float], omega: float, 
                 tau += p["top_load_mu_c"] * (p["top_load_k"] * compression)
             if p["engaged_viscous_b"] != 0.0 or p["engaged_coulomb_T"] != 0.0:  # T_e + b_e omega
                 tau += p["engaged_coulomb_T"] + p["engaged_viscous_b"] * omega
+            if p["thread_weak_s"] != 0.0:  # the cap's torque falls at speed: -s (1 - e^(-w / w_w)) alpha f
+                tau += p["thread_weak_s"] * math.expm1(-omega / p["thread_weak_omega"]) * (p["alpha"] * f_theta)
             if p["eng_periodic_amp"] != 0.0 or p["eng_periodic_mean"] != 0.0:  # locked to engagement
                 tau += p["eng_periodic_mean"] + p["eng_periodic_amp"] * math.sin(
                     p["eng_periodic_harmonic"] * (theta_wrap - p["theta_eng"]) + p["eng_periodic_phase"])
@@ -428,7 +430,7 @@ _DEFAULTS = {
     "top_load_mu_r": 0.0, "top_load_mu_c": 0.0, "top_load_preload": 0.0, "viscous_b": 0.0, "coulomb_T": 0.0, "stribeck_T": 0.0, "stribeck_omega": 1.0, "periodic_amp": 0.0,
     "periodic_harmonic": 1.0, "periodic_phase": 0.0, "slowing_delay": 0.0,
     "slowing_filter": 0.0, "kt_scale": 1.0, "inertia_scale": 1.0, "engaged_viscous_b": 0.0,
-    "engaged_coulomb_T": 0.0, "eng_periodic_amp": 0.0, "eng_periodic_harmonic": 1.0,
+    "engaged_coulomb_T": 0.0, "thread_weak_s": 0.0, "thread_weak_omega": 1.0, "eng_periodic_amp": 0.0, "eng_periodic_harmonic": 1.0,
     "eng_periodic_phase": 0.0, "eng_periodic_mean": 0.0,
 }  # fmt: skip
 

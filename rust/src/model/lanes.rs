@@ -50,7 +50,7 @@ impl<T: SimdRealField<Element = f64> + Scalar + Lane + Copy> Real for T {}
 /// What runs must share to run in lockstep: the torque path ([`PATH_PLAIN`],
 /// [`PATH_ENG`]: the engagement angle, [`PATH_FX`]: the effect library), whether the
 /// speed-sensor disturbance is on (`dist`), the step and the output interval. `None`: the
-/// run runs alone (a data-driven term).
+/// run runs alone (a data-driven term, the thread's speed weakening).
 pub(crate) type LaneKey = (u8, bool, u64, u64);
 
 /// The [`LaneKey`] of a run, if it can run in lockstep.
@@ -62,6 +62,8 @@ pub(crate) fn lane_key(inp: &RunInputs) -> Option<LaneKey> {
         TorquePath::Engagement => PATH_ENG,
         // The data-driven term's ten features stay on the scalar path.
         TorquePath::General if inp.dd_coeffs.iter().any(|c| *c != 0.0) => return None,
+        // So does the thread's speed weakening (its exp_m1 per lane is not written yet).
+        TorquePath::General if p.thread_weak_s != 0.0 => return None,
         TorquePath::General => PATH_FX,
     };
     let out_every = ((p.out_dt / p.dt).round() as usize).max(1) as u64;

@@ -208,6 +208,12 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
             cols, keys = [np.where(engaged, force, 0.0)], ["mu_r_m"]
             if not ax:  # the axial load comes with the friction (diagnose): its start too
                 brought = {"axial_load.preload_N": float(f0), "axial_load.stiffness_N_per_m": float(kk)}
+    elif name == "thread_speed_weakening":
+        # alpha f - c f (1 - e^(-omega / omega_w)), c = alpha s, at the speed omega_w given
+        # (fixed["speed_rad_s"], 10 rad/s by default): linear in alpha and c
+        w = float(fixed.get("speed_rad_s", 10.0))
+        cols, keys = [np.where(engaged, f * -np.expm1(-om / w), 0.0)], ["_c"]
+        out["speed_rad_s"] = w
     elif name == "engaged_viscous_friction":
         cols, keys = [np.where(engaged, om, 0.0)], ["b_Nms_per_rad"]
     elif name == "engaged_friction":
@@ -232,6 +238,9 @@ def initial_guess(ref: Case, res: SimResult, lab: Lab, name: str, fixed: Mapping
     out["alpha"] = float(coef[0])
     for key, c in zip(keys, coef[1:], strict=True):
         out[key] = float(c)
+    if name == "thread_speed_weakening":  # c = alpha s takes torque away: -c in the regression
+        c = -out.pop("_c")
+        out["weakening"] = float(np.clip(c / out["alpha"], 0.0, 0.9)) if out["alpha"] > 0 else 0.0
     if name in ("angle_periodic_torque", "engagement_periodic_torque"):
         a, b = out.pop("_sin"), out.pop("_cos")
         out["amplitude_Nm"], out["phase_rad"] = math.hypot(a, b), math.atan2(b, a)

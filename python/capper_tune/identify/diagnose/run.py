@@ -55,7 +55,8 @@ __all__ = ["SINGLE_TEST_CANDIDATES", "diagnose_command", "run_diagnose"]
 #: The pair must also clear the bars against its brought effects alone (the friction adds
 #: evidence), see :func:`_adds_to_brought`.
 SINGLE_TEST_CANDIDATES = tuple(n for n in EFFECTS if n not in (
-    "engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque", "compression_friction"))
+    "engaged_viscous_friction", "engaged_friction", "engagement_periodic_torque", "compression_friction",
+    "thread_speed_weakening"))
 
 
 
