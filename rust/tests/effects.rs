@@ -725,7 +725,10 @@ fn thread_weakening_takes_s_of_the_cap_torque_at_speed() {
         }
     };
     let (checked, big) = check_load_law(&s, alpha, theta_eng, &LAB_POLY, LAB_THETA_MAX, &weak);
-    assert!(checked > 1000 && big > 1e-2, "the weakening acts ({big} Nm at most)");
+    assert!(
+        checked > 1000 && big > 1e-2,
+        "the weakening acts ({big} Nm at most)"
+    );
     // it takes torque away and never more than s of the cap's torque
     let mut ratio = 0.0f64;
     for k in 1..s.n() {
@@ -739,7 +742,10 @@ fn thread_weakening_takes_s_of_the_cap_torque_at_speed() {
         }
     }
     // the head runs down at several omega_w: the cap's torque is down by nearly s there
-    assert!(ratio > 0.9 * ws && ratio < ws, "largest fraction taken {ratio}");
+    assert!(
+        ratio > 0.9 * ws && ratio < ws,
+        "largest fraction taken {ratio}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------
