@@ -169,6 +169,87 @@ def test_rescore_takes_each_candidate_against_the_best_model_point_known() -> No
     assert scr2[0][0] == before
 
 
+def test_final_model_takes_the_best_point_of_its_form_the_last_round_found() -> None:
+    """Two candidates' searches, their effects taken out, score the model at 95 and 80
+    against its own fit's 120: the final model is the second's point, the model's keys
+    only (the candidate's own parameter dropped), re-profiled; the record names it."""
+    import dataclasses
+
+    @dataclasses.dataclass
+    class Fo:  # the fields of FitOutcome that _best_point reads and replaces
+        shared: dict
+        profile: SimpleNamespace
+
+    full = Fo({"slowing_torque_Nm": 0.70, "engagement_offset_deg": 20.0}, SimpleNamespace(value=120.0))
+    a = Fo({"slowing_torque_Nm": 0.66, "engagement_offset_deg": 18.0, "viscous_friction.b_Nms_per_rad": 1e-4}, SimpleNamespace(value=90.0))
+    b = Fo({"slowing_torque_Nm": 0.61, "engagement_offset_deg": 15.0, "coulomb_friction.torque_Nm": 0.01}, SimpleNamespace(value=70.0))
+    screened = [(-3.0, ["viscous_friction"], a, {"model_value_without": 95.0}),
+                (-9.0, ["coulomb_friction"], b, {"model_value_without": 80.0})]
+    seen = []
+
+    def profile(fo: Fo, cen: list[float]) -> SimpleNamespace:
+        seen.append((dict(fo.shared), list(cen)))
+        return SimpleNamespace(value=80.0)
+
+    point, info = cd._best_point(full, screened, {"slowing_torque_Nm": (0.2, 1.2), "engagement_offset_deg": (-30.0, 30.0)}, 1,
+                                 profile, [1.0, 1.1], lambda *_: None)
+    assert point.shared == {"slowing_torque_Nm": 0.61, "engagement_offset_deg": 15.0}
+    assert seen == [(point.shared, [1.0, 1.1])] and point.profile.value == 80.0
+    assert info == {"round": 2, "search": "coulomb_friction", "value": 80.0, "fit_value": 120.0, "group": ["coulomb_friction"], "fit": b}
+    assert full.shared["slowing_torque_Nm"] == 0.70  # the model's own fit is not changed in place
+
+
+def test_folds_take_the_best_point_of_their_own_search_and_predict_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two folds; the candidate's fold searches, its effect taken out, score fold 1's own
+    objective better (5 against 10) and fold 2's worse (30 against 20): fold 1 takes that
+    point (the model's keys only) and its held-out test is predicted again from it at its
+    alpha_mean; fold 2 keeps its fit and its prediction. The objective and the runs are
+    stubs with those values; the rule is what is tested."""
+    import dataclasses
+
+    @dataclasses.dataclass
+    class Fo:
+        shared: dict
+        profile: SimpleNamespace
+        cases: list
+        settings: dict
+        jackknife_shared: dict | None = None
+
+    cases = [SimpleNamespace(test=1), SimpleNamespace(test=2)]
+    off = {"engagement_offset_deg": 10.0}
+    own = [Fo({"slowing_torque_Nm": 0.70, **off}, SimpleNamespace(value=10.0, mean=1.0), [cases[1]], {}),
+           Fo({"slowing_torque_Nm": 0.72, **off}, SimpleNamespace(value=20.0, mean=1.1), [cases[0]], {})]
+    cand = [Fo({"slowing_torque_Nm": 0.60, **off, "coulomb_friction.torque_Nm": 0.01}, SimpleNamespace(value=4.0), [cases[1]], {}),
+            Fo({"slowing_torque_Nm": 0.90, **off, "coulomb_friction.torque_Nm": 0.02}, SimpleNamespace(value=25.0), [cases[0]], {})]
+    values = {0.70: 10.0, 0.60: 5.0, 0.72: 20.0, 0.90: 30.0}
+
+    class CF:  # the fold objective: a value per slowing torque
+        def __init__(self, *_a: object, **_k: object) -> None:
+            pass
+
+        def profile(self, shared: dict) -> SimpleNamespace:
+            return SimpleNamespace(value=values[shared["slowing_torque_Nm"]], mean=0.9, sd=0.05)
+
+    monkeypatch.setattr(camp, "CampaignFit", CF)
+    monkeypatch.setattr(cd, "_with_settings", lambda held, _s: held)
+    monkeypatch.setattr(cd, "_full_runs", lambda held, changes, _f: [c["slowing_torque_Nm"] for c in changes])
+    monkeypatch.setattr(cd, "_dmetrics", lambda _c, r: {"slowing": r})
+    s = object.__new__(cd._Search)
+    s.cases, s.fold_of, s.prior_cv, s.fidelity, s.mean_prior, s.log = cases, {1: 0, 2: 1}, 0.1, "averaged", None, lambda *_: None
+    s.cv = lambda *_a, **_k: (None, None, cand)
+    s.heldout = lambda pred: sum(p["after"]["slowing"] for p in pred.values())
+    pred = {1: {"after": {"slowing": 0.70}}, 2: {"after": {"slowing": 0.72}}}
+    rows = [{"fold": 1}, {"fold": 2}]
+    full_g = SimpleNamespace(profile=SimpleNamespace(alpha=[1.0, 1.1]))
+    p2, rows2, fits2, h = s.fold_best_points([], ["coulomb_friction"], full_g, own, pred, rows, 1.0, 1.42)
+    assert fits2[0].shared == {"slowing_torque_Nm": 0.60, **off} and fits2[0].profile.value == 5.0
+    assert fits2[1] is own[1] and rows2[1] == {"fold": 2}
+    assert p2[1]["after"] == {"slowing": 0.60} and p2[2] == pred[2]
+    assert rows2[0]["best_point_of"] == "coulomb_friction" and rows2[0]["alpha_mean"] == 0.9
+    assert h == pytest.approx(0.60 + 0.72)
+    assert own[0].shared == {"slowing_torque_Nm": 0.70, **off} and pred[1]["after"] == {"slowing": 0.70}  # nothing changed in place
+
+
 def test_a_fold_whose_search_failed_takes_the_better_point_for_the_jackknife(monkeypatch: pytest.MonkeyPatch) -> None:
     """Three folds of a one-parameter candidate (coulomb_friction): on every fold's own
     objective, V(T_c) = 100 (T_c - 0.08)^2 / 0.01^2 (a fake of the profile). Folds 1 and

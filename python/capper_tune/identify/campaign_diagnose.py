@@ -376,6 +376,48 @@ class _Search:
             self._mend_failed_folds(fits, per_fold, group, alpha_of, kappa)
         return pred, per_fold, fits
 
+    def fold_best_points(self, model: Sequence[str], group: Sequence[str], fo_g: FitOutcome, fits: list[FitOutcome],
+                         pred: dict[int, dict[str, Any]], per_fold: list[dict[str, Any]], kappa: float,
+                         cur_cv: float) -> tuple[dict[int, dict[str, Any]], list[dict[str, Any]], list[FitOutcome], float]:
+        """The folds' analogue of :func:`_best_point`: the search whose optimum, its effect
+        taken out, scored the model best on all the tests (``group``, fitted as ``fo_g``)
+        is run in each fold too (:meth:`cv`: without the fold's tests, from the model's fit
+        of that fold), and where that fold optimum, its effect taken out, scores the
+        fold's own objective better than the model's fold fit, it becomes the fold's fit:
+        its held-out tests are predicted again from it, at its alpha_mean. Nothing of the
+        held-out tests enters a fold's search, so the predictions stay cross-validated.
+        Returns the predictions, the per-fold rows, the fold fits and the typical held-out
+        loss."""
+        from capper_tune.identify.campaign import CampaignFit
+
+        sp_m = space_for(model)
+        _p, _f, fits_g = self.cv([*model, *group], fo_g, prev=fits, group=group, kappa=kappa)
+        alpha_of = {c.test: float(a) for c, a in zip(self.cases, fo_g.profile.alpha, strict=True)}
+        pred, per_fold, fits = dict(pred), list(per_fold), list(fits)
+        moved = []
+        for k, (own, other) in enumerate(zip(fits, fits_g, strict=True)):
+            train = [c for c in self.cases if self.fold_of[c.test] != k]
+            cf = CampaignFit(own.cases, self.prior_cv, self.fidelity, centers=[alpha_of[c.test] for c in train], vert=True,
+                             mean_prior=self.mean_prior)
+            v_own = cf.profile(own.shared)
+            point = {key: other.shared[key] for key in sp_m}
+            v_new = cf.profile(point)
+            if not v_new.value < v_own.value:
+                continue
+            moved.append(f"fold {k + 1} {v_own.value:.4g} -> {v_new.value:.4g}")
+            fits[k] = dataclasses.replace(own, shared=point, profile=v_new, jackknife_shared=None)
+            held = [c for c in self.cases if self.fold_of[c.test] == k]
+            held_s = _with_settings(held, own.settings)
+            res = _full_runs(held_s, [_changes(point, v_new.mean) for _ in held_s], self.fidelity)
+            for c, r in zip(held, res, strict=True):
+                pred[c.test] = {"after": _dmetrics(c, r)}
+            per_fold[k] = {"fold": k + 1, "held_out": [c.test for c in held], **point, "alpha_mean": v_new.mean, "alpha_sd": v_new.sd,
+                           "best_point_of": "+".join(group)}
+        h = self.heldout(pred)
+        self.log(f"folds: {'+'.join(group)}'s fold searches with its effect out: " + (", ".join(moved) or "no fold improved")
+                 + f"; typical held-out loss {cur_cv:.4g} -> {h:.4g}")
+        return pred, per_fold, fits, h
+
     def _mend_failed_folds(self, fits: list[FitOutcome], per_fold: list[dict[str, Any]], group: Sequence[str], alpha_of: Mapping[int, float],
                            kappa: float = 1.0) -> None:
         """The jackknife's estimate of a fold whose search failed.
@@ -477,12 +519,16 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     # the model's value on the local grids the candidates are profiled on
     from capper_tune.identify.campaign import CampaignFit
 
+    def local_profile(fo: FitOutcome, cen: Sequence[float]) -> Any:
+        return CampaignFit(fo.cases, prior_cv, fidelity, centers=cen, vert=True, mean_prior=s.mean_prior).profile(fo.shared)
+
     def local_value(fo: FitOutcome, cen: Sequence[float]) -> float:
-        return CampaignFit(fo.cases, prior_cv, fidelity, centers=cen, vert=True, mean_prior=s.mean_prior).profile(fo.shared).value
+        return float(local_profile(fo, cen).value)
 
     cur_value = local_value(full, centers)
     log(f"base: value {cur_value:.4g}, dispersion {kappa:.3g}, typical held-out loss {cur_cv:.4g}")
     history: list[dict[str, Any]] = []
+    best_info: dict[str, Any] | None = None  # where the final model's point comes from, if not its own fit
     pred, per_fold, fits = pred_base, folds_base, fits_base
     for rnd in range(rounds):
         # an effect whose requires the model lacks is tried with them (top_load_friction
@@ -533,6 +579,11 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
                 accepted = (group, fo, p_c, f_c, fits_c, h)
                 break
         if accepted is None:
+            if ref_value < cur_value:
+                full, best_info = _best_point(full, screened, sp_m, rnd, local_profile, centers, log)
+                pred, per_fold, fits, cur_cv = s.fold_best_points(model, best_info["group"], best_info["fit"], fits, pred, per_fold, kappa,
+                                                                  cur_cv)
+                best_info = {k: v for k, v in best_info.items() if k not in ("group", "fit")}
             break
         group, full, pred, per_fold, fits, cur_cv = accepted
         model.extend(group)
@@ -542,12 +593,32 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
 
     log(f"the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters, {draws} draws a fold)")
     t_iv = time.perf_counter()
+    if not model:  # the base model is the final one: its best point is the base model's estimate too
+        base_full = full
     jk_base, draws_base = s.intervals([], base_full, fits_base, pred_base, dispersion(base_full.profile.loss, len(base_full.shared), terms=5))
     jk, draws_after = (jk_base, draws_base) if not model else s.intervals(model, full, fits, pred, kappa)
     rep = _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
     log(f"the intervals took {time.perf_counter() - t_iv:.1f} s")
     rep["interval_draws"] = {"before": draws_base, "after": draws_after}
+    rep["final_model_point"] = best_info or {"round": None, "search": None, "value": float(full.profile.value), "fit_value": float(full.profile.value)}
     return rep
+
+
+def _best_point(full: FitOutcome, screened: Sequence[tuple[float, list[str], FitOutcome, dict[str, Any]]], sp_m: Mapping[str, tuple],
+                rnd: int, local_profile: Any, centers: Sequence[float], log: Any) -> tuple[FitOutcome, dict[str, Any]]:
+    """The final model at the best point of its own form that the last round found: the
+    search of the candidate whose optimum, with its effect taken out, scores the model
+    best (``model_value_without``, :func:`rescore`), re-profiled on the model's alpha grids.
+    The cross-validated predictions stay those of the model's folds; the full-data
+    estimate, its samples' alphas and the jackknife's centre are this point (its value
+    below the model's own fit: the better optimum of the same objective)."""
+    _d, group, fo, row = min(screened, key=lambda x: x[3]["model_value_without"])
+    point = dataclasses.replace(full, shared={k: fo.shared[k] for k in sp_m})
+    point = dataclasses.replace(point, profile=local_profile(point, centers))
+    log(f"final model: the best point of its form found in round {rnd + 1} ({'+'.join(group)}'s search with its effect out), "
+        f"value {point.profile.value:.4g} against its own fit's {full.profile.value:.4g}")
+    return point, {"round": rnd + 1, "search": "+".join(group), "value": float(point.profile.value), "fit_value": float(full.profile.value),
+                   "group": group, "fit": fo}
 
 
 def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackknife, pred: Mapping[int, Any], per_fold: list[dict[str, Any]],
