@@ -244,7 +244,7 @@ def test_folds_take_the_best_point_of_their_own_search_and_predict_again(monkeyp
     p2, rows2, fits2, h = s.fold_best_points([], ["coulomb_friction"], full_g, own, pred, rows, 1.0, 1.42)
     assert fits2[0].shared == {"slowing_torque_Nm": 0.60, **off} and fits2[0].profile.value == 5.0
     assert fits2[1] is own[1] and rows2[1] == {"fold": 2}
-    assert p2[1]["after"] == {"slowing": 0.60} and p2[2] == pred[2]
+    assert p2[1]["after"] == {"slowing": 0.60} and p2[2] == pred[2] and p2[2] is not pred[2]
     assert rows2[0]["best_point_of"] == "coulomb_friction" and rows2[0]["alpha_mean"] == 0.9
     assert h == pytest.approx(0.60 + 0.72)
     assert own[0].shared == {"slowing_torque_Nm": 0.70, **off} and pred[1]["after"] == {"slowing": 0.70}  # nothing changed in place

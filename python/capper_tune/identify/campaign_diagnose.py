@@ -393,7 +393,8 @@ class _Search:
         sp_m = space_for(model)
         _p, _f, fits_g = self.cv([*model, *group], fo_g, prev=fits, group=group, kappa=kappa)
         alpha_of = {c.test: float(a) for c, a in zip(self.cases, fo_g.profile.alpha, strict=True)}
-        pred, per_fold, fits = dict(pred), list(per_fold), list(fits)
+        pred = {t: dict(v) for t, v in pred.items()}  # new entries: the intervals are written into them later
+        per_fold, fits = list(per_fold), list(fits)
         moved = []
         for k, (own, other) in enumerate(zip(fits, fits_g, strict=True)):
             train = [c for c in self.cases if self.fold_of[c.test] != k]
@@ -593,10 +594,14 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
 
     log(f"the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters, {draws} draws a fold)")
     t_iv = time.perf_counter()
-    if not model:  # the base model is the final one: its best point is the base model's estimate too
-        base_full = full
-    jk_base, draws_base = s.intervals([], base_full, fits_base, pred_base, dispersion(base_full.profile.loss, len(base_full.shared), terms=5))
-    jk, draws_after = (jk_base, draws_base) if not model else s.intervals(model, full, fits, pred, kappa)
+    kappa_base = dispersion(base_full.profile.loss, len(base_full.shared), terms=5)
+    jk_base, draws_base = s.intervals([], base_full, fits_base, pred_base, kappa_base)
+    if model:
+        jk, draws_after = s.intervals(model, full, fits, pred, kappa)
+    elif pred is pred_base:  # nothing accepted, the base fit stands
+        jk, draws_after = jk_base, draws_base
+    else:  # nothing accepted, the base model at its best point (and its folds at theirs)
+        jk, draws_after = s.intervals([], full, fits, pred, kappa_base)
     rep = _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
     log(f"the intervals took {time.perf_counter() - t_iv:.1f} s")
     rep["interval_draws"] = {"before": draws_base, "after": draws_after}
@@ -608,10 +613,10 @@ def _best_point(full: FitOutcome, screened: Sequence[tuple[float, list[str], Fit
                 rnd: int, local_profile: Any, centers: Sequence[float], log: Any) -> tuple[FitOutcome, dict[str, Any]]:
     """The final model at the best point of its own form that the last round found: the
     search of the candidate whose optimum, with its effect taken out, scores the model
-    best (``model_value_without``, :func:`rescore`), re-profiled on the model's alpha grids.
-    The cross-validated predictions stay those of the model's folds; the full-data
-    estimate, its samples' alphas and the jackknife's centre are this point (its value
-    below the model's own fit: the better optimum of the same objective)."""
+    best (``model_value_without``, :func:`rescore`), re-profiled on the model's alpha grids:
+    the full-data estimate, its samples' alphas and the jackknife's centre (its value below
+    the model's own fit: the better optimum of the same objective). The folds are moved by
+    :meth:`_Search.fold_best_points`, from their own searches."""
     _d, group, fo, row = min(screened, key=lambda x: x[3]["model_value_without"])
     point = dataclasses.replace(full, shared={k: fo.shared[k] for k in sp_m})
     point = dataclasses.replace(point, profile=local_profile(point, centers))
