@@ -75,7 +75,7 @@ _EFFECTS = (
     {"engaged_viscous_b": 8e-3},
     {"eng_periodic_amp": 0.1, "eng_periodic_harmonic": 4.0, "eng_periodic_phase": -0.5, "eng_periodic_mean": 0.05},
     {"top_load_k": 3.7e4, "top_load_preload": 60.0, "top_load_mu_c": 2.0e-3},
-    {"thread_weak_s": 0.3, "thread_weak_omega": 20.0},  # the scalar path, inside a lanes batch
+    {"thread_weak_s": 0.3, "thread_weak_omega": 20.0},
     {"kt_scale": 0.9},
     {"inertia_scale": 1.3, "coulomb_T": 0.03},
 )
@@ -84,8 +84,9 @@ _EFFECTS = (
 def test_effects_in_lanes_are_bit_identical(run6: dict) -> None:
     """Test 6 with each effect of the library (and the lab's speed-sensor disturbance on
     half of them), at different alphas, beside a plain run: the same bits whatever the
-    lanes and threads; one chunk of eight effect runs runs in lockstep (its time loop
-    divided among them: one wall time for all); every effect changes its run."""
+    lanes and threads; a chunk of eight effect runs runs in lockstep (its time loop
+    divided among them: one wall time for all), each lane its run alone; every effect
+    changes its run."""
     runs = [_with(run6, alpha=0.9 + 0.05 * i, **e) for i, e in enumerate(_EFFECTS)]
     runs += [_with(r, speed_dist_amp=1.0, speed_dist_per_rev=2.0) for r in runs[::2]]
     runs.insert(3, _with(run6))
@@ -93,12 +94,17 @@ def test_effects_in_lanes_are_bit_identical(run6: dict) -> None:
     for threads in (1, 2):
         auto = [_key(r) for r in _core.simulate_batch(runs, "averaged", threads, True, None)]
         assert auto == one, f"lanes=None, threads={threads}"
-    chunk = [_with(run6, alpha=0.9 + 0.05 * i, **e) for i, e in enumerate(_EFFECTS[:_core.LANES])]
-    res = _core.simulate_batch(chunk, "averaged", 1, True, None)
-    assert len({r["summary"]["wall_time_s"] for r in res}) == 1, "one lockstep chunk"
-    plain = [_core.simulate_batch([_with(run6, alpha=0.9 + 0.05 * i)], "averaged", 1, True, 1)[0] for i in range(len(chunk))]
-    for e, r, p in zip(_EFFECTS, res, plain, strict=False):
-        assert not np.array_equal(r["data"], p["data"]), f"{e} changes the run"
+    # the first eight effects and the last eight: every one in a lockstep chunk
+    for first in (0, len(_EFFECTS) - _core.LANES):
+        forms = list(enumerate(_EFFECTS))[first:first + _core.LANES]
+        chunk = [_with(run6, alpha=0.9 + 0.05 * i, **e) for i, e in forms]
+        res = _core.simulate_batch(chunk, "averaged", 1, True, None)
+        assert len({r["summary"]["wall_time_s"] for r in res}) == 1, f"one lockstep chunk from {first}"
+        for (i, e), r, run in zip(forms, res, chunk, strict=True):
+            p = _core.simulate_batch([_with(run6, alpha=0.9 + 0.05 * i)], "averaged", 1, True, 1)[0]
+            assert not np.array_equal(r["data"], p["data"]), f"{e} changes the run"
+            alone = _core.simulate_batch([run], "averaged", 1, True, 1)[0]
+            assert _key(r) == _key(alone), f"{e}: the chunk's lane is the run alone"
 
 
 def test_switching_lanes_are_bit_identical(run6: dict) -> None:

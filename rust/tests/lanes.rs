@@ -399,13 +399,13 @@ fn engaged_effects_in_lanes_are_the_scalar_results() {
 /// Runs on the general path, each with a different effect of the library (the axial force
 /// through the head-cap compliance, with and without its friction; viscous, dry and
 /// Stribeck friction; the contact- and engagement-locked periodic torques; the engaged
-/// frictions; the torque-constant and inertia scales), at different alphas, some with the
+/// frictions; the thread's speed weakening; the torque-constant and inertia scales), at different alphas, some with the
 /// lab's per-revolution speed disturbance, a drive switch-off or an early end, beside
 /// plain runs: in lanes, on either kernel and at `T = f64`, each is the scalar run bit
 /// for bit; each effect changes its run; and eight of them run in one lockstep chunk
 /// (the chunk's time loop divided among its runs: one `wall_time_s` for all).
 fn fx_runs() -> Vec<RunInputs> {
-    let effects: [&[(&'static str, f64)]; 13] = [
+    let effects: [&[(&'static str, f64)]; 15] = [
         &[("top_load_k", 3.0e4), ("top_load_preload", 50.0)],
         &[
             ("top_load_k", 2.0e4),
@@ -444,6 +444,13 @@ fn fx_runs() -> Vec<RunInputs> {
             ("top_load_k", 3.7e4),
             ("top_load_preload", 60.0),
             ("top_load_mu_c", 2.0e-3),
+        ],
+        &[("thread_weak_s", 0.3), ("thread_weak_omega", 20.0)],
+        &[
+            ("thread_weak_s", 0.2),
+            ("thread_weak_omega", 8.0),
+            ("engaged_coulomb_T", 0.03),
+            ("theta_eng", 0.2),
         ],
     ];
     let mut runs = Vec::new();
@@ -489,6 +496,7 @@ fn effects_in_lanes_are_the_scalar_results() {
         plain.params.engaged_coulomb_t = 0.0;
         plain.params.eng_periodic_amp = 0.0;
         plain.params.eng_periodic_mean = 0.0;
+        plain.params.thread_weak_s = 0.0;
         plain.params.kt_scale = 1.0;
         plain.params.inertia_scale = 1.0;
         if plain.params.bits() == r.params.bits() {

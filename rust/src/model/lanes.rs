@@ -12,8 +12,9 @@
 //!
 //! Covered: both fidelities, the plain and the engagement-angle resistant-torque paths,
 //! the general path (`FX`: the effect library's axial force through the head-cap
-//! compliance, its spindle torques, each switch a per-lane mask, each sine or
-//! exponential the scalar libm call per lane; the torque-constant and inertia scales),
+//! compliance, its spindle torques, the thread's speed weakening, each switch a per-lane
+//! mask, each sine or exponential the scalar libm call per lane; the torque-constant and
+//! inertia scales),
 //! the drive switch-off, the early end, resuming from a shared fork, the speed-sensor
 //! disturbance (its sine per lane, the same libm call, kept while its argument repeats
 //! bit for bit as the scalar loop keeps it). Runs with a data-driven term run alone
@@ -50,7 +51,7 @@ impl<T: SimdRealField<Element = f64> + Scalar + Lane + Copy> Real for T {}
 /// What runs must share to run in lockstep: the torque path ([`PATH_PLAIN`],
 /// [`PATH_ENG`]: the engagement angle, [`PATH_FX`]: the effect library), whether the
 /// speed-sensor disturbance is on (`dist`), the step and the output interval. `None`: the
-/// run runs alone (a data-driven term, the thread's speed weakening).
+/// run runs alone (a data-driven term).
 pub(crate) type LaneKey = (u8, bool, u64, u64);
 
 /// The [`LaneKey`] of a run, if it can run in lockstep.
@@ -62,8 +63,6 @@ pub(crate) fn lane_key(inp: &RunInputs) -> Option<LaneKey> {
         TorquePath::Engagement => PATH_ENG,
         // The data-driven term's ten features stay on the scalar path.
         TorquePath::General if inp.dd_coeffs.iter().any(|c| *c != 0.0) => return None,
-        // So does the thread's speed weakening (its exp_m1 per lane is not written yet).
-        TorquePath::General if p.thread_weak_s != 0.0 => return None,
         TorquePath::General => PATH_FX,
     };
     let out_every = ((p.out_dt / p.dt).round() as usize).max(1) as u64;
@@ -464,11 +463,14 @@ struct FxLanes<T> {
     p_amp: T,
     p_k: T,
     p_phase: T,
+    weak_s: T,
+    weak_omega: T,
     m_stribeck: T,
     m_eng_fric: T,
     m_eng_per: T,
     m_per: T,
     m_mu_c: T,
+    m_weak: T,
 }
 
 impl<T: Real> FxLanes<T> {
@@ -478,10 +480,12 @@ impl<T: Real> FxLanes<T> {
     /// each exponential and sine is the scalar libm call of the lanes that need it.
     /// `omega`: head speed [rad/s]; `wrap`: theta_wrap [rad]; `arg`: theta_wrap -
     /// theta_eng [rad]; `f_ax`: axial force [N]; `compression`: of the head-cap
-    /// compliance [m]; `(rotating, contact, engaged)` masks; `switches`: whether any lane
-    /// has a dry or viscous friction, a top-load friction, a compression friction, the
-    /// Stribeck, engaged-friction, engagement-periodic and contact-periodic switch on (a
-    /// term no lane has adds exactly +0 or nothing: see [`run_lanes`]); `nl` live lanes.
+    /// compliance [m]; `af`: the cap's torque alpha f(theta_wrap - theta_eng) [Nm];
+    /// `(rotating, contact, engaged)` masks; `switches`: whether any lane has a dry or
+    /// viscous friction, a top-load friction, a compression friction, the Stribeck,
+    /// engaged-friction, thread-weakening, engagement-periodic and contact-periodic switch
+    /// on (a term no lane has adds exactly +0 or nothing: see [`run_lanes`]); `nl` live
+    /// lanes.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn spindle_torque(
@@ -489,12 +493,12 @@ impl<T: Real> FxLanes<T> {
         omega: T,
         wrap: T,
         arg: T,
-        (f_ax, compression): (T, T),
+        (f_ax, compression, af): (T, T, T),
         (rotating, contact, engaged): (T::SimdBool, T::SimdBool, T::SimdBool),
-        switches: (bool, bool, bool, bool, bool, bool, bool),
+        switches: (bool, bool, bool, bool, bool, bool, bool, bool),
         nl: usize,
     ) -> T {
-        let (any_dry, any_mu, any_mu_c, any_st, any_ef, any_ep, any_p) = switches;
+        let (any_dry, any_mu, any_mu_c, any_st, any_ef, any_weak, any_ep, any_p) = switches;
         let zero = T::zero();
         let per_lane = |m: T::SimdBool, f: &dyn Fn(usize) -> f64| -> T {
             let mut v = zero;
@@ -526,6 +530,14 @@ impl<T: Real> FxLanes<T> {
         if any_ef {
             let m = engaged & on(self.m_eng_fric);
             tau = (tau + (self.eng_t + self.eng_b * omega)).select(m, tau);
+        }
+        if any_weak {
+            // s expm1(-omega / omega_w) (alpha f) [Nm] (thread_speed_weakening).
+            let m = engaged & on(self.m_weak);
+            let e = per_lane(m, &|i| {
+                (-omega.extract(i) / self.weak_omega.extract(i)).exp_m1()
+            });
+            tau = (tau + self.weak_s * e * af).select(m, tau);
         }
         if any_ep {
             let m = engaged & on(self.m_eng_per);
@@ -684,6 +696,8 @@ pub(crate) fn run_lanes<
         p_amp: g(&|inp| inp.params.periodic_amp),
         p_k: g(&|inp| inp.params.periodic_harmonic),
         p_phase: g(&|inp| inp.params.periodic_phase),
+        weak_s: g(&|inp| inp.params.thread_weak_s),
+        weak_omega: g(&|inp| inp.params.thread_weak_omega),
         m_stribeck: g(&|inp| flag(inp.params.stribeck_t != 0.0)),
         m_eng_fric: g(&|inp| {
             flag(inp.params.engaged_viscous_b != 0.0 || inp.params.engaged_coulomb_t != 0.0)
@@ -693,17 +707,19 @@ pub(crate) fn run_lanes<
         }),
         m_per: g(&|inp| flag(inp.params.periodic_amp != 0.0)),
         m_mu_c: g(&|inp| flag(inp.params.top_load_mu_c != 0.0)),
+        m_weak: g(&|inp| flag(inp.params.thread_weak_s != 0.0)),
     };
     let any = |f: &dyn Fn(&Params) -> bool| ctl.iter().any(|c| f(&c.inp.params));
     let fx_stribeck = FX && any(&|p| p.stribeck_t != 0.0);
     let fx_eng_fric = FX && any(&|p| p.engaged_viscous_b != 0.0 || p.engaged_coulomb_t != 0.0);
     let fx_eng_per = FX && any(&|p| p.eng_periodic_amp != 0.0 || p.eng_periodic_mean != 0.0);
     let fx_per = FX && any(&|p| p.periodic_amp != 0.0);
+    let fx_weak = FX && any(&|p| p.thread_weak_s != 0.0);
     // Blocks no lane needs are skipped where they add exactly nothing: the axial force
     // is preload + k x compression = +0 with both zero (compression >= 0), mu_r x F = +0
     // with mu_r = 0 (F >= 0), T_c + b omega = +0 with both zero (omega >= 0), and a +0
     // added to the effect torque leaves it as it is (that torque is >= +0 until the
-    // periodic terms, which come after, so never -0).
+    // thread weakening and the periodic terms, which come after, so never -0).
     let fx_axial = FX && any(&|p| p.top_load_k != 0.0 || p.top_load_preload != 0.0);
     let fx_mu = fx_axial && any(&|p| p.top_load_mu_r != 0.0);
     let fx_mu_c = fx_axial && any(&|p| p.top_load_mu_c != 0.0);
@@ -1113,10 +1129,11 @@ pub(crate) fn run_lanes<
                 fx_mu_c,
                 fx_stribeck,
                 fx_eng_fric,
+                fx_weak,
                 fx_eng_per,
                 fx_per,
             );
-            let forces = (f_ax, compression);
+            let forces = (f_ax, compression, alpha * f_theta);
             tau_fx = fx.spindle_torque(om[0], wrap, arg, forces, flags, switches, nl);
         }
         let tau = if FX {
