@@ -20,7 +20,8 @@ Measured side by side in one run, each as the median of ``--reps`` repetitions:
    ones (target >= 2.5x, ``--sw-reps`` repetitions: a switching cycle is 2 M steps);
    and ``--batch`` averaged test-6 variants with the effects a campaign diagnose fits on
    the lab (:data:`LAB_EFFECTS`: the axial load and its friction, the general path, which
-   is what every diagnose trial runs; no target of its own).
+   is what every diagnose trial runs; no target of its own), and the same with the
+   thread's speed weakening (:data:`WEAK_EFFECTS`, opt-in in diagnose; no target).
    Each as wall-clock and as process CPU time (on a shared machine the CPU time is the
    steadier of the two).
 
@@ -57,6 +58,8 @@ _SW_REPS = 1
 #: the effects of the lanes' general-path figure: near what `diagnose --tests 1-20` fits on
 #: the bundled lab (session 11: k 37 kN/m, F0 60 N, mu_r 1.5 mm)
 LAB_EFFECTS = {"axial_load": {"stiffness_N_per_m": 3.7e4, "preload_N": 60.0}, "top_load_friction": {"mu_r_m": 1.5e-3}}
+#: the same with the thread's speed weakening (opt-in; in lanes since session 13)
+WEAK_EFFECTS = {**LAB_EFFECTS, "thread_speed_weakening": {"weakening": 0.1, "speed_rad_s": 10.0}}
 
 
 def _median_timed(fn, reps: int) -> tuple[float, Any]:
@@ -86,7 +89,8 @@ def bench_lanes(cfg: Any, n_batch: int, n_sw: int, reps: int, sw_reps: int) -> d
     """Figure 5: the lanes ratio, lanes=None against lanes=1, one thread."""
     fig: dict[str, float] = {}
     cases = (("averaged", "averaged", n_batch, reps, cfg), ("switching", "switching", n_sw, sw_reps, cfg),
-             ("effects", "averaged", n_batch, reps, cfg.replace(effects=LAB_EFFECTS)))
+             ("effects", "averaged", n_batch, reps, cfg.replace(effects=LAB_EFFECTS)),
+             ("weakening", "averaged", n_batch, reps, cfg.replace(effects=WEAK_EFFECTS)))
     for tag, fid, n, r, c in cases:
         runs = [c.replace(alpha=0.8 + 0.4 * i / n).to_core(fid) for i in range(n)]
         w1, c1, o1 = _timed_lanes(runs, fid, 1, r)
@@ -221,7 +225,7 @@ def _table(fig: dict[str, float], n_batch: int) -> str:
         ("batch speed-up 2 / 1 threads", f"{fig['batch_speedup_2_over_1']:.2f}x", ">= 1.8x",
          ok(fig["batch_speedup_2_over_1"] >= 1.8)),
     ]  # fmt: skip
-    for tag, target in (("averaged", 3.0), ("switching", 2.5), ("effects", 0.0)):
+    for tag, target in (("averaged", 3.0), ("switching", 2.5), ("effects", 0.0), ("weakening", 0.0)):
         n = int(fig[f"lanes_{tag}_n"])
         same = "identical" if fig[f"lanes_{tag}_summaries_identical"] else "DIFFER"
         rows += [
