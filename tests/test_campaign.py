@@ -94,6 +94,36 @@ def test_cli_tests_errors_exit_2(argv: list[str], capsys: pytest.CaptureFixture[
     assert err.count("\n") == 1 and ("--tests" in err or "--folds" in err)
 
 
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("run", ["fit", "diagnose"])
+def test_default_folds_are_one_per_test_below_five_tests(run: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--tests 1-3`` without ``--folds``: three folds, one test each (a default of five
+    would refuse a small campaign); ``--folds 4`` on three tests is still refused."""
+    from capper_tune.identify import campaign_diagnose as cd
+
+    got: list[int] = []
+
+    def spy(cases, k):  # type: ignore[no-untyped-def]
+        got.append(k)
+        raise _Stop
+
+    mod = camp_run if run == "fit" else cd
+    monkeypatch.setattr(mod, "assign_folds", spy)
+    fn = camp_run.run_campaign if run == "fit" else cd.run_campaign_diagnose
+    lines: list[str] = []
+    with pytest.raises(_Stop):
+        fn(load_lab(), "1-3", progress=False, log=lines.append)
+    assert got == [3]
+    assert any("3 folds, one test each" in s for s in lines), lines
+    with pytest.raises(InputError) as e:
+        fn(load_lab(), "1-3", folds=4, progress=False, log=lines.append)
+    assert e.value.key == "--folds"
+    assert camp_run.resolve_folds(None, 20, lines.append) == camp.DEFAULT_FOLDS
+
+
 def test_cli_folds_without_tests_exit_2(capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
     assert main(["fit", "--folds", "3"]) == 2

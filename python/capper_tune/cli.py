@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="fit slowing torque and alpha to a reference test, or the whole campaign (--tests)")
     f.add_argument("--test", type=int, default=None, help="the reference test (default 6)")
     f.add_argument("--tests", metavar="SPEC", default=None, help="campaign fit on these tests: all, 1-20, 1-5,11-15")
-    f.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5)")
+    f.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5, or one per test where fewer tests)")
     _common(f)
     f.add_argument("--trials", type=int, default=None, help="total trials the study should reach")
     _fidelity(f)
@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("diagnose", help="find the missing physical effect, add it, report before/after")
     d.add_argument("--test", type=int, default=None, help="the reference test (default 6)")
     d.add_argument("--tests", metavar="SPEC", default=None, help="campaign diagnose on these tests: all, 1-20, 1-5,11-15")
-    d.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5)")
+    d.add_argument("--folds", type=int, default=None, help="cross-validation folds of --tests (default 5, or one per test where fewer tests)")
     d.add_argument("--candidates", metavar="E1,E2", default=None, help="candidate effects of --tests (default: the library's)")
     d.add_argument("--study", metavar="NAME", help="study name prefix of --tests (default diagnose-tests-SPEC)")
     d.add_argument("--interval-draws", type=int, default=None, metavar="N",

@@ -71,7 +71,6 @@ import numpy as np
 from capper_tune.errors import InputError
 from capper_tune.identify import predictive
 from capper_tune.identify.campaign import (
-    DEFAULT_FOLDS,
     PRIOR_NU,
     FitOutcome,
     _measured,
@@ -94,6 +93,8 @@ from capper_tune.identify.campaign_run import (
     alpha_mean_interval,
     campaign_cases,
     campaign_plots,
+    check_folds,
+    resolve_folds,
     samples_of,
     summarise_rows,
     tester_mean_prior,
@@ -485,7 +486,7 @@ class _Search:
         return _typical([pred[c.test]["after"] for c in self.cases])
 
 
-def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | None = None, trials: int | None = None, folds: int = DEFAULT_FOLDS,
+def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | None = None, trials: int | None = None, folds: int | None = None,
                           rounds: int = DEFAULT_ROUNDS, storage: str | None = None, study: str | None = None, seed: int = 0,
                           fidelity: str = "averaged", progress: bool = True, log: Any = print, tester_prior: bool = False,
                           draws: int = predictive.N_DRAWS) -> dict[str, Any]:
@@ -493,7 +494,8 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     (``--tester-prior``): the tester curves' prior on alpha_mean (:func:`tester_mean_prior`),
     with the nominal start point and the alpha grid around the prior's mean. ``draws``
     (``--interval-draws``): the parameter draws per fold of the 90 % intervals (they
-    change the intervals only, never the search, the accepted effects or the fits)."""
+    change the intervals only, never the search, the accepted effects or the fits).
+    ``folds``: K (None: :func:`~capper_tune.identify.campaign_run.resolve_folds`)."""
     t0 = time.perf_counter()
     tests = parse_tests(spec, lab.plan.tests)
     cands = _candidates(candidates)
@@ -504,9 +506,9 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     if draws < MIN_DRAWS:
         raise InputError(f"must be >= {MIN_DRAWS}, got {draws}", key="--interval-draws")
     name = check_study_name(study or f"diagnose-tests-{spec_label(spec)}")
-    if folds < 2 or folds > len(tests):
-        raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
-    cases, left_out, prior_cv = campaign_cases(lab, tests, progress=progress, log=log, need=max(3, folds), what="the campaign diagnose")
+    check_folds(folds, tests)
+    cases, left_out, prior_cv = campaign_cases(lab, tests, progress=progress, log=log, need=max(3, folds or 0), what="the campaign diagnose")
+    folds = resolve_folds(folds, len(cases), log)
     s = _Search(lab, cases, folds, prior_cv, storage, name, seed, fidelity, progress, trials, log, tester_prior=tester_prior, draws=draws)
     log(f"campaign diagnose of {len(cases)} tests, {folds} folds, up to {rounds} effects from: {', '.join(cands)}")
 
@@ -709,7 +711,7 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
     artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
     check_output(artifacts / "x", [lab.root], "--artifacts")
     cands = [c.strip() for c in a.candidates.split(",") if c.strip()] if getattr(a, "candidates", None) else None
-    rep = run_campaign_diagnose(lab, a.tests, candidates=cands, trials=a.trials, folds=a.folds if a.folds is not None else DEFAULT_FOLDS,
+    rep = run_campaign_diagnose(lab, a.tests, candidates=cands, trials=a.trials, folds=a.folds,
                                 rounds=a.max_effects, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity,
                                 tester_prior=bool(getattr(a, "tester_prior", False)),
                                 draws=a.interval_draws if getattr(a, "interval_draws", None) is not None else predictive.N_DRAWS)

@@ -159,6 +159,23 @@ def campaign_cases(lab: Lab, tests: Sequence[int], *, progress: bool, log: Any, 
     return cases, left_out, prior_cv
 
 
+def check_folds(folds: int | None, tests: Sequence[int]) -> None:
+    """An explicit ``--folds`` must lie between 2 and the number of tests of ``--tests``."""
+    if folds is not None and (folds < 2 or folds > len(tests)):
+        raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
+
+
+def resolve_folds(folds: int | None, n_cases: int, log: Any) -> int:
+    """The folds of a campaign: ``folds`` where given (``--folds``), else ``DEFAULT_FOLDS``,
+    or one fold per test where fewer tests than that could be aligned (logged)."""
+    if folds is not None:
+        return folds
+    k = min(DEFAULT_FOLDS, n_cases)
+    if k < DEFAULT_FOLDS:
+        log(f"{n_cases} tests: {k} folds, one test each (the default is {DEFAULT_FOLDS})")
+    return k
+
+
 def tester_mean_prior(lab: Lab, prior_cv: float) -> tuple[float, float]:
     """The tester curves' prior on the population's alpha_mean: N(1, (cv / sqrt(n))^2).
 
@@ -174,17 +191,18 @@ def tester_mean_prior(lab: Lab, prior_cv: float) -> tuple[float, float]:
     return 1.0, max(prior_cv, 1e-3) / math.sqrt(n)
 
 
-def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, folds: int = DEFAULT_FOLDS, storage: str | None = None,
+def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, folds: int | None = None, storage: str | None = None,
                  study: str | None = None, seed: int = 0, fidelity: str = "averaged", progress: bool = True, log: Any = print) -> dict[str, Any]:
-    """The whole campaign fit: full fit, K-fold predictions, intervals; returns the report."""
+    """The whole campaign fit: full fit, K-fold predictions, intervals; returns the report.
+    ``folds``: K (None: :func:`resolve_folds`)."""
     t0 = time.perf_counter()
     tests = parse_tests(spec, lab.plan.tests)
     if trials < 2:
         raise InputError("must be >= 2", key="--trials")
     name = check_study_name(study or f"fit-tests-{spec_label(spec)}")
-    if folds < 2 or folds > len(tests):
-        raise InputError(f"must be between 2 and the number of tests ({len(tests)}), got {folds}", key="--folds")
+    check_folds(folds, tests)
     cases, left_out, prior_cv = campaign_cases(lab, tests, progress=progress, log=log, need=3, what="the campaign fit")
+    folds = resolve_folds(folds, len(cases), log)
     fold_of = assign_folds(cases, folds)
     log(f"campaign fit of {len(cases)} tests ({', '.join(sorted({c.series for c in cases}))}), {folds} folds, {trials} trials per fit; "
         f"tester alpha spread {100 * prior_cv:.1f} % as the prior on alpha_sd")
@@ -355,8 +373,8 @@ def campaign_command(a: argparse.Namespace) -> int:
     artifacts = artifact_dir(a.storage, getattr(a, "artifacts", None))
     check_output(artifacts / "x", [lab.root], "--artifacts")
     trials = a.trials if a.trials is not None else DEFAULT_CAMPAIGN_TRIALS
-    folds = a.folds if a.folds is not None else DEFAULT_FOLDS
-    rep = run_campaign(lab, a.tests, trials=trials, folds=folds, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity)
+    rep = run_campaign(lab, a.tests, trials=trials, folds=a.folds, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity)
+    folds = rep["cv"]["folds"]
     _print_table(rep)
     fm = rep["final_model"]
     print("final model: " + ", ".join(f"{k} = {v:.4f}" for k, v in fm["base"].items())
