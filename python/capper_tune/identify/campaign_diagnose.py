@@ -71,32 +71,23 @@ import numpy as np
 from capper_tune.errors import InputError
 from capper_tune.identify import predictive
 from capper_tune.identify.campaign import (
-    PRIOR_NU,
     FitOutcome,
-    _measured,
     _with_settings,
     assign_folds,
     dispersion,
-    fast_free_spin_error,
     fit_campaign,
     space_for,
     spin_term,
-    split_params,
     vert_term,
 )
+from capper_tune.identify.campaign_report import _changes, _dmetrics, build_report, print_summary
 from capper_tune.identify.campaign_run import (
     _clean,
     _full_runs,
-    _inside,
-    _metrics,
-    _print_table,
-    alpha_mean_interval,
     campaign_cases,
     campaign_plots,
     check_folds,
     resolve_folds,
-    samples_of,
-    summarise_rows,
     tester_mean_prior,
 )
 from capper_tune.identify.cases import Case, fit_loss
@@ -181,22 +172,6 @@ def _typical(ms: Sequence[Mapping[str, float]]) -> float:
     """The typical diagnose loss of a set of tests: geometric mean of (1 + L) minus 1 (one
     test far off, or a failed run, does not swamp the rest)."""
     return float(np.expm1(np.mean([math.log1p(min(diagnose_loss(m), 1e8)) for m in ms])))
-
-
-def _dmetrics(case: Case, r: Any) -> dict[str, float]:
-    """The five comparison metrics, the vertical torque residual's RMS and the free-spin
-    torque error of one run."""
-    from capper_tune.identify.diagnose.scoring import vert_torque_rms
-
-    m = _metrics(case, r)
-    m["vert_torque_rms_Nm"] = float("nan") if isinstance(r, Exception) else vert_torque_rms(case, r)
-    m["free_spin_torque_error_Nm"] = float("nan") if isinstance(r, Exception) else fast_free_spin_error(_measured(case), r)
-    return m
-
-
-def _changes(params: Mapping[str, float], alpha: float) -> dict[str, Any]:
-    base, eff = split_params(params)
-    return {**base, "effects": eff, "alpha": float(alpha)}
 
 
 def _candidates(names: Sequence[str] | None) -> list[str]:
@@ -604,7 +579,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         jk, draws_after = jk_base, draws_base
     else:  # nothing accepted, the base model at its best point (and its folds at theirs)
         jk, draws_after = s.intervals([], full, fits, pred, kappa_base)
-    rep = _report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
+    rep = build_report(s, spec, model, full, jk, pred, per_fold, pred_base, history, cur_cv, s.heldout(pred_base), t0, left_out, cands, rounds)
     log(f"the intervals took {time.perf_counter() - t_iv:.1f} s")
     rep["interval_draws"] = {"before": draws_base, "after": draws_after}
     rep["final_model_point"] = best_info or {"round": None, "search": None, "value": float(full.profile.value), "fit_value": float(full.profile.value)}
@@ -628,78 +603,6 @@ def _best_point(full: FitOutcome, screened: Sequence[tuple[float, list[str], Fit
                    "group": group, "fit": fo}
 
 
-def _report(s: _Search, spec: str, model: list[str], full: FitOutcome, jk: Jackknife, pred: Mapping[int, Any], per_fold: list[dict[str, Any]],
-            pred_base: Mapping[int, Any], history: list[dict[str, Any]], cv_after: float, cv_before: float, t0: float,
-            left_out: Mapping[int, str], cands: Sequence[str], rounds: int) -> dict[str, Any]:
-    pf = full.profile
-    cs = full.cases
-    space = space_for(model)
-    kappa = dispersion(pf.loss, len(full.shared), terms=5)
-    nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
-    own = [_changes(full.shared, a) for a in pf.alpha]
-    res = _full_runs(cs + cs, nominal + own, s.fidelity)
-    nom = [_dmetrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)]
-    fitted = [_dmetrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)]
-    rows = []
-    for i, c in enumerate(cs):
-        p = pred[c.test]
-        _, em = c.measured
-        meas = {"final_wrap_angle_deg": em.final_wrap_deg, "closure_time_ms": em.closure_time_ms}
-        rows.append({
-            "test": c.test, "series": c.series, "fold": s.fold_of[c.test] + 1,
-            "engagement_angle_deg": math.degrees(c.alignment.engagement_angle_rad),
-            "nominal": nom[i], "before": pred_base[c.test]["after"], "after": p["after"], "fitted": fitted[i],
-            "measured": meas, "interval90": p["interval90"],
-            "interval90_before": pred_base[c.test]["interval90"],
-            "inside90": {k: _inside(meas[k], p["interval90"][k]) for k in meas},
-            "alpha": float(pf.alpha[i]),
-        })  # fmt: skip
-    summary, cover = summarise_rows(rows)
-    unc = jk.intervals(space)
-    unc["population.alpha_mean"] = alpha_mean_interval(pf, kappa)
-    base, eff = split_params(full.shared)
-    return {
-        "kind": "diagnose-tests",
-        "tests_spec": spec,
-        "tests_fitted": [c.test for c in cs],
-        "accepted": list(model),
-        "final_model": {
-            "base": base,
-            "effects": eff,
-            "population": {"alpha_mean": pf.mean, "alpha_sd": pf.sd},
-            "samples": samples_of(cs, pf),
-        },
-        "uncertainty": unc,
-        "correlation": jk.correlation(),
-        "candidates": history,
-        "tests": rows,
-        "summary": summary,
-        "interval_coverage": cover,
-        "cv": {
-            "folds": s.folds,
-            "assignment": {str(t): f + 1 for t, f in s.fold_of.items()},
-            "heldout_loss_before": cv_before,
-            "heldout_loss_after": cv_after,
-            "heldout_loss_note": "typical fit loss over the tests, geometric mean of (1 + L) minus 1; before: the base model (no effects), "
-                                 "after: the final model, each test predicted by the fold that did not see it, at its alpha_mean",
-            "per_fold": per_fold,
-        },
-        "prior": {"alpha_sd_relative_tester": s.prior_cv, "pseudo_tests": PRIOR_NU,
-                  "alpha_mean": {"mean": s.mean_prior[0], "sd": s.mean_prior[1]} if s.mean_prior else None},
-        "measured_settings": full.settings,
-        "study": {"storage": s.storage or "sqlite:///studies/capper.db", "name": s.name, "seed": s.seed,
-                  "candidates": list(cands), "rounds": rounds},
-        "method": {
-            "acceptance": "greedy: Delta BIC over all tests < 0 (quasi-likelihood, the model's dispersion), then a lower typical "
-                          "held-out loss over K folds by test and every parameter identifiable",
-            "intervals_shared": f"delete-a-fold jackknife over tests ({s.folds} folds), t quantile with {s.folds - 1} dof",
-            "interval90": predictive.describe(s.draws),
-        },
-        "left_out": {str(n): why for n, why in left_out.items()},
-        "wall_time_s": time.perf_counter() - t0,
-    }
-
-
 def campaign_diagnose_command(a: argparse.Namespace) -> int:
     """``capper-tune diagnose --tests SPEC``."""
     lab = load_lab(a.data)
@@ -715,16 +618,7 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
                                 rounds=a.max_effects, storage=a.storage, study=name, seed=a.seed, fidelity=a.fidelity,
                                 tester_prior=bool(getattr(a, "tester_prior", False)),
                                 draws=a.interval_draws if getattr(a, "interval_draws", None) is not None else predictive.N_DRAWS)
-    _print_table(rep)
-    print("candidates (Delta BIC over all tests; held-out loss where cross-validated):")
-    for r in rep["candidates"]:
-        h = "" if r["heldout_loss"] is None else f", held-out {r['heldout_loss']:.4g}"
-        print(f"  round {r['round']}: {'+'.join([*r['with'], r['effect']]):28s} Delta BIC {r['delta_bic']:+9.2f}{h}{', not identifiable' if r['identifiable'] is False else ''}"
-              f"{'  ACCEPTED' if r['accepted'] else ''}")
-    print("accepted: " + (", ".join(rep["accepted"]) or "nothing"))
-    for k, u in rep["uncertainty"].items():
-        print(f"  {k}: {u['value']:.5g}, 95 % [{u['lo95']:.5g}, {u['hi95']:.5g}]" + ("" if u["identifiable"] else "  not identifiable (reaches its search bound)"))
-    print(f"cv: {rep['cv']['folds']} folds, typical held-out loss before {rep['cv']['heldout_loss_before']:.4g}, after {rep['cv']['heldout_loss_after']:.4g}")
+    print_summary(rep)
     report_path.parent.mkdir(parents=True, exist_ok=True)
     plots = campaign_plots(rep, plots_dir)
     for p in plots:

@@ -160,7 +160,7 @@ class ForeignForm:
 
 
 def _contact_time(run: Mapping[str, Any]) -> float:
-    from capper_tune.twin.reference import CamProfile
+    from capper_tune.twin.reference_tables import CamProfile
 
     cam = CamProfile(np.asarray(run["cam_angle"], dtype=np.float64), np.asarray(run["cam_height"], dtype=np.float64))
     phi = cam.first_down_crossing(float(run["params"]["y_contact"]))
