@@ -26,11 +26,11 @@ from capper_tune.identify.campaign import (
     split_params,
 )
 from capper_tune.identify.campaign_run import (
-    _full_runs,
     _inside,
     _metrics,
     _print_table,
     alpha_mean_interval,
+    nominal_and_own,
     samples_of,
     summarise_rows,
 )
@@ -68,11 +68,7 @@ def build_report(s: Any, spec: str, model: list[str], full: FitOutcome, jk: Jack
     cs = full.cases
     space = space_for(model)
     kappa = dispersion(pf.loss, len(full.shared), terms=5)
-    nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
-    own = [_changes(full.shared, a) for a in pf.alpha]
-    res = _full_runs(cs + cs, nominal + own, s.fidelity)
-    nom = [_dmetrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)]
-    fitted = [_dmetrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)]
+    nom, fitted = nominal_and_own(cs, [_changes(full.shared, a) for a in pf.alpha], s.fidelity, _dmetrics)
     rows = []
     for i, c in enumerate(cs):
         p = pred[c.test]

@@ -92,6 +92,17 @@ def predict_heldout(cases: Sequence[Case], shared: Mapping[str, float], mean: fl
     return out
 
 
+def nominal_and_own(cs: Sequence[Case], own: Sequence[Mapping[str, Any]], fidelity: str,
+                    metrics: Any) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
+    """``metrics`` of each test at the nominal machine (the recipe's slowing torque, alpha 1,
+    no engagement offset) and at its own ``own`` changes (the fit, each sample's alpha),
+    from one batch of full runs."""
+    nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
+    res = _full_runs([*cs, *cs], [*nominal, *own], fidelity)
+    return ([metrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)],
+            [metrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)])
+
+
 def _inside(v: float, iv: Sequence[float | None]) -> bool | None:
     if iv[0] is None or iv[1] is None or not math.isfinite(v):
         return None
@@ -231,11 +242,7 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
 
     # before (nominal) and in-sample (own alpha) on all tests, with the full fit's settings
     cs = full.cases
-    nominal = [{"slowing_torque_Nm": c.config.recipe.slowing_torque_Nm, "alpha": 1.0, "engagement_offset_deg": 0.0} for c in cs]
-    own = [{**full.shared, "alpha": float(a)} for a in pf.alpha]
-    res = _full_runs(cs + cs, nominal + own, fidelity)
-    before = [_metrics(c, r) for c, r in zip(cs, res[: len(cs)], strict=True)]
-    fitted = [_metrics(c, r) for c, r in zip(cs, res[len(cs):], strict=True)]
+    before, fitted = nominal_and_own(cs, [{**full.shared, "alpha": float(a)} for a in pf.alpha], fidelity, _metrics)
 
     rows = []
     for i, c in enumerate(cs):
