@@ -161,6 +161,46 @@ def test_population_em_recovers_mean_and_spread() -> None:
     assert np.allclose(var, 1.0 / (1.0 / 0.03**2 + 1.0 / sd**2), rtol=1e-3)
 
 
+def test_local_mins_are_the_least_squares_parabola_of_each_row() -> None:
+    """The E step's vertex on all tests at once (Newton's form) against numpy's
+    least-squares parabola (``np.polyfit``, degree 2, through the same three points) and
+    its vertex, row by row; ragged rows (padding ignored), a minimum at an edge, a
+    failed run's 3e4 among the three, and a curve bending down all take the lowest
+    point with no curvature."""
+    rng = np.random.default_rng(5)
+    rows = []
+    for _ in range(400):
+        x = np.sort(rng.uniform(0.5, 3.0, int(rng.integers(1, 12))))
+        c = rng.uniform(0.4, 3.1)
+        y = rng.uniform(-50, 200) * (x - c) ** 2 + rng.normal(size=len(x)) * rng.uniform(0, 3)
+        if rng.uniform() < 0.1:
+            y[int(rng.integers(len(y)))] = 3e4
+        rows.append((x, y))
+    n = np.array([len(x) for x, _ in rows])
+    xs = np.zeros((len(rows), n.max()))
+    ys = np.full((len(rows), n.max()), -1e9)  # padding lower than any point: must be ignored
+    for i, (x, y) in enumerate(rows):
+        xs[i, : n[i]], ys[i, : n[i]] = x, y
+    a, m, c2 = camp._local_mins(xs, ys, n)
+    kinds = set()
+    for i, (x, y) in enumerate(rows):
+        k = int(np.argmin(y))
+        want = (float(x[k]), float(y[k]), 0.0)
+        if 0 < k < len(x) - 1 and max(y[k - 1 : k + 2]) < 1e3:
+            q2, q1, q0 = np.polyfit(x[k - 1 : k + 2], y[k - 1 : k + 2], 2)
+            if q2 > 0:
+                x0 = float(np.clip(-q1 / (2 * q2), x[k - 1], x[k + 1]))
+                want = (x0, float(np.polyval([q2, q1, q0], x0)), float(q2))
+        kinds.add(want[2] > 0)
+        scale = max(1.0, abs(want[1]))
+        assert a[i] == pytest.approx(want[0], rel=1e-9, abs=1e-12)
+        assert m[i] == pytest.approx(want[1], abs=1e-9 * scale)
+        assert c2[i] == pytest.approx(want[2], rel=1e-9, abs=1e-12)
+    assert kinds == {True, False}
+    one = camp._local_min(rows[0][0], rows[0][1])
+    assert one == (float(a[0]), float(m[0]), float(c2[0]))
+
+
 def test_population_prior_is_weak() -> None:
     """A tester prior four times off the true spread (0.2 against 0.05), 2 pseudo-tests
     against 1000: it adds 2 x 0.2^2 / 1002 = 8e-5 to sd^2 (0.0025), 0.0008 to sd; the

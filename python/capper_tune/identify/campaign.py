@@ -179,14 +179,40 @@ def _local_min(x: np.ndarray, j: np.ndarray) -> tuple[float, float, float]:
     """Minimum of a curve sampled at ``x`` (ascending): the parabola through the lowest
     point and its two neighbours when it curves up and all three are regular
     (< 1e3), else the lowest point. Returns (argmin, min, curvature c2 of j ~ c2 (x - x0)^2,
-    0 when there is none)."""
-    k = int(np.argmin(j))
-    if 0 < k < len(x) - 1 and max(j[k - 1 : k + 2]) < 1e3:
-        c2, c1, c0 = np.polyfit(x[k - 1 : k + 2], j[k - 1 : k + 2], 2)
-        if c2 > 0:
-            x0 = float(np.clip(-c1 / (2 * c2), x[k - 1], x[k + 1]))
-            return x0, float(np.polyval([c2, c1, c0], x0)), float(c2)
-    return float(x[k]), float(j[k]), 0.0
+    0 when there is none). One curve of :func:`_local_mins`."""
+    a, m, c2 = _local_mins(np.asarray(x, dtype=np.float64)[None, :], np.asarray(j, dtype=np.float64)[None, :],
+                           np.array([len(x)]))
+    return float(a[0]), float(m[0]), float(c2[0])
+
+
+def _local_mins(x: np.ndarray, j: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_local_min` of each row: row i holds a curve's ``n[i]`` points (``x``
+    ascending), padded past them (``j`` there is ignored). The parabola through the lowest
+    point k and its neighbours in Newton's form, p(x) = j0 + d1 (x - x0) + c2 (x - x0)(x - x1)
+    with d1 = (j1 - j0)/(x1 - x0), d2 = (j2 - j1)/(x2 - x1), c2 = (d2 - d1)/(x2 - x0); its
+    vertex x1/2 + x0/2 - d1/(2 c2), clipped to [x0, x2]. Returns (argmin, min, c2 or 0)."""
+    rows = np.arange(x.shape[0])
+    valid = np.arange(x.shape[1])[None, :] < n[:, None]
+    jm = np.where(valid, j, np.inf)
+    k = np.argmin(jm, axis=1)
+    inner = (k > 0) & (k < n - 1)
+    km, kp = np.where(inner, k - 1, k), np.where(inner, k + 1, k)
+    x0, x1, x2 = x[rows, km], x[rows, k], x[rows, kp]
+    j0, j1, j2 = jm[rows, km], jm[rows, k], jm[rows, kp]
+    ok = inner & (np.maximum(np.maximum(j0, j1), j2) < 1e3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1 = (j1 - j0) / (x1 - x0)
+        c2 = ((j2 - j1) / (x2 - x1) - d1) / (x2 - x0)
+        ok &= c2 > 0
+        xv = np.clip(0.5 * (x0 + x1) - d1 / (2.0 * c2), x0, x2)
+        pv = j0 + d1 * (xv - x0) + c2 * (xv - x0) * (xv - x1)
+    return np.where(ok, xv, x1), np.where(ok, pv, j1), np.where(ok, c2, 0.0)
+
+
+def _interp_near(a: np.ndarray, x: np.ndarray, y: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Each row's curve (``x``, ``y``, its first ``n[i]`` points; :func:`_local_mins`'
+    layout) linearly interpolated at ``a[i]`` (np.interp's, per row)."""
+    return np.array([np.interp(a[i], x[i, : n[i]], y[i, : n[i]]) for i in range(len(a))])
 
 
 def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], prior_sd: float, prior_nu: float = PRIOR_NU,
@@ -196,10 +222,11 @@ def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], pri
 
     ``losses[i]`` is test i's loss (-2 log-likelihood) at the alphas ``grids[i]``. EM
     with a Laplace E step: alpha_i = argmin_alpha L_i(alpha) + (alpha - mean)^2 / sd^2 (on
-    the points, refined by a local parabola) with posterior variance v_i = 1 / c2 of that
-    parabola (sd^2 where the curve has none); M step: mean = mean of alpha_i, sd^2 =
-    (prior_nu prior_sd^2 + sum (alpha_i - mean)^2 + v_i) / (prior_nu + n), a scaled
-    inverse chi-square prior with ``prior_nu`` pseudo-observations at ``prior_sd``.
+    the points, refined by a local parabola, :func:`_local_mins`) with posterior variance
+    v_i = 1 / c2 of that parabola (sd^2 where the curve has none); M step: mean = mean of
+    alpha_i, sd^2 = (prior_nu prior_sd^2 + sum (alpha_i - mean)^2 + v_i) / (prior_nu + n), a
+    scaled inverse chi-square prior with ``prior_nu`` pseudo-observations at ``prior_sd``.
+    The E step takes every test at once (the tests' curves as rows of one array).
 
     ``mean_prior`` = (m0, tau): a normal prior N(m0, tau^2) on the mean (the tester
     curves' lot mean and its standard error); the M step's mean is then the precision-
@@ -210,19 +237,24 @@ def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], pri
     n = len(grids)
     if n == 0:
         raise ValueError("no tests")
-    xs = [np.asarray(g, dtype=np.float64) for g in grids]
-    ls = [np.asarray(v, dtype=np.float64) for v in losses]
-    alpha = np.array([float(x[int(np.argmin(y))]) for x, y in zip(xs, ls, strict=True)])
+    lens = np.array([len(g) for g in grids])
+    if len(losses) != n or any(len(v) != m for v, m in zip(losses, lens, strict=False)):
+        raise ValueError("each test needs one loss per grid point")
+    width = int(lens.max())
+    xs = np.zeros((n, width))
+    ls = np.zeros((n, width))
+    for i, (g, v) in enumerate(zip(grids, losses, strict=True)):
+        xs[i, : lens[i]] = np.asarray(g, dtype=np.float64)
+        xs[i, lens[i]:] = xs[i, lens[i] - 1]
+        ls[i, : lens[i]] = np.asarray(v, dtype=np.float64)
+    valid = np.arange(width)[None, :] < lens[:, None]
+    alpha = xs[np.arange(n), np.argmin(np.where(valid, ls, np.inf), axis=1)].copy()
     mean = float(np.mean(alpha))
     var = max(float(np.var(alpha)), (prior_sd * prior_sd) if prior_sd > 0 else 1e-6)
     v = np.full(n, var)
-    lmin = np.zeros(n)
     for _ in range(iterations):
-        for i, (x, y) in enumerate(zip(xs, ls, strict=True)):
-            a_i, _, c2 = _local_min(x, y + (x - mean) ** 2 / var)
-            alpha[i] = a_i
-            v[i] = 1.0 / c2 if c2 > 0 else var
-            lmin[i] = float(np.interp(a_i, x, y))
+        alpha, _, c2 = _local_mins(xs, ls + (xs - mean) ** 2 / var, lens)
+        v = np.where(c2 > 0, 1.0 / np.where(c2 > 0, c2, 1.0), var)
         new_mean = float(np.mean(alpha))
         if mean_prior is not None:
             m0, tau = mean_prior
@@ -234,7 +266,7 @@ def population_em(grids: Sequence[np.ndarray], losses: Sequence[np.ndarray], pri
         mean, var = new_mean, new_var
         if done:
             break
-    return mean, math.sqrt(var), alpha, v, lmin
+    return mean, math.sqrt(var), alpha, v, _interp_near(alpha, xs, ls, lens)
 
 
 def joint_value(lmin: np.ndarray, alpha: np.ndarray, mean: float, sd: float, prior_sd: float, prior_nu: float = PRIOR_NU,
@@ -300,8 +332,11 @@ class CampaignFit:
         base, eff = split_params(shared, self.fixed_effects)
         extra = {"effects": eff} if eff else {}
         for i, (c, al) in enumerate(zip(self.cases, points, strict=True)):
+            if len(al) == 0:
+                continue
+            shared_cfg = c.config.replace(**base, **extra)  # once a test; each alpha replaces the cap only
             for a in al:
-                cfgs.append(c.config.replace(**base, **extra, alpha=float(a)))
+                cfgs.append(shared_cfg.replace(alpha=float(a)))
                 owner.append(i)
         end = 0.03 + 2.0 * self.cases[0].config.model.out_dt_s + 1e-3 if cfgs else 0.0
         res = simulate_batch(cfgs, self.fidelity, threads=self.threads, return_exceptions=True, end_after_stop_s=end)
@@ -569,7 +604,8 @@ def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any, dim
             raise _Budget
         study.enqueue_trial({k: float(v) for k, v in zip(names, to_param(u), strict=True)}, skip_if_exists=False)
         study.optimize(objective, n_trials=1, callbacks=[TrialCounter(trials, bar)])
-        return float(study.trials[-1].value) if study.trials[-1].value is not None else math.inf
+        last = study.get_trials(deepcopy=False)[-1]  # (``study.trials`` deep-copies every trial)
+        return float(last.value) if last.value is not None else math.inf
 
     simplex = np.array([x0] + [np.clip(x0 + NM_STEP * e, 0.0, 1.0) if x0 @ e + NM_STEP <= 1.0 else np.clip(x0 - NM_STEP * e, 0.0, 1.0) for e in np.eye(len(names))])
     try:
