@@ -6,7 +6,7 @@ residual, checked against them in the tests), and the free spin before contact.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,6 +41,17 @@ class _Measured:
     vt_win: np.ndarray | None = None  # contact to the stop
     fs_window: tuple[float, float] | None = None  # the free spin before contact [s]
     fs_torque: float = float("nan")  # the measured mean torque there [Nm]
+    #: the measured curve by bin number (0 to the last bin; NaN where it has none) and
+    #: where it has one: :func:`fast_loss_metrics`' lookup of the bins both curves have
+    dense: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    has: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+    def __post_init__(self) -> None:
+        if len(self.bins) and self.bins.min() >= 0:
+            self.dense = np.full(int(self.bins.max()) + 1, np.nan)
+            self.dense[self.bins] = self.curve
+            self.has = np.zeros(len(self.dense), dtype=bool)
+            self.has[self.bins] = True
 
 
 def _measured(case: Case) -> _Measured:
@@ -71,11 +82,11 @@ def free_spin_window(case: Case) -> tuple[float, float]:
 def fast_free_spin_error(meas: _Measured, res: SimResult) -> float:
     """Mean rotational torque over the measured free-spin window, sim minus meas [Nm]."""
     assert meas.fs_window is not None
-    t = res.si("time_s")
-    m = (t >= meas.fs_window[0]) & (t <= meas.fs_window[1])
-    if not m.any():
+    t = res.si("time_s")  # ascending: the window's rows are one slice
+    lo, hi = np.searchsorted(t, meas.fs_window[0], "left"), np.searchsorted(t, meas.fs_window[1], "right")
+    if hi <= lo:
         return float("nan")
-    return float(res.si("rot_torque_Nm")[m].mean()) - meas.fs_torque
+    return float(res.si("rot_torque_Nm")[lo:hi].mean()) - meas.fs_torque
 
 
 def spin_term(v: float) -> float:
@@ -116,11 +127,11 @@ def fast_loss_metrics(meas: _Measured, res: SimResult) -> dict[str, float]:
     if len(b):
         cnt = np.bincount(b)
         sums = np.bincount(b, weights=tq)
-        have = np.nonzero(cnt)[0]
-        common = np.intersect1d(have, meas.bins, assume_unique=True)
-        if len(common):
-            sim_c = sums[common] / cnt[common]
-            meas_c = meas.curve[np.searchsorted(meas.bins, common)]
+        k = min(len(cnt), len(meas.has))
+        both = (cnt[:k] > 0) & meas.has[:k]  # the bins both curves have, ascending
+        if both.any():
+            sim_c = sums[:k][both] / cnt[:k][both]
+            meas_c = meas.dense[:k][both]
             tq_rms = float(np.sqrt(np.mean((sim_c - meas_c) ** 2)))
     closure = (t_stop - s["t_slowing_s"]) * 1e3
     return {
