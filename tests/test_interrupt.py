@@ -77,6 +77,10 @@ def test_a_swallowed_ctrl_c_exits_130_and_stops_the_study(
     assert sum(t.state == TrialState.COMPLETE for t in trials) <= 4
     assert len(trials) <= 5
     assert after_main is signal.default_int_handler  # main put the handler back
+    # and the request is spent: library code run in-process after main() (the next test
+    # on this worker) must not raise it again
+    assert not interrupt.requested()
+    interrupt.check()
 
 
 def test_the_swallow_is_real() -> None:

@@ -242,7 +242,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = _main(argv)
     finally:
         interrupt.uninstall()
-    if code != EXIT_INTERRUPT and interrupt.requested():
+    was_requested = interrupt.requested()
+    # The request is spent on this exit code: an in-process caller's next call of the
+    # library (whose interrupt.check() would raise it again) does not inherit it.
+    interrupt.reset()
+    if code != EXIT_INTERRUPT and was_requested:
         print(_INTERRUPTED, file=sys.stderr)
         return EXIT_INTERRUPT
     return code
