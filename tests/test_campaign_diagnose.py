@@ -324,6 +324,43 @@ def test_traced_point_comes_with_its_slowing_torque_line() -> None:
     assert max(p["slowing_torque_Nm"] for p in s.traced_point(full, ["coulomb_friction"], sp)) == hi  # type: ignore[arg-type]
 
 
+def test_line_search_finds_a_slowing_torque_valley_narrower_than_the_traced_line() -> None:
+    """The slowing torque alone, searched from the traced point over the line's bracket
+    widened by LINE_WIDEN: on an objective whose valley (at 0.557 Nm, half-width 0.03)
+    lies between the traced line's points (0.43 x 0.9, x 1, x 1.1 and the recipe's 0.6,
+    where it scores far worse than its minimum), the search lands within its tolerance of
+    the valley, in at most LINE_TRIALS trials, with every other parameter held at the
+    start and every evaluation a trial of the study."""
+    import optuna
+    from capper_tune.identify.screening import LINE_WIDEN, line_start
+
+    t0 = 0.4257
+    traced = [{"slowing_torque_Nm": v, "engagement_offset_deg": 2.7, "e.amp": 0.097} for v in (t0, 0.9 * t0, 1.1 * t0, 0.6)]
+    start, bracket = line_start(traced)
+    assert start is traced[0]
+    assert bracket == pytest.approx((0.9 * t0 * (1 - LINE_WIDEN), 0.6 * (1 + LINE_WIDEN)))
+    assert line_start([]) == (None, None)
+
+    def value(p: dict) -> float:
+        return 1e3 * (1.0 - math.exp(-(((p["slowing_torque_Nm"] - 0.557) / 0.03) ** 2))) + 10.0 * abs(p["engagement_offset_deg"] - 2.7)
+
+    assert min(value(p) for p in traced) > 800.0  # the line's own points all miss the valley (its minimum is 0)
+    dims = [("slowing_torque_Nm", 0.2, 1.6, False), ("engagement_offset_deg", -30.0, 30.0, False), ("e.amp", 0.0, 0.3, False)]
+    study = optuna.create_study()
+
+    def objective(trial: optuna.Trial) -> float:
+        return value({k: trial.suggest_float(k, lo, hi) for k, lo, hi, _ in dims})
+
+    camp._line_search(study, objective, 100, None, dims, start, bracket)
+    assert 3 <= len(study.trials) <= camp.LINE_TRIALS
+    assert study.best_params["slowing_torque_Nm"] == pytest.approx(0.557, abs=camp.LINE_XATOL_NM)
+    assert all(t.params["engagement_offset_deg"] == 2.7 and t.params["e.amp"] == 0.097 for t in study.trials)
+    # the study's budget caps it too
+    capped = optuna.create_study()
+    camp._line_search(capped, objective, 2, None, dims, start, bracket)
+    assert len(capped.trials) == 2
+
+
 def test_off_point_is_the_model_with_the_new_effect_off() -> None:
     sp = camp.space_for(["axial_load", "top_load_friction", "slowing_latency", "torque_constant_scale"])
     best = {"slowing_torque_Nm": 0.6, "engagement_offset_deg": 3.0, "axial_load.stiffness_N_per_m": 2e4, "axial_load.preload_N": 50.0}

@@ -115,6 +115,11 @@ DEFAULT_CAMPAIGN_TRIALS = 30
 #: NM_STEP of each range
 EXPLORE_TRIALS = 12
 NM_STEP = 0.08
+#: the parameter of the line search from a traced start point (:func:`_line_search`), its
+#: trials at most and its tolerance [Nm]
+LINE_PARAM = "slowing_torque_Nm"
+LINE_TRIALS = 8
+LINE_XATOL_NM = 0.004
 DEFAULT_FOLDS = 5
 #: points of the coarse alpha grid over ALPHA_BOUNDS (geometric), and of the fine grid
 #: around each test's coarse minimum (half a coarse step either side)
@@ -415,7 +420,8 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
                  warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None,
                  explore: int | None = None, kind: str = "fit-tests", settings: Mapping[str, float] | None = None,
                  vert: bool = False, mean_prior: tuple[float, float] | None = None,
-                 last: Sequence[Mapping[str, float]] = ()) -> FitOutcome:
+                 last: Sequence[Mapping[str, float]] = (), line: Mapping[str, float] | None = None,
+                 line_bracket: tuple[float, float] | None = None) -> FitOutcome:
     """Fit the shared parameters and the population on ``cases`` (see the module docstring).
 
     ``space``: the searched parameters (default :data:`SHARED_PARAMS`; effect parameters as
@@ -424,7 +430,9 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     profile (:meth:`CampaignFit.profile_local`); ``explore``: trials of the Sobol stage;
     ``settings``: the measured settings (default: read off ``cases``); ``last``: points
     evaluated once each after the search, within ``trials`` (the search's Nelder-Mead
-    starts from the best of the search, not from them)."""
+    starts from the best of the search, not from them); ``line``: a point from which the
+    slowing torque alone is searched (:func:`_line_search`, over ``line_bracket`` [Nm],
+    at most LINE_TRIALS trials of the budget) after the Sobol stage, before Nelder-Mead."""
     settings = dict(settings) if settings is not None else campaign_settings(lab, cases)
     cs = _with_settings(cases, settings)
     dims = _dims(space if space is not None else SHARED_PARAMS)
@@ -455,6 +463,9 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
             n_explore = min(max(n_explore + len(warm) if done == 0 else n_explore, 1), n_search)
             if done < n_explore:
                 study.optimize(objective, n_trials=n_explore - done, callbacks=[TrialCounter(n_explore, bar)])
+            if line is not None and line_bracket is not None and not study.user_attrs.get("line_done"):
+                _line_search(study, objective, n_search, bar, dims, line, line_bracket)
+                study.set_user_attr("line_done", True)
             if count_trials(study) < n_search:
                 _nelder_mead(study, objective, n_search, bar, dims)
         finally:
@@ -470,6 +481,47 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     hist = [({k: float(t.params[k]) for k, *_ in dims}, float(t.value))
             for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)) if all(k in t.params for k, *_ in dims)]
     return FitOutcome(shared, prof, study, settings, cs, hist)
+
+
+def _enqueued_value(study: optuna.Study, objective: Any, params: Mapping[str, float], trials: int, bar: Any) -> float:
+    """One trial of ``params`` (enqueued, so that the study records it) and its value;
+    raises :class:`_Budget` once the study holds ``trials``."""
+    if count_trials(study) >= trials:
+        raise _Budget
+    study.enqueue_trial(dict(params), skip_if_exists=False)
+    study.optimize(objective, n_trials=1, callbacks=[TrialCounter(trials, bar)])
+    last = study.get_trials(deepcopy=False)[-1]  # (``study.trials`` deep-copies every trial)
+    return float(last.value) if last.value is not None else math.inf
+
+
+def _line_search(study: optuna.Study, objective: Any, trials: int, bar: Any, dims: Sequence[tuple[str, float, float, bool]],
+                 start: Mapping[str, float], bracket: tuple[float, float]) -> None:
+    """The slowing torque alone searched from ``start`` (scipy's bounded Brent over
+    ``bracket``, clipped into its range; at most LINE_TRIALS trials, to LINE_XATOL_NM).
+
+    An effect's torque at the slowing trigger (a friction's offset, a ripple's crest)
+    moves the slowing torque at which the model slows where the traces do, and the loss's
+    valley in the slowing torque is narrow: on a campaign with a triangle ripple of
+    0.12 Nm (3/rev, a mean part of 0.05 Nm), the ripple traced from the residuals scored
+    +594 at the model's 0.43 Nm, +235 at 0.47 and -72 at 0.60, against the model's -86,
+    and -132 at 0.56 Nm. The other parameters stay at ``start``."""
+    from scipy.optimize import minimize_scalar
+
+    key = LINE_PARAM
+    lo, hi = next((d[1], d[2]) for d in dims if d[0] == key)
+    a, b = max(lo, min(bracket)), min(hi, max(bracket))
+    if not b > a:
+        return
+    rest = {k: float(np.clip(start[k], d_lo, d_hi)) for k, d_lo, d_hi, _ in dims if k in start and k != key}
+    budget = min(trials, count_trials(study) + LINE_TRIALS)
+
+    def f(x: float) -> float:
+        return _enqueued_value(study, objective, {**rest, key: float(x)}, budget, bar)
+
+    try:
+        minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": LINE_XATOL_NM, "maxiter": LINE_TRIALS})
+    except _Budget:
+        pass
 
 
 def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any, dims: Sequence[tuple[str, float, float, bool]] | None = None) -> None:
@@ -492,12 +544,7 @@ def _nelder_mead(study: optuna.Study, objective: Any, trials: int, bar: Any, dim
         return np.where(logs, np.exp(v), v)
 
     def f(u: np.ndarray) -> float:
-        if count_trials(study) >= trials:
-            raise _Budget
-        study.enqueue_trial({k: float(v) for k, v in zip(names, to_param(u), strict=True)}, skip_if_exists=False)
-        study.optimize(objective, n_trials=1, callbacks=[TrialCounter(trials, bar)])
-        last = study.get_trials(deepcopy=False)[-1]  # (``study.trials`` deep-copies every trial)
-        return float(last.value) if last.value is not None else math.inf
+        return _enqueued_value(study, objective, {k: float(v) for k, v in zip(names, to_param(u), strict=True)}, trials, bar)
 
     simplex = np.array([x0] + [np.clip(x0 + NM_STEP * e, 0.0, 1.0) if x0 @ e + NM_STEP <= 1.0 else np.clip(x0 - NM_STEP * e, 0.0, 1.0) for e in np.eye(len(names))])
     try:

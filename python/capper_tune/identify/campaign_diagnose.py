@@ -71,6 +71,7 @@ import numpy as np
 from capper_tune.errors import InputError
 from capper_tune.identify import predictive
 from capper_tune.identify.campaign import (
+    LINE_TRIALS,
     FitOutcome,
     _with_settings,
     assign_folds,
@@ -92,6 +93,7 @@ from capper_tune.identify.campaign_run import (
 )
 from capper_tune.identify.cases import Case, fit_loss
 from capper_tune.identify.jackknife import Jackknife
+from capper_tune.identify.screening import line_start as _line
 from capper_tune.identify.screening import n_effect_dims as _n_effect_dims
 from capper_tune.identify.screening import off_point as _off_point
 from capper_tune.identify.screening import rescore
@@ -141,7 +143,7 @@ LOSS_VERSION = "fit3+vert+spin"
 #: search (first, it was the Nelder-Mead's start wherever the other start points scored
 #: worse, and the search stayed by it: on ``../shared/campaigns/viscous`` b = 0.0004
 #: against 0.0039 without it)
-SEARCH_VERSION = "+off-last+load-traced+slowing-line+recipe"
+SEARCH_VERSION = "+off-last+load-traced+slowing-line+recipe+slowing-brent"
 #: the traced start point is also tried at these multiples of its slowing torque, and at
 #: the recipe's (:meth:`_Search.traced_point`; on ``../shared/campaigns/ripple`` the
 #: engagement-locked ripple lowered the loss only with the slowing torque moved with it,
@@ -304,9 +306,11 @@ class _Search:
         return ("__".join(model) if model else "base") + f"-{self.key}"
 
     def fit_full(self, model: Sequence[str], warm: Sequence[Mapping[str, float]] = (), centers: Sequence[float] | None = None,
-                 last: Sequence[Mapping[str, float]] = ()) -> FitOutcome:
+                 last: Sequence[Mapping[str, float]] = (), traced: Sequence[Mapping[str, float]] = ()) -> FitOutcome:
         space = space_for(model)
-        return fit_campaign(self.lab, self.cases, trials=self._budget(space), prior_cv=self.prior_cv, storage=self.storage,
+        start, bracket = _line(traced)
+        return fit_campaign(self.lab, self.cases, trials=self._budget(space) + (LINE_TRIALS if start else 0), prior_cv=self.prior_cv,
+                            storage=self.storage, line=start, line_bracket=bracket,
                             study_name=check_study_name(f"{self.name}-{self.label(model)}"), seed=self.seed, fidelity=self.fidelity,
                             progress=self.progress, desc=f"fit {'+'.join(model) or 'base'}", space=space, warm=warm, centers=centers,
                             explore=4 if warm else None, kind="diagnose-tests", vert=True, mean_prior=self.mean_prior, last=last)
@@ -331,11 +335,13 @@ class _Search:
         for k in range(self.folds):
             train = [c for c in self.cases if self.fold_of[c.test] != k]
             held = [c for c in self.cases if self.fold_of[c.test] == k]
-            warm = []
+            warm, line = [], []
             if prev is not None:
-                traced = (self.traced_point(prev[k], group, space) + self.nominal_point(prev[k], group, space)) if group else []
-                warm = traced + _warm_points(prev[k].shared, space)
-            fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True), prior_cv=self.prior_cv, storage=self.storage,
+                line = self.traced_point(prev[k], group, space) if group else []
+                warm = line + (self.nominal_point(prev[k], group, space) if group else []) + _warm_points(prev[k].shared, space)
+            start, bracket = _line(line)
+            fo = fit_campaign(self.lab, train, trials=self._budget(space, fold=True) + (LINE_TRIALS if start else 0), prior_cv=self.prior_cv,
+                              storage=self.storage, line=start, line_bracket=bracket,
                               study_name=check_study_name(f"{self.name}-{self.label(model)}-fold{k + 1}of{self.folds}"), seed=self.seed,
                               fidelity=self.fidelity, progress=self.progress, desc=f"{'+'.join(model) or 'base'} fold {k + 1}/{self.folds}",
                               space=space, warm=warm, centers=[alpha_of[c.test] for c in train], explore=4 if warm else FOLD_EXPLORE,
@@ -519,8 +525,9 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         for c in open_c:
             group = [r for r in _requires(c) if r not in model] + [c]
             sp_g = space_for(model + group)
-            warm = s.traced_point(full, group, sp_g) + s.nominal_point(full, group, sp_g) + _warm_points(full.shared, sp_g)
-            fo = s.fit_full(model + group, warm=warm, centers=centers, last=_off_point(full.shared, sp_g))
+            traced = s.traced_point(full, group, sp_g)
+            warm = traced + s.nominal_point(full, group, sp_g) + _warm_points(full.shared, sp_g)
+            fo = s.fit_full(model + group, warm=warm, centers=centers, last=_off_point(full.shared, sp_g), traced=traced)
             p_new = _n_effect_dims(space_for(group))
             dbic = (fo.profile.value - cur_value) / kappa + p_new * math.log(s.n_obs)
             row = {"round": rnd + 1, "effect": c, "with": group[:-1], "value": fo.profile.value, "delta_bic": dbic, "identifiable": None,
