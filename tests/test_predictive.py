@@ -72,6 +72,24 @@ def test_discrepancy_moment_estimate_recovers_a_planted_variance() -> None:
     assert pr.discrepancy_sd([np.nan, 1.0], [1.0, np.nan]) == 0.0
 
 
+def test_discrepancy_is_the_likelihood_root_and_one_bimodal_test_does_not_zero_it() -> None:
+    """The estimate solves the likelihood's score equation (checked against a grid of the
+    log likelihood), recovers s where the draw variances differ by orders of magnitude,
+    and stays there when two tests have a draw variance far above every error (draws split
+    between two outcomes), where the pooled moment estimate mean(r^2) - mean(v) is 0."""
+    rng = np.random.default_rng(5)
+    v = rng.uniform(0.05, 0.5, 400)
+    r = rng.normal(0.0, np.sqrt(4.0**2 + v))
+    s = pr.discrepancy_sd(r, v)
+    grid = np.linspace(0.5, 8.0, 3001) ** 2
+    ll = [-0.5 * np.sum(np.log(v + g) + r**2 / (v + g)) for g in grid]
+    assert s**2 == pytest.approx(grid[int(np.argmax(ll))], rel=2e-3)
+    assert s == pytest.approx(4.0, rel=0.1)
+    r2, v2 = np.append(r[:16], [0.5, 0.5]), np.append(v[:16], [4.0e3, 4.0e3])
+    assert np.mean(r2**2) - np.mean(v2) < 0.0  # the moment estimate would say 0
+    assert pr.discrepancy_sd(r2, v2) > 2.0
+
+
 def test_mixture_interval_is_the_normal_quantiles() -> None:
     """One component (any number of equal draws): y +- 1.645 sd; two equal halves far
     apart: the 5 % quantile solves the mixture's cdf; sd = 0: the weighted sample's own

@@ -18,9 +18,10 @@ over the population of cap samples, and over the model's discrepancy.
    N(alpha_mean_j, alpha_sd_j) profiled at that draw.
 3. **The model's discrepancy.** What a twin predicts wrong apart from its parameters and
    the cap's alpha (a misfit of its forms) does not shrink with more draws. Its variance
-   per output is estimated from the other folds' held-out tests, method of moments:
-   s^2 = max(0, mean(r_j^2) - mean(var_j)), r_j the held-out error of test j at its fold's
-   alpha_mean and var_j the variance of its draws; the test's own fold never enters.
+   per output is estimated from the other folds' held-out tests by maximum likelihood:
+   r_j ~ N(0, var_j + s^2), r_j the held-out error of test j at its fold's alpha_mean and
+   var_j the variance of its draws (:func:`discrepancy_sd`); the test's own fold never
+   enters.
    The interval is the 5-95 % range of the mixture sum_j w_j N(y_j, s^2).
 """
 
@@ -122,14 +123,33 @@ def weighted_var(y: np.ndarray, w: np.ndarray) -> float:
 
 
 def discrepancy_sd(errors: Sequence[float], variances: Sequence[float]) -> float:
-    """Item 3: sqrt(max(0, mean(r_j^2) - mean(var_j))) over the tests where both are
-    finite (the other folds' held-out tests); 0 without any."""
+    """Item 3: the maximum-likelihood s of r_j ~ N(0, var_j + s^2) over the tests where both
+    are finite (the other folds' held-out tests); 0 without any, or where the draws explain
+    the errors. The score sum_j (r_j^2 - var_j - s^2) / (var_j + s^2)^2 = 0 is solved by
+    scipy's brentq (it is negative for every s^2 past max(r_j^2 - var_j)). Each test weighs
+    by its own precision: the pooled moment estimate, mean(r^2) - mean(var), is swamped by
+    one test whose draws split between two outcomes (on the lab, two high-speed tests whose
+    draws stall or not, 13 or 40 ms, made it 0 for every fold while the others' errors were
+    1-10 ms)."""
+    from scipy.optimize import brentq
+
     r = np.asarray(errors, dtype=np.float64)
     v = np.asarray(variances, dtype=np.float64)
     ok = np.isfinite(r) & np.isfinite(v)
     if not np.any(ok):
         return 0.0
-    return math.sqrt(max(0.0, float(np.mean(r[ok] ** 2) - np.mean(v[ok]))))
+    r2, v = r[ok] ** 2, np.maximum(v[ok], 0.0)
+    hi = float(np.max(r2 - v))
+    if hi <= 0.0:
+        return 0.0
+
+    def score(s2: float) -> float:
+        return float(np.sum((r2 - v - s2) / (v + s2) ** 2))
+
+    lo = 1e-12 * (1.0 + hi)
+    if score(lo) <= 0.0:
+        return 0.0
+    return math.sqrt(brentq(score, lo, hi, xtol=1e-12 * (1.0 + hi)))
 
 
 def mixture_interval(y: np.ndarray, w: np.ndarray, sd: float, probs: tuple[float, float] = (0.05, 0.95)) -> list[float | None]:
