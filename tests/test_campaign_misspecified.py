@@ -166,21 +166,20 @@ def _case(form: str, xfail: str | None = None) -> Any:
 #: F^2 numbers on e045b35 and 06c7e13; the periodic numbers on main e045b35 with forms, still
 #: failing on 06c7e13; the sqrt drag on 06c7e13, where the start point traced from the residuals and the folds'
 #: own searches landed; it passed on e045b35: engaged_viscous_friction, size 0.090 against
-#: 0.107 Nm); strict: a case that starts passing must lose its mark
+#: 0.107 Nm); strict: a case that starts passing must lose its mark. The F^2 friction lost
+#: its mark in session 15: with the slowing torque searched alone from the traced point
+#: (``campaign._line_search``), axial_load and top_load_friction, size 0.1148 Nm against
+#: a planted 0.1136
 FAILS = {
-    "viscous_engaged_sqrt": "nothing accepted on 06c7e13: engaged_viscous_friction Delta BIC +13.18 (b_e 0.00141 Nm s/rad), "
-                            "engaged_friction +11.68 (0.029 Nm), viscous_friction +88.39; on e045b35 (one start point fewer) "
-                            "engaged_viscous_friction was accepted, b_e 0.00279, size 0.090 against a planted 0.107 Nm: the "
-                            "screening's 20 trials do not find the same optimum from different start points",
-    "periodic_mean_engaged": "nothing accepted: engagement_periodic_torque Delta BIC +15.66 (m 0.028 Nm, A 0.030 Nm, k 1.56/rev: "
-                             "k = 3 not found), engaged_friction +6.34 (0.042 Nm), angle_periodic_torque +11.57; planted m 0.05 Nm, "
-                             "A 0.12 Nm (triangle), k 3/rev, size 0.051 Nm mean. (10 + 10 tests, a head spring, no axial_load "
-                             "candidate, older diagnose: the same, k 1.57, Delta BIC +17.6.)",
-    "force_squared_friction": "axial_load accepted (k 25.3 kN/m, F0 68.2 N against 20 kN/m, 70 N); top_load_friction with it "
-                              "Delta BIC -9.07 (mu_r 0.105 mm, at its 0.1 mm bound), after it +3.39: not accepted (size ~0.01 Nm "
-                              "against a planted 0.11 Nm); engaged_friction +1.38 (0.057 Nm). With --tester-prior (session 8, "
-                              "not the default) it passes: axial_load and top_load_friction, mu_r 1.23 mm, size 0.116 Nm against "
-                              "0.114, alpha_mean 1.005.",
+    "viscous_engaged_sqrt": "nothing accepted (session 15): engaged_viscous_friction Delta BIC +3.40 at b_e = 0 (the search "
+                            "stays at the effect off), viscous_friction +3.40 (b = 0), engaged_friction +2.06 (0.136 Nm); "
+                            "on 06c7e13: +13.18 (b_e 0.00141 Nm s/rad); on e045b35 engaged_viscous_friction was accepted, "
+                            "b_e 0.00279, size 0.090 against a planted 0.107 Nm",
+    "periodic_mean_engaged": "the form is found but not accepted (session 15): engagement_periodic_torque A 0.109 Nm, k 2.98/rev, "
+                             "m 0.034 Nm (planted: a triangle of peak 0.12 Nm, fundamental 0.097, k 3, m 0.05) at Delta BIC "
+                             "+4.03, where its 4 parameters cost 4 ln 30 = 13.6; before session 15's line search in the slowing "
+                             "torque, k = 1.56 and +15.66. On 10 + 10 tests (seed 3, 5 folds) it is accepted, size 0.0543 Nm "
+                             "against a planted 0.0514 (README)",
 }
 
 
