@@ -16,7 +16,9 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    model's effects, warm started from the model's optimum (the candidate's parameters
    traced from the residuals, :meth:`_Search.traced_point`, there also at slowing torques
    of :data:`SLOWING_LINE` times the model's and at the recipe's, and at three points of
-   their range, then a Sobol stage and Nelder-Mead, and last the model's optimum with the new
+   their range, then a Sobol stage, the slowing torque alone searched from the traced point
+   (:func:`~capper_tune.identify.campaign._line_search`, over the span of those slowing
+   torques), Nelder-Mead, and last the model's optimum with the new
    effect off, :func:`_off_point`, so that a candidate is never scored worse than the
    model it extends). Its score is the BIC over all tests:
    Delta BIC = (V_cand - V_model) / kappa + p ln(5 n), V the joint -2 log posterior at the
