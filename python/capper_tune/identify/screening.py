@@ -17,14 +17,13 @@ from capper_tune.identify.campaign import space_for
 
 __all__ = ["LINE_WIDEN", "line_start", "n_effect_dims", "off_point", "rescore", "warm_points"]
 
-#: a candidate's slowing torque alone is searched from its traced point (the first of
-#: ``_Search.traced_point``'s points, which also holds it at multiples of the model's
-#: slowing torque and at the recipe's)
-#: (:func:`~capper_tune.identify.campaign._line_search`, at most LINE_TRIALS more trials)
-#: over the span of those points widened by this factor either side: the multiples and the
-#: recipe's bracket the valley, but it is narrower than their spacing (on a foreign
-#: campaign with a triangle ripple, the traced ripple scored +235 at 1.1 times the model's
-#: slowing torque, -72 at the recipe's, and -132 between them, against the model's -86)
+#: the slowing-torque line search from a candidate's traced point
+#: (:func:`~capper_tune.identify.campaign._line_search`) spans the slowing torques of
+#: ``_Search.traced_point``'s points (the model's, its multiples and the recipe's), widened
+#: by this factor either side: they bracket the valley, but it is narrower than their
+#: spacing (on a foreign campaign with a triangle ripple, the traced ripple scored +235 at
+#: 1.1 times the model's slowing torque, -72 at the recipe's, and -132 between them,
+#: against the model's -86)
 LINE_WIDEN = 0.15
 
 
@@ -89,9 +88,9 @@ def warm_points(best: Mapping[str, float], space: Mapping[str, tuple]) -> list[d
 
 
 def line_start(traced: Sequence[Mapping[str, float]]) -> tuple[Mapping[str, float] | None, tuple[float, float] | None]:
-    """The start of the slowing-torque line search (the traced point, the first of
-    :meth:`~capper_tune.identify.campaign_diagnose._Search.traced_point`'s points) and its bracket: the span of their slowing
-    torques widened by LINE_WIDEN either side. (None, None) without a traced point."""
+    """The start of the slowing-torque line search (the traced point: the first of
+    ``_Search.traced_point``'s points) and its bracket (the span of their slowing torques,
+    widened by LINE_WIDEN either side); (None, None) without a traced point."""
     ts = [float(p["slowing_torque_Nm"]) for p in traced if "slowing_torque_Nm" in p]
     if not ts:
         return None, None
