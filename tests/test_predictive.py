@@ -61,7 +61,7 @@ def test_importance_weights_turn_the_proposal_into_the_target() -> None:
     assert not pr.importance_weights(np.array([np.nan, np.inf]), 0.0, np.zeros(2), 1.0).any()
 
 
-def test_discrepancy_moment_estimate_recovers_a_planted_variance() -> None:
+def test_discrepancy_recovers_a_planted_variance() -> None:
     """Errors r_j ~ N(0, s^2 + v_j) with known draw variances v_j: the estimate is s
     (sampling error of 4000 tests); errors the draws explain give 0, not a negative."""
     rng = np.random.default_rng(3)
