@@ -3,7 +3,8 @@
 :func:`simulate_reference` integrates one run exactly as ``run()`` in
 ``rust/src/model/time_loop.rs`` does, step by step and in the same order of floating-point
 operations, so that it agrees with the Rust core sample by sample (bit for bit, as long
-as both use the same libm for sin, cos and exp). It is written for reading, not for speed:
+as both use the same libm for sin, cos and exp; the speed-sensor disturbance's sine is
+the core's polynomial one, :func:`~capper_tune.twin.reference_sine.disturbance_sin`). It is written for reading, not for speed:
 a Python loop over the steps, one small class per block of the model.
 
 Per step (``k >= 1``, ``t = k dt``):
@@ -35,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from capper_tune.twin.reference_sine import disturbance_sin
 from capper_tune.twin.reference_tables import (
     CamProfile,
     Characteristic,
@@ -359,7 +361,7 @@ def simulate_reference(run: Mapping[str, Any], t_end: float, fidelity: str = "sw
     om_runaway = 100.0 * p["omega_head"] + 1000.0
 
     def disturbance(t: float) -> float:
-        return p["speed_dist_amp"] * math.sin(
+        return p["speed_dist_amp"] * disturbance_sin(
             TAU * p["speed_dist_freq"] * t + p["speed_dist_per_rev"] * th_r + p["speed_dist_phase"]
         )
 

@@ -4,7 +4,8 @@
 //! drive switch-off, the early end, the end of a run) a per-lane mask or a per-lane
 //! scalar pass decides; every arithmetic operation on the physics is the one of
 //! [`super::time_loop::run`], in the same order, without fused multiply-adds; every
-//! transcendental is the same scalar libm call per lane, and the tables (cam,
+//! transcendental is the same scalar libm call per lane (the disturbance's sine the same
+//! polynomial, [`super::sine`]), and the tables (cam,
 //! characteristic) are evaluated per lane or, shared by all lanes, in their scalar
 //! operations lane-wise. So each lane's results are bit for bit those of the run alone,
 //! whatever it shares its lanes with ([`simulate_generic_f64`] runs the same code at
@@ -16,8 +17,8 @@
 //! mask, each sine or exponential the scalar libm call per lane; the torque-constant and
 //! inertia scales),
 //! the drive switch-off, the early end, resuming from a shared fork, the speed-sensor
-//! disturbance (its sine per lane, the same libm call, kept while its argument repeats
-//! bit for bit as the scalar loop keeps it). Runs with a data-driven term run alone
+//! disturbance (its sine the polynomial one of [`super::sine`], all lanes at once, in the
+//! operations the scalar loop takes it in). Runs with a data-driven term run alone
 //! ([`lane_key`] is `None`).
 //!
 //! Which compiled copy of the step runs (AVX2+FMA or the baseline) is chosen at run time
@@ -29,6 +30,7 @@ use super::dispatch::{by_switches, PATH_ENG, PATH_FX, PATH_PLAIN};
 pub use super::dispatch::{lane_isa, LaneF64, LANES};
 use super::events::{first_step_at, NEVER};
 use super::output::{check_row, row_ok, summarise};
+use super::sine::{sin1, sin_lanes};
 use super::spindle::{axes_independent, torque_path, TorquePath};
 use super::time_loop::Fork;
 use super::vertical::VerticalAxis;
@@ -1054,18 +1056,18 @@ pub(crate) fn run_lanes<
         // --- speed PIs -> i_q references; a switched-off spindle drive has none ---
         let om_meas = if DIST {
             let arg = dist_w * <T as SimdValue>::splat(k as f64 * dt) + dist_pr * th[0] + dist_ph;
-            // One sine per new argument: lanes from one fork share the head angle until
-            // they engage, so a lane takes the sine of the lane before when the bits match.
-            let mut shared = (f64::NAN.to_bits(), 0.0f64);
+            // The sines of all lanes at once (four per call, sine::sin_lanes) when any
+            // lane's argument changed; a lane whose argument repeats bit for bit (a held
+            // or not yet turning head under an angle-periodic disturbance) gets the same
+            // bits again, so the kept values stand where none changed.
+            let mut changed = false;
             for (i, last) in dist_bits.iter_mut().enumerate() {
-                let a = arg.extract(i);
-                if a.to_bits() != *last {
-                    *last = a.to_bits();
-                    if a.to_bits() != shared.0 {
-                        shared = (a.to_bits(), a.sin());
-                    }
-                    dist_val.replace(i, dist_amp.extract(i) * shared.1);
-                }
+                let a = arg.extract(i).to_bits();
+                changed |= a != *last;
+                *last = a;
+            }
+            if changed {
+                dist_val = dist_amp * sin_lanes(arg);
             }
             om[0] + dist_val
         } else {
@@ -1239,7 +1241,7 @@ pub(crate) fn run_lanes<
                                 + dist_ph.extract(i);
                             if a.to_bits() != dist_bits[i] {
                                 dist_bits[i] = a.to_bits();
-                                dist_val.replace(i, dist_amp.extract(i) * a.sin());
+                                dist_val.replace(i, dist_amp.extract(i) * sin1(a));
                             }
                             om[0].extract(i) + dist_val.extract(i)
                         } else {
@@ -1382,7 +1384,7 @@ fn row_of(t: f64, m: &[f64; 10], th: [f64; 2], om: [f64; 3], geo: [f64; 4]) -> [
 fn measured_speed<const DIST: bool>(p: &Params, t: f64, th: f64, om: f64) -> f64 {
     if DIST {
         let arg = TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th + p.speed_dist_phase;
-        om + p.speed_dist_amp * arg.sin()
+        om + p.speed_dist_amp * sin1(arg)
     } else {
         om + 0.0
     }

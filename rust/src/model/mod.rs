@@ -33,7 +33,8 @@
 //! - [`events`]: the reference generator's events as step indices;
 //! - [`output`]: the output rows, their channel means, divergence checks and the summary;
 //! - [`group`]: runs that share their steps up to contact;
-//! - [`tables_pool`]: output tables reused across runs.
+//! - [`tables_pool`]: output tables reused across runs;
+//! - [`sine`]: the lane-wise sine of the speed-sensor disturbance.
 
 mod current;
 mod dispatch;
@@ -41,6 +42,7 @@ mod events;
 mod group;
 pub mod lanes;
 mod output;
+pub mod sine;
 mod spindle;
 pub(crate) mod tables_pool;
 mod time_loop;

@@ -5,6 +5,7 @@
 use super::current::{lag_coeff, motor_params, CurrentLoop};
 use super::events::{first_step_at, NEVER};
 use super::output::{check_row, lane_bits, row_ok, summarise, ChannelSums};
+use super::sine::sin1;
 use super::spindle::{axes_independent, torque_path, TorquePath};
 use super::vertical::VerticalAxis;
 use super::{RunInputs, SimOutput, Summary, N_OUT, REF_BLOCK};
@@ -150,7 +151,7 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
     let dist_arg = |t: f64, th_r: f64| {
         TAU * p.speed_dist_freq * t + p.speed_dist_per_rev * th_r + p.speed_dist_phase
     };
-    let dist = |t: f64, th_r: f64| p.speed_dist_amp * dist_arg(t, th_r).sin();
+    let dist = |t: f64, th_r: f64| p.speed_dist_amp * sin1(dist_arg(t, th_r));
     // The step's disturbance: the sine of the last argument is kept, and taken again
     // when the argument repeats bit for bit (a held or not yet turning head under an
     // angle-periodic disturbance), the same value without the sine on the step's chain.
@@ -423,7 +424,7 @@ pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: b
         let om_meas = if DIST {
             let arg = dist_arg(k as f64 * dt, th.rot());
             if arg.to_bits() != dist_last.0 {
-                dist_last = (arg.to_bits(), p.speed_dist_amp * arg.sin());
+                dist_last = (arg.to_bits(), p.speed_dist_amp * sin1(arg));
             }
             om.rot() + dist_last.1
         } else {
