@@ -56,6 +56,7 @@ from capper_tune.identify.metrics import (
 )
 from capper_tune.identify.reference_check import reference_check, reference_check_text
 from capper_tune.io.campaign import Lab, load_lab
+from capper_tune.io.fingerprint import TWIN_REFERENCE, reference_digests
 from capper_tune.paths import check_output, check_study_name, write_text
 from capper_tune.progress import progress_bar
 from capper_tune.publish import artifact_dir, loss_metric_name, set_metric_names, share
@@ -187,6 +188,11 @@ def run_fit(
     best = study.best_trial
     fitted = {k: float(best.params[k]) for k in FIT_PARAMS}
     study.set_user_attr("fitted", fitted)
+    # What the twin lookup of a sweep needs to rebuild the reference config without
+    # aligning the campaign again, and what it was derived from (see
+    # capper_tune.sweep.twin.stored_reference).
+    study.set_user_attr(TWIN_REFERENCE, {**reference_digests(lab.root), "params": list(FIT_PARAMS), "measured_settings": settings,
+                                         "engagement_angle_deg": math.degrees(ref.alignment.engagement_angle_rad)})
     return FitResult(study, fitted, nominal, ref, settings, max(remaining, 0), time.perf_counter() - t0)
 
 

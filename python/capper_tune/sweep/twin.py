@@ -5,6 +5,7 @@ campaign report, ``fit --tests`` / ``diagnose --tests`` (:func:`campaign_twin`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable, Mapping
@@ -17,8 +18,9 @@ import optuna
 
 from capper_tune.errors import InputError
 from capper_tune.io.campaign import Lab
+from capper_tune.io.fingerprint import TWIN_REFERENCE, reference_digests
 from capper_tune.studies import open_storage
-from capper_tune.twin.config import Config, characteristic_for_lab, config_for_test
+from capper_tune.twin.config import Config, ModelSettings, characteristic_for_lab, config_for_test
 
 __all__ = ["Twin", "campaign_twin", "fitted_twin", "read_campaign_report"]
 
@@ -164,6 +166,34 @@ def _diagnose_model(path: Path, test: int) -> tuple[dict[str, float], dict[str, 
     return base, dict(fm.get("effects") or {})
 
 
+def stored_reference(study: optuna.Study, lab: Lab, test: int) -> tuple[Config, dict[str, float]] | None:
+    """The reference config and the fitted base parameters of a stored fit study, without
+    aligning the campaign again: from the study's best trial and the reference test's
+    engagement angle and measured drive settings that ``run_fit`` stored with it
+    (``TWIN_REFERENCE``). None (align as ``run_fit`` does) unless that record is for this
+    test and was derived from this lab folder's bytes by this version of the alignment
+    and the loaders (:func:`~capper_tune.io.fingerprint.reference_digests`), and the best
+    trial has exactly the recorded parameters. What it gives is what ``run_fit`` would:
+    the same config, bit for bit."""
+    rec = study.user_attrs.get(TWIN_REFERENCE)
+    if not isinstance(rec, dict) or study.user_attrs.get("reference_test") != test:
+        return None
+    params, settings, eng = rec.get("params"), rec.get("measured_settings"), rec.get("engagement_angle_deg")
+    if not (isinstance(params, list) and isinstance(settings, dict) and isinstance(eng, float)):
+        return None
+    if {k: rec.get(k) for k in ("lab", "code")} != reference_digests(lab.root):
+        return None
+    best = study.best_trial
+    if set(best.params) != set(params):
+        return None
+    try:
+        model = dataclasses.replace(ModelSettings(), **settings)
+    except TypeError:  # a setting this version does not have
+        return None
+    cfg = config_for_test(lab, test, model=model).replace(engagement_angle_deg=eng)
+    return cfg, {k: float(best.params[k]) for k in params}
+
+
 def fitted_twin(lab: Lab, test: int, *, storage: str | optuna.storages.BaseStorage | None = None,
                 diagnose_report: str | Path | None = None,
                 spec_dir: Path | None = None, progress: bool = True, log: Callable[[str], None] = print) -> Twin:
@@ -175,22 +205,30 @@ def fitted_twin(lab: Lab, test: int, *, storage: str | optuna.storages.BaseStora
     working directory) and uses it if present; ``""`` means the base fit only; any other
     path (relative to ``spec_dir``) must exist. ``storage``: a ``--storage`` value or an
     open storage (:func:`capper_tune.studies.open_storage`); the study is opened once on it
-    and its trials are read once.
+    and its trials are read once. A stored study whose reference is current
+    (:func:`stored_reference`) gives the twin without aligning the campaign; any other
+    goes through ``run_fit`` (which stores that reference for the next lookup).
     """
-    from capper_tune.identify.fit import DEFAULT_TRIALS, run_fit
-
     name = f"fit-test-{test}"
     st = open_storage(storage)  # one connection and one trial cache for the lookup and run_fit
     n_done = 0
+    stored = None
     if name in optuna.get_all_study_names(st):
-        tr = optuna.load_study(study_name=name, storage=st).get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-        n_done = len(tr)
-    if n_done == 0:
-        log(f"no stored fit study '{name}': running it ({DEFAULT_TRIALS} trials)")
-    fr = run_fit(lab, test, trials=n_done or DEFAULT_TRIALS, storage=st, progress=progress)
-    base = dict(fr.fitted)
+        study = optuna.load_study(study_name=name, storage=st)
+        n_done = len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
+        stored = stored_reference(study, lab, test) if n_done else None
+    if stored is not None:
+        reference, base = stored
+        source = f"study {name} ({n_done} trials)"
+    else:  # no study, or none whose reference is current: align (and fit) as run_fit does
+        from capper_tune.identify.fit import DEFAULT_TRIALS, run_fit
+
+        if n_done == 0:
+            log(f"no stored fit study '{name}': running it ({DEFAULT_TRIALS} trials)")
+        fr = run_fit(lab, test, trials=n_done or DEFAULT_TRIALS, storage=st, progress=progress)
+        reference, base = fr.reference.config, dict(fr.fitted)
+        source = f"study {name} ({n_done or DEFAULT_TRIALS} trials)"
     effects: dict[str, Any] = {}
-    source = f"study {name} ({n_done or DEFAULT_TRIALS} trials)"
     report: Path | None
     if diagnose_report is None:
         cand = Path(f"out/diagnose-test-{test}/report.json")
@@ -211,7 +249,7 @@ def fitted_twin(lab: Lab, test: int, *, storage: str | optuna.storages.BaseStora
         base.update(b)
         names = ", ".join(effects) or "none accepted"
         source += f" + diagnose report {report} (effects: {names})"
-    return make_twin(lab, test, base, effects, reference=fr.reference.config, source=source)
+    return make_twin(lab, test, base, effects, reference=reference, source=source)
 
 
 # --------------------------------------------------------------------------------------
