@@ -87,7 +87,7 @@ def test_an_edited_lab_or_record_aligns_again(lab, storage, tmp_path, monkeypatc
     assert len(calls) == 3
 
 
-def test_the_digests_follow_bytes_and_sources(tmp_path):
+def test_the_digests_follow_bytes_and_sources(tmp_path, monkeypatch):
     a = tmp_path / "a"
     (a / "sub").mkdir(parents=True)
     (a / "sub" / "x.csv").write_bytes(b"1,2\n")
@@ -100,3 +100,9 @@ def test_the_digests_follow_bytes_and_sources(tmp_path):
     assert lab_digest(a) != d0, "a renamed file"
     assert code_digest("identify", "io") != code_digest("io"), "each subpackage's sources count"
     assert len(code_digest("io")) == 64
+    import capper_tune.io.fingerprint as fp
+
+    before = reference_digests(a)
+    monkeypatch.setattr(fp, "_versions", lambda dists: "python 3.11; numpy 9.9; scipy 9.9; pandas 9.9")
+    after = reference_digests(a)
+    assert after["lab"] == before["lab"] and after["code"] != before["code"], "another numpy/scipy/pandas: align again"

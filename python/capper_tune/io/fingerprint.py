@@ -6,6 +6,7 @@ folder's bytes (:func:`lab_digest`) and the sources of the code that derived it
 from __future__ import annotations
 
 import hashlib
+import sys
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -45,8 +46,26 @@ def code_digest(*subpackages: str) -> str:
     return h.hexdigest()
 
 
+def _versions(dists: Iterable[str]) -> str:
+    """The installed versions of the named distributions and of Python, as one string
+    (from the packages' metadata: nothing is imported)."""
+    from importlib import metadata
+
+    out = [f"python {sys.version}"]
+    for d in dists:
+        try:
+            out.append(f"{d} {metadata.version(d)}")
+        except metadata.PackageNotFoundError:
+            out.append(f"{d} absent")
+    return "; ".join(out)
+
+
 def reference_digests(root: str | Path) -> dict[str, str]:
     """What a stored reference (the detected engagement angle and measured drive settings
-    of a fit's reference test) was derived from: the lab folder's bytes and the sources of
-    the alignment and loaders (``identify``, ``io``)."""
-    return {"lab": lab_digest(root), "code": code_digest("identify", "io")}
+    of a fit's reference test) was derived from: the lab folder's bytes, and the code that
+    derived it: the sources of the alignment and the loaders (``identify``, ``io``) and
+    the versions of Python, numpy, scipy and pandas (the filters, the fits and the CSV
+    parser the alignment runs on)."""
+    h = hashlib.sha256(code_digest("identify", "io").encode())
+    h.update(_versions(("numpy", "scipy", "pandas")).encode())
+    return {"lab": lab_digest(root), "code": h.hexdigest()}
