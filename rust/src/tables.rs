@@ -22,6 +22,18 @@ pub struct CamProfile {
 }
 
 impl CamProfile {
+    /// Whether `other` is this profile bit for bit (the same grid, heights and
+    /// coefficients: what the same cam table gives).
+    pub fn same_table(&self, other: &CamProfile) -> bool {
+        let same = |a: &[f64], b: &[f64]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+        };
+        self.d_phi.to_bits() == other.d_phi.to_bits()
+            && same(&self.h, &other.h)
+            && self.coef.len() == other.coef.len()
+            && self.coef.iter().zip(&other.coef).all(|(a, c)| same(a, c))
+    }
+
     /// `angle` [rad], strictly increasing from >= 0; `height` [m].
     pub fn new(angle: &[f64], height: &[f64]) -> CoreResult<Self> {
         let bad = |reason: &str| CoreError::InvalidTable {

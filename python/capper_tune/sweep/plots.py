@@ -17,7 +17,8 @@ def sweep_plots(res: SweepResult, outdir: Path) -> list[Path]:
     """``pareto.png``: cycle time against torque error (colour = angle spread; recipes with a
     failed draw marked x) with the Pareto front, and, among the robust recipes, cycle time
     against angle spread with its front and the robust best. ``effects.png``: outcomes
-    against each swept parameter (scatter, or box plots for few levels)."""
+    against each swept parameter (scatter, or box plots for few levels), one y scale per
+    outcome."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -68,7 +69,9 @@ def sweep_plots(res: SweepResult, outdir: Path) -> list[Path]:
     rows = [("closure_torque_Nm_mean", "closure torque [Nm]"), ("cycle_time_s_mean", "cycle time [s]"),
             ("angle_past_engagement_deg_std", "angle spread [deg]"), ("in_window_fraction", "in window [-]"),
             ("peak_rot_torque_Nm_max", "peak rot. torque [Nm]")]
-    fig, axs = plt.subplots(len(rows), len(sw), figsize=(3.2 * len(sw), 2.3 * len(rows)), squeeze=False)
+    # One y scale per outcome (row): the parameters' effects on it compare at a glance, and
+    # the inner columns need no tick labels of their own.
+    fig, axs = plt.subplots(len(rows), len(sw), figsize=(3.2 * len(sw), 2.3 * len(rows)), squeeze=False, sharey="row")
     for j, pname in enumerate(sw):
         x = rec[pname].to_numpy()
         levels = np.unique(x)

@@ -5,7 +5,7 @@
 use super::current::{CurrentLoop, HysteresisLoop, LagLoop};
 use super::spindle::torque_path;
 use super::time_loop::{dispatch, unreachable_fork, Ran};
-use super::{prepare, simulate, Fidelity, Loop, RunInputs, SimOutput};
+use super::{prepare, prepare_with, simulate, Fidelity, Loop, RunInputs, SimOutput};
 use crate::effects::Effects;
 use crate::error::CoreResult;
 use crate::tables::{CamProfile, Characteristic};
@@ -173,9 +173,10 @@ pub fn simulate_group_lanes(
     {
         return alone();
     }
-    let mut prepared = Vec::with_capacity(inputs.len());
+    // One cam spline for the group: its runs share the cam table bit for bit.
+    let mut prepared: Vec<(CamProfile, Characteristic, Loop)> = Vec::with_capacity(inputs.len());
     for inp in inputs {
-        match prepare(inp, fidelity) {
+        match prepare_with(inp, fidelity, prepared.first().map(|x| &x.0)) {
             Ok(x) => prepared.push(x),
             Err(_) => return alone(),
         }
@@ -246,7 +247,7 @@ where
                     .iter()
                     .map(|&i| super::lanes::LaneRun {
                         inp: &inputs[i],
-                        cam: &prepared[i].0,
+                        cam, // the group's one profile (its runs share the cam table)
                         charac: &prepared[i].1,
                         cl: loops[i].clone(),
                     })

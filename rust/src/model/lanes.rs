@@ -587,6 +587,9 @@ pub(crate) fn run_lanes<
     let mut torques = Vec::with_capacity(nl);
     let mut pis = Vec::with_capacity(nl);
     let mut loops = Vec::with_capacity(nl);
+    // The contact angle of the lane before, kept while the next lane has the same cam
+    // table and contact height (a contact group's lanes): the same search, the same bits.
+    let mut crossing: Option<(&CamProfile, u64, Option<f64>)> = None;
     for r in &runs {
         let p = &r.inp.params;
         let (m_rot, m_vert) = motor_params(p);
@@ -594,7 +597,17 @@ pub(crate) fn run_lanes<
         let vax = VerticalAxis::new(p, &m_vert);
         let n_steps = (p.t_end / dt).round() as usize;
         let n = n_steps as i64;
-        let t_contact = match r.cam.first_down_crossing(p.y_contact) {
+        let phi = match crossing {
+            Some((cam, y, phi))
+                if (std::ptr::eq(cam, r.cam) || cam.same_table(r.cam))
+                    && y == p.y_contact.to_bits() =>
+            {
+                phi
+            }
+            _ => r.cam.first_down_crossing(p.y_contact),
+        };
+        crossing = Some((r.cam, p.y_contact.to_bits(), phi));
+        let t_contact = match phi {
             Some(phi) => phi / p.cam_speed,
             None => f64::NAN,
         };

@@ -235,12 +235,27 @@ pub(crate) fn prepare(
     inp: &RunInputs,
     fidelity: Fidelity,
 ) -> CoreResult<(CamProfile, Characteristic, Loop)> {
+    prepare_with(inp, fidelity, None)
+}
+
+/// [`prepare`], with the cam profile taken as `cam` (a clone) where the caller has built
+/// it from the same cam table, bit for bit (a contact group's runs: see
+/// [`group::same_until_contact`]), instead of solving its spline again. The profile is a
+/// function of the table alone, so the clone is what [`CamProfile::new`] would give.
+pub(crate) fn prepare_with(
+    inp: &RunInputs,
+    fidelity: Fidelity,
+    cam: Option<&CamProfile>,
+) -> CoreResult<(CamProfile, Characteristic, Loop)> {
     let p = &inp.params;
     p.validate()?;
     let (m_rot, m_vert) = motor_params(p);
     m_rot.validate("rot")?;
     m_vert.validate("vert")?;
-    let cam = CamProfile::new(&inp.cam_angle, &inp.cam_height)?;
+    let cam = match cam {
+        Some(c) => c.clone(),
+        None => CamProfile::new(&inp.cam_angle, &inp.cam_height)?,
+    };
     let charac = Characteristic::new(&inp.poly, p.poly_theta_max)?;
     if inp.dd_coeffs.len() > crate::effects::DATA_DRIVEN_FEATURES.len()
         || inp.dd_coeffs.iter().any(|c| !c.is_finite())
