@@ -5,7 +5,7 @@
 use super::current::{CurrentLoop, HysteresisLoop, LagLoop};
 use super::spindle::torque_path;
 use super::time_loop::{dispatch, unreachable_fork, Ran};
-use super::{prepare, prepare_with, simulate, Fidelity, Loop, RunInputs, SimOutput};
+use super::{prepare_with, simulate, Fidelity, Loop, RunInputs, SimOutput};
 use crate::effects::Effects;
 use crate::error::CoreResult;
 use crate::tables::{CamProfile, Characteristic};
@@ -61,9 +61,10 @@ pub fn simulate_group(inputs: &[RunInputs], fidelity: Fidelity) -> Vec<CoreResul
     {
         return alone();
     }
-    let mut prepared = Vec::with_capacity(inputs.len());
+    // One cam spline for the group (only the first run's profile is used below).
+    let mut prepared: Vec<(CamProfile, Characteristic, Loop)> = Vec::with_capacity(inputs.len());
     for inp in inputs {
-        match prepare(inp, fidelity) {
+        match prepare_with(inp, fidelity, prepared.first().map(|x| &x.0)) {
             Ok(x) => prepared.push(x),
             Err(_) => return alone(),
         }
