@@ -138,6 +138,32 @@ def test_publish_replaces_its_artifacts(tmp_path):
     assert get_note(st) == "# two"
 
 
+def test_the_note_is_saved_without_importing_the_dashboards_app(tmp_path):
+    """publish writes the note with the dashboard's own save_note, loaded without the
+    package's web app and scikit-learn, and the dashboard reads it back."""
+    import subprocess
+    import sys
+    import textwrap
+
+    url = f"sqlite:///{tmp_path}/n.db"
+    code = textwrap.dedent(f"""
+        import sys
+        import optuna
+        from capper_tune.publish import publish
+        st = optuna.create_study(storage={url!r}, study_name="n")
+        publish(st, note="# n\\n\\nfirst")
+        publish(st, note="# n\\n\\nsecond")
+        print("optuna_dashboard" in sys.modules, "sklearn" in sys.modules)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["False", "False"]
+    from optuna_dashboard._note import get_note, note_ver_key
+
+    st = optuna.load_study(study_name="n", storage=url)
+    assert get_note(st) == "# n\n\nsecond"
+    assert st._storage.get_study_system_attrs(st._study_id)[note_ver_key(None)] == 2
+
 def test_artifact_dir_choices(tmp_path):
     assert artifact_dir("sqlite:///studies/capper.db") == Path("studies/artifacts")
     assert artifact_dir(str(tmp_path / "j" / "c.journal")) == tmp_path / "j" / "artifacts"

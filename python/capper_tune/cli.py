@@ -11,6 +11,7 @@ password, and the cause), 130 interrupted, 141 the output pipe was closed (``| h
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import sys
@@ -320,7 +321,27 @@ def _main(argv: Sequence[str] | None = None) -> int:
 
 def entry() -> None:
     """Console-script entry point."""
-    sys.exit(main())
+    code = main()
+    _before_exit()
+    sys.exit(code)
+
+
+def _before_exit() -> None:
+    """Close the storages' connections, then move every object to gc's permanent
+    generation, so the interpreter's teardown does not walk them again.
+
+    Freeing the imported modules' objects at exit took 0.5-0.8 s of a sweep's 7 s
+    (optuna, SQLAlchemy, pandas, scipy, matplotlib: a quarter of a million objects),
+    work the operating system does at once when the process ends. The atexit handlers
+    (logging's flush, a Dask cluster's close) and the flush of stdout and stderr still
+    run. What the freeze leaves unfreed is memory, and the connections a finalizer
+    would have closed: those are closed here first, so SQLite's write-ahead log is
+    checkpointed into the database file as before (``studies.close_storages``). Every
+    file this package writes is closed by its own ``with`` before ``main`` returns."""
+    studies = sys.modules.get("capper_tune.studies")  # not imported by --help, for one
+    if studies is not None:
+        studies.close_storages()
+    gc.freeze()
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import json
 import mimetypes
 import uuid
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import optuna
@@ -79,15 +79,46 @@ def _remove_ours(study: optuna.Study, store: FileSystemArtifactStore) -> None:
         storage.set_study_system_attr(sid, f"{_DASHBOARD_PREFIX}{trial_id}:{aid}", json.dumps(None))
 
 
+def _save_note() -> Callable[[optuna.Study, str], None]:
+    """optuna-dashboard's ``save_note``, without its web app.
+
+    ``import optuna_dashboard`` runs the package's ``__init__``, which imports the whole
+    dashboard server and, through ``optuna.importance``, scikit-learn: 0.5-0.7 s of every
+    fit, diagnose and sweep, for one function that only reads and writes the study's
+    system attributes. Its module (``optuna_dashboard/_note.py``, which imports optuna
+    alone) is loaded here from the installed package on its own; with any other layout
+    the package's public ``save_note`` is used. It is the dashboard's own code either
+    way, so the note is the one the dashboard reads (``tests/test_see.py``)."""
+    global _SAVE_NOTE
+    if _SAVE_NOTE is None:
+        try:
+            import importlib.util
+
+            pkg = importlib.util.find_spec("optuna_dashboard")  # locates, runs nothing
+            origin = Path(pkg.origin).with_name("_note.py") if pkg is not None and pkg.origin else None
+            spec = importlib.util.spec_from_file_location("capper_tune._dashboard_note", origin) if origin is not None and origin.is_file() else None
+            if spec is None or spec.loader is None:
+                raise ImportError("no optuna_dashboard/_note.py")
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            _SAVE_NOTE = mod.save_note
+        except Exception:  # another layout of optuna-dashboard: its public import
+            from optuna_dashboard import save_note
+
+            _SAVE_NOTE = save_note
+    return _SAVE_NOTE
+
+
+_SAVE_NOTE: Callable[[optuna.Study, str], None] | None = None
+
+
 def publish(study: optuna.Study, *, note: str, plots: Sequence[Path] = (), trial: optuna.trial.FrozenTrial | None = None,
             artifacts: Path | None = None) -> list[str]:
     """Save ``note`` (Markdown) as the study's note and attach ``plots`` to ``trial``.
 
     Returns the dashboard URL path of each attached plot (``/artifacts/<study>/<trial>/<id>``).
     """
-    from optuna_dashboard import save_note
-
-    save_note(study, note)
+    _save_note()(study, note)
     if trial is None or not plots or artifacts is None:
         return []
     artifacts.mkdir(parents=True, exist_ok=True)

@@ -20,6 +20,7 @@ import socket
 import sqlite3
 import time
 import warnings
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,11 +37,13 @@ from capper_tune.errors import InputError
 from capper_tune.failures import classify, from_oserror, note_storage, redact, sqlite_file
 from capper_tune.paths import check_study_name, probe_writable, storage_url
 
-__all__ = ["HEARTBEAT_S", "TrialCounter", "count_trials", "make_storage", "open_storage", "open_study", "recover_stale_trials", "tag_trial"]
+__all__ = ["HEARTBEAT_S", "TrialCounter", "close_storages", "count_trials", "make_storage", "open_storage", "open_study", "recover_stale_trials", "tag_trial"]
 
 HEARTBEAT_S = 2
 GRACE_S = 8
 _HOST = socket.gethostname()
+# The engines of the RDB storages opened here (see close_storages).
+_ENGINES: weakref.WeakSet[Engine] = weakref.WeakSet()
 
 
 @event.listens_for(Engine, "connect")
@@ -82,13 +85,15 @@ def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
         try:
             with warnings.catch_warnings():  # heartbeat API names move between optuna versions
                 warnings.simplefilter("ignore")
-                return optuna.storages.RDBStorage(
+                rdb = optuna.storages.RDBStorage(
                     url,
                     engine_kwargs=engine,
                     heartbeat_interval=HEARTBEAT_S,
                     grace_period=GRACE_S,
                     failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
                 )
+            _ENGINES.add(rdb.engine)
+            return rdb
         except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError) as e:
             # two workers creating optuna's tables at the same instant: the loser retries
             last = e
@@ -99,6 +104,16 @@ def make_storage(storage: str | None) -> optuna.storages.BaseStorage:
                 raise known from None
             raise InputError(f"cannot open storage {shown}: {str(e).splitlines()[0]}", key="--storage") from None
     raise InputError(f"cannot open storage {shown}: {str(last).splitlines()[0]}", key="--storage")
+
+
+def close_storages() -> None:
+    """Close the pooled connections of every RDB storage :func:`make_storage` opened that
+    is still alive. Each commit is already durable; closing the last connection to an
+    SQLite file also checkpoints its write-ahead log into the file and removes the
+    ``-wal`` and ``-shm`` files beside it, so the database is one file again. The CLI
+    calls it before it exits (``cli.entry``); a storage used afterwards reconnects."""
+    for eng in list(_ENGINES):
+        eng.dispose()
 
 
 def open_storage(storage: str | optuna.storages.BaseStorage | None) -> optuna.storages.BaseStorage:
