@@ -70,8 +70,9 @@ def sweep_plots(res: SweepResult, outdir: Path) -> list[Path]:
             ("angle_past_engagement_deg_std", "angle spread [deg]"), ("in_window_fraction", "in window [-]"),
             ("peak_rot_torque_Nm_max", "peak rot. torque [Nm]")]
     # One y scale per outcome (row): the parameters' effects on it compare at a glance, and
-    # the inner columns need no tick labels of their own.
-    fig, axs = plt.subplots(len(rows), len(sw), figsize=(3.2 * len(sw), 2.3 * len(rows)), squeeze=False, sharey="row")
+    # the inner columns need no tick labels of their own. One x scale per parameter
+    # (column), labelled once under the bottom row.
+    fig, axs = plt.subplots(len(rows), len(sw), figsize=(3.2 * len(sw), 2.3 * len(rows)), squeeze=False, sharey="row", sharex="col")
     for j, pname in enumerate(sw):
         x = rec[pname].to_numpy()
         levels = np.unique(x)
