@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import socket
 import subprocess
 import sys
@@ -396,6 +397,31 @@ def test_complete_early_takes_the_vertical_peak_of_the_class_or_reruns():
     assert v[4, j] == vals[3, j] and v[5, j] == vals[5, j]  # only the run that ended early takes the peak
     assert np.array_equal(np.delete(v[3:6], j, axis=1), np.delete(vals[3:6], j, axis=1))
     assert ov.values[1, -1] == 0.04  # the caller's matrix is left as it was
+
+
+@pytest.mark.parametrize("jobs", [None, 1])
+def test_each_batch_reaches_the_study_whether_in_line_or_beside(tmp_path, lab, storage, twin, jobs):
+    """On every core (jobs None) a batch's trials are written in line, so the study holds
+    them when the next batch starts; with a core free (jobs 1 on two) a thread writes
+    them beside the next batch. Either way the study ends the same."""
+    import threading
+
+    spec = sw.load_spec(small_spec(tmp_path))
+    seen: list[int] = []
+    writers: set[str] = set()
+
+    def count(b: int) -> None:
+        writers.update(t.name for t in threading.enumerate() if t.name.startswith("sweep-study"))
+        seen.append(len(optuna.load_study(study_name=f"t-line-{jobs}", storage=storage).get_trials(deepcopy=False)))
+
+    res = sw.run_sweep(spec, lab, twin=twin, storage=storage, study_name=f"t-line-{jobs}", out=tmp_path / "r.parquet",
+                       jobs=jobs, progress=False, on_batch=count)
+    assert len(seen) == 4
+    inline = jobs is None or jobs >= (os.cpu_count() or 1)
+    assert bool(writers) == (not inline)  # a writer thread only where a core is free for it
+    if inline:
+        assert seen == [3, 6, 9, 12]
+    assert len(res.study.get_trials()) == 12
 
 
 def test_resume_skips_finished_batches_and_equals_uninterrupted(tmp_path, lab, storage, twin, monkeypatch):

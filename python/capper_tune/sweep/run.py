@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -270,10 +271,15 @@ def run_sweep(
                     yield b, mats[b]
 
             # The study's trials are written by one background thread while the next batch
-            # runs: the core releases the GIL, and optuna's RDB writes are CPU-bound ORM
-            # work that would otherwise add to the wall time. A part is on disk before its
+            # runs, where a core is free for it: on a Dask cluster, or with --jobs below
+            # the cores (the core releases the GIL, and optuna's RDB writes are CPU-bound
+            # work). Where the core's threads take every core, the writes go in line after
+            # each batch: a thread beside them only takes its CPU from the simulation (the
+            # whole command took as long either way, 3 x 3 runs on 2 cores, and the printed
+            # simulate time was 25 % longer with the thread). A part is on disk before its
             # trials are queued, so an interruption loses no result: the repair above adds
             # the trials of any part the study lacks.
+            beside = scheduler is not None or (jobs is not None and jobs < (os.cpu_count() or 1))
             writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-study")
             writes: list[Future[float]] = []
 
@@ -295,7 +301,10 @@ def run_sweep(
                     for w in [w for w in writes if w.done()]:
                         timings["study_s"] += w.result()  # raises a failed write here
                         writes.remove(w)
-                    writes.append(writer.submit(record, part))
+                    if beside:
+                        writes.append(writer.submit(record, part))
+                    else:
+                        timings["study_s"] += record(part)
                     simulated += len(rows) * m
                     bar.update(len(rows) * m)
                     interrupt.check()  # a Ctrl-C swallowed on its way
