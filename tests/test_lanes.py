@@ -130,6 +130,48 @@ def test_overrides_in_lanes_are_the_scalar_path(run6: dict) -> None:
         assert [repr(e) for e in e1] == [repr(e) for e in e2]
 
 
+def _recipes_with_draws(n_recipes: int, draws: int) -> np.ndarray:
+    """A sweep's matrix: recipes that differ in what the steps up to contact read (the
+    cam speed, so the contact step; the rotation start; the speeds, the current limit,
+    the slowing torque), each with draws that differ only after contact."""
+    rows = []
+    for r in range(n_recipes):
+        recipe = [3.14159 * (1.0 + 0.07 * (r % 4)), 30.0 + 3.0 * r, 6.0 + 0.5 * r, 0.45 + 0.03 * r,
+                  0.10 + 0.015 * r, 1.7 + 0.05 * r]
+        for d in range(draws):
+            rows.append([*recipe, 1.9 + 0.03 * d + 0.01 * r, 0.5 * (d % 3), EARLY * ((d + r) % 2)])
+    return np.array(rows)
+
+
+_RECIPE_NAMES = ["cam_speed", "omega_head", "omega_closure", "T_slow", "t_rot_start", "rot_I_lim",
+                 "alpha", "theta_eng", "end_after_stop_s"]
+
+
+@pytest.mark.parametrize("extra", [{}, {"speed_dist_amp": 0.5, "speed_dist_per_rev": 3.0},
+                                   {"viscous_b": 2e-3, "top_load_k": 3e4, "top_load_preload": 20.0, "top_load_mu_r": 1e-3}],
+                         ids=["plain", "disturbance", "effects"])
+def test_recipes_prefixes_in_lockstep_are_the_scalar_path(run6: dict, extra: dict) -> None:
+    """Recipes' steps up to contact in lockstep, up to eight recipes at a time (11 here,
+    so a full chunk and a partial one), each lane forking at its own step before contact,
+    then each recipe's draws from its fork: bit for bit the scalar path's runs."""
+    base = _with(run6, **extra)
+    v = _recipes_with_draws(11, 5)
+    j = _core.SUMMARY_NAMES.index("wall_time_s")
+    s1, e1 = _core.simulate_overrides(base, _RECIPE_NAMES, v, "averaged", 1, 1)
+    assert len({round(x, 9) for x in s1[:, _core.SUMMARY_NAMES.index("t_contact_s")]}) == 4  # four contact steps
+    assert np.isfinite(s1[:, _core.SUMMARY_NAMES.index("final_wrap_angle_rad")]).all()
+    for threads in (1, 2):
+        s2, e2 = _core.simulate_overrides(base, _RECIPE_NAMES, v, "averaged", threads, None)
+        assert np.delete(s1, j, axis=1).tobytes() == np.delete(s2, j, axis=1).tobytes()
+        assert [repr(e) for e in e1] == [repr(e) for e in e2]
+    # and each run is the run simulate gives alone
+    runs = [_with(base, **dict(zip(_RECIPE_NAMES, row, strict=True))) for row in v[::7]]
+    alone = _core.simulate_batch(runs, "averaged", 1, False, 1)
+    for row, r in zip(s2[::7], alone, strict=True):
+        assert [np.float64(r["summary"][k]).tobytes() for k in _core.SUMMARY_NAMES if k != "wall_time_s"] == \
+            [np.float64(x).tobytes() for k, x in zip(_core.SUMMARY_NAMES, row, strict=True) if k != "wall_time_s"]
+
+
 def test_lanes_other_than_one_or_auto_are_refused(run6: dict) -> None:
     with pytest.raises(_core.InvalidParameterError, match="lanes"):
         _core.simulate_batch([run6], "averaged", None, False, 3)

@@ -7,8 +7,8 @@ use crate::error::{CoreError, CoreResult};
 use crate::model::lanes::{lane_chunks, simulate_lanes};
 use crate::model::tables_pool::recycle;
 use crate::model::{
-    contact_groups, simulate, simulate_group, simulate_group_lanes, Fidelity, RunInputs, SimOutput,
-    Summary, LANES,
+    contact_groups, simulate, simulate_group, simulate_groups_lanes, Fidelity, RunInputs,
+    SimOutput, Summary, LANES,
 };
 use rayon::prelude::*;
 
@@ -125,7 +125,7 @@ pub fn simulate_overrides(
 
 /// [`simulate_overrides`] with the lane count chosen ([`check_lanes`]): the runs of a
 /// contact group continue from its fork in lockstep chunks, and groups of one run go in
-/// lockstep chunks with runs of other groups ([`simulate_group_lanes`]). Results are
+/// lockstep chunks with runs of other groups ([`simulate_groups_lanes`]). Results are
 /// bit-identical to `lanes = Some(1)` (but `wall_time_s`).
 pub fn simulate_overrides_lanes(
     base: &RunInputs,
@@ -170,37 +170,54 @@ pub fn simulate_overrides_lanes(
                 .collect::<Vec<_>>();
         }
         // Groups of one run (different recipes) go in lockstep with each other; larger
-        // groups fork once and continue in lockstep.
-        let mut items: Vec<Vec<usize>> = Vec::new();
+        // groups fork once and continue in lockstep, their steps up to contact taken
+        // in lockstep too, up to `lanes` groups at a time (`simulate_groups_lanes`).
+        enum Item {
+            Groups(Vec<std::ops::Range<usize>>),
+            Chunk(Vec<usize>),
+        }
+        let mut items: Vec<Item> = Vec::new();
         let mut singles: Vec<usize> = Vec::new();
+        let mut set: Vec<std::ops::Range<usize>> = Vec::new();
         for g in &groups {
             if g.len() == 1 {
                 singles.push(g.start);
             } else {
-                items.push(g.clone().collect());
+                set.push(g.clone());
+                if set.len() == lanes {
+                    items.push(Item::Groups(std::mem::take(&mut set)));
+                }
             }
+        }
+        if !set.is_empty() {
+            items.push(Item::Groups(set));
         }
         let single_refs: Vec<&RunInputs> = singles.iter().map(|&i| &inputs[i]).collect();
         for c in lane_chunks(&single_refs, lanes) {
-            items.push(c.into_iter().map(|j| singles[j]).collect());
+            items.push(Item::Chunk(c.into_iter().map(|j| singles[j]).collect()));
         }
         // Each item's tables go back to the pool as soon as it is done (the next items
         // fill them again).
         let done: Vec<(Vec<usize>, Vec<CoreResult<Summary>>)> = items
             .into_par_iter()
-            .map(|idx| {
-                let rs = if idx.len() > 1
-                    && idx.windows(2).all(|w| w[1] == w[0] + 1)
-                    && groups
-                        .iter()
-                        .any(|g| g.start == idx[0] && g.len() == idx.len())
-                {
-                    simulate_group_lanes(&inputs[idx[0]..idx[0] + idx.len()], fidelity, false)
-                } else {
+            .map(|item| match item {
+                Item::Groups(gs) => {
+                    let slices: Vec<&[RunInputs]> = gs.iter().map(|g| &inputs[g.clone()]).collect();
+                    let rs = simulate_groups_lanes(&slices, fidelity, false);
+                    let idx: Vec<usize> = gs.into_iter().flatten().collect();
+                    (
+                        idx,
+                        rs.into_iter()
+                            .flatten()
+                            .map(|r| r.map(summary_of))
+                            .collect(),
+                    )
+                }
+                Item::Chunk(idx) => {
                     let chunk: Vec<&RunInputs> = idx.iter().map(|&i| &inputs[i]).collect();
-                    simulate_lanes(&chunk, fidelity, false)
-                };
-                (idx, rs.into_iter().map(|r| r.map(summary_of)).collect())
+                    let rs = simulate_lanes(&chunk, fidelity, false);
+                    (idx, rs.into_iter().map(|r| r.map(summary_of)).collect())
+                }
             })
             .collect();
         let mut out: Vec<Option<CoreResult<Summary>>> = inputs.iter().map(|_| None).collect();

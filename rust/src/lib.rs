@@ -3,6 +3,11 @@
 //! The modules below never touch Python; `bindings` (feature `python`) is the only layer
 //! that does.
 
+// The unit tests that share the integration tests' fixtures (`tests/common`) name the
+// crate as those do.
+#[cfg(test)]
+extern crate self as capper_core;
+
 pub mod batch;
 pub mod control;
 pub mod effects;

@@ -13,7 +13,7 @@
 //! path, the speed-sensor disturbance) into the const generics `ENG` and `DIST` of the
 //! step, so each of the four combinations is its own monomorphised kernel.
 
-use super::lanes::{run_lanes, LaneLoop, LaneRun};
+use super::lanes::{run_lanes, Forks, LaneLoop, LaneRun};
 use super::time_loop::Fork;
 use super::SimOutput;
 use crate::error::CoreResult;
@@ -66,8 +66,9 @@ fn has_avx2_fma() -> bool {
 unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
+    forks: Option<&mut Forks<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume)
+    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume, forks)
 }
 
 /// The kernel for the baseline instruction set (SSE2 on x86-64).
@@ -75,8 +76,9 @@ unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, c
 fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
+    forks: Option<&mut Forks<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume)
+    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume, forks)
 }
 
 /// `f::<.., ENG, DIST, FX>(args)` for the run-time switches `(path, dist)` (`path`:
@@ -106,18 +108,20 @@ pub(crate) const PATH_FX: u8 = 2;
 pub(crate) use by_switches;
 
 /// The lockstep kernel for this CPU (`force_base`: the baseline one whatever the CPU),
-/// for the runs' [`LaneKey`] switches `path` and `dist`.
+/// for the runs' [`LaneKey`] switches `path` and `dist`; `resume` and `forks` as
+/// [`run_lanes`] takes them.
 pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
+    forks: Option<&mut Forks<L::Scalar>>,
     (path, dist): (u8, bool),
     force_base: bool,
 ) -> Vec<CoreResult<SimOutput>> {
     #[cfg(target_arch = "x86_64")]
     if !force_base && has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
-        return unsafe { by_switches!(path, dist, kernel_avx2::<L>(runs, resume)) };
+        return unsafe { by_switches!(path, dist, kernel_avx2::<L>(runs, resume, forks)) };
     }
     let _ = force_base;
-    by_switches!(path, dist, kernel_base::<L>(runs, resume))
+    by_switches!(path, dist, kernel_base::<L>(runs, resume, forks))
 }

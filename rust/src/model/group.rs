@@ -1,6 +1,8 @@
 //! Runs that share their steps up to contact: a sweep's draws of one recipe (alpha, the
 //! engagement angle, the early end) take the same steps until the cap is touched, so
-//! those steps run once and every run continues from a copy of that state.
+//! those steps run once and every run continues from a copy of that state. In a batch of
+//! several recipes (averaged), those steps of up to eight recipes run in lockstep too
+//! ([`simulate_groups_lanes`]), each lane stopping at its own step before contact.
 
 use super::current::{CurrentLoop, HysteresisLoop, LagLoop};
 use super::spindle::torque_path;
@@ -253,8 +255,117 @@ where
                         cl: loops[i].clone(),
                     })
                     .collect();
-                super::lanes::kernel::<L>(runs, Some(&f), switches, force_base)
+                super::lanes::kernel::<L>(runs, Some(&f), None, switches, force_base)
             })
             .collect(),
     )
+}
+
+/// A run's tables and current loop ([`prepare_with`]).
+type Prepared = (CamProfile, Characteristic, Loop);
+
+/// Several contact groups of averaged runs (a sweep batch's recipes, each with its
+/// draws), each result exactly that of [`simulate`] (but `wall_time_s`): the steps up to
+/// contact of the groups' first runs in lockstep chunks of up to [`super::LANES`] (the
+/// prefix of each group once, as [`simulate_group_lanes`] takes it, but several groups
+/// per instruction), then each group's runs from its own fork in lockstep chunks.
+/// A group that does not qualify, or whose first run has no step before contact to fork
+/// at, goes through [`simulate_group_lanes`]. Switching runs fork on the scalar path.
+pub fn simulate_groups_lanes(
+    groups: &[&[RunInputs]],
+    fidelity: Fidelity,
+    force_base: bool,
+) -> Vec<Vec<CoreResult<SimOutput>>> {
+    use super::lanes::{kernel, lane_chunks, lane_key, Forks, LagLanes, LaneF64, LaneRun};
+    use rayon::prelude::*;
+    let mut out: Vec<Option<Vec<CoreResult<SimOutput>>>> = groups.iter().map(|_| None).collect();
+    // The groups that fork in lanes: their tables (one cam spline a group) and loops.
+    let mut ready: Vec<(usize, Vec<Prepared>, Vec<LagLoop>)> = Vec::new();
+    if fidelity == Fidelity::Averaged {
+        for (gi, g) in groups.iter().enumerate() {
+            if g.len() < 2
+                || lane_key(&g[0]).is_none()
+                || !g[1..].iter().all(|b| same_until_contact(&g[0], b))
+            {
+                continue;
+            }
+            let mut prepared: Vec<Prepared> = Vec::with_capacity(g.len());
+            for inp in g.iter() {
+                match prepare_with(inp, fidelity, prepared.first().map(|x| &x.0)) {
+                    Ok(x) => prepared.push(x),
+                    Err(_) => break,
+                }
+            }
+            let loops: Option<Vec<LagLoop>> = prepared
+                .iter()
+                .map(|(_, _, l)| match l {
+                    Loop::Lag(l) => Some(l.clone()),
+                    Loop::Hysteresis(_) => None,
+                })
+                .collect();
+            match loops {
+                Some(ls) if prepared.len() == g.len() => ready.push((gi, prepared, ls)),
+                _ => {}
+            }
+        }
+    }
+    let firsts: Vec<&RunInputs> = ready.iter().map(|(gi, _, _)| &groups[*gi][0]).collect();
+    for chunk in lane_chunks(&firsts, super::LANES) {
+        let Some(key) = lane_key(firsts[chunk[0]]) else {
+            continue;
+        };
+        let switches = (key.0, key.1);
+        let runs: Vec<LaneRun<'_, LagLoop>> = chunk
+            .iter()
+            .map(|&j| {
+                let (gi, prepared, loops) = &ready[j];
+                LaneRun {
+                    inp: &groups[*gi][0],
+                    cam: &prepared[0].0,
+                    charac: &prepared[0].1,
+                    cl: loops[0].clone(),
+                }
+            })
+            .collect();
+        let mut forks: Forks<LagLoop> = Vec::new();
+        kernel::<LagLanes<LaneF64>>(runs, None, Some(&mut forks), switches, force_base);
+        // Each group from its fork, the groups and their lockstep chunks as tasks of
+        // their own (the thread pool balances them).
+        let done: Vec<(usize, Vec<CoreResult<SimOutput>>)> = chunk
+            .iter()
+            .zip(forks)
+            .filter_map(|(&j, fork)| fork.map(|f| (j, f))) // none: the group's own path
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .map(|(j, f)| {
+                let (gi, prepared, loops) = &ready[j];
+                let g = groups[*gi];
+                let cam = &prepared[0].0;
+                let idx: Vec<usize> = (0..g.len()).collect();
+                let rs = idx
+                    .par_chunks(super::LANES)
+                    .flat_map_iter(|c| {
+                        let runs = c
+                            .iter()
+                            .map(|&i| LaneRun {
+                                inp: &g[i],
+                                cam, // the group's one profile (its runs share the cam table)
+                                charac: &prepared[i].1,
+                                cl: loops[i].clone(),
+                            })
+                            .collect();
+                        kernel::<LagLanes<LaneF64>>(runs, Some(&f), None, switches, force_base)
+                    })
+                    .collect();
+                (*gi, rs)
+            })
+            .collect();
+        for (gi, rs) in done {
+            out[gi] = Some(rs);
+        }
+    }
+    out.into_iter()
+        .zip(groups)
+        .map(|(o, g)| o.unwrap_or_else(|| simulate_group_lanes(g, fidelity, force_base)))
+        .collect()
 }

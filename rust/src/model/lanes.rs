@@ -16,7 +16,8 @@
 //! compliance, its spindle torques, the thread's speed weakening, each switch a per-lane
 //! mask, each sine or exponential the scalar libm call per lane; the torque-constant and
 //! inertia scales),
-//! the drive switch-off, the early end, resuming from a shared fork, the speed-sensor
+//! the drive switch-off, the early end, resuming from a shared fork, taking each lane's
+//! fork before its contact (averaged: several recipes' shared steps at once), the speed-sensor
 //! disturbance (its sine the polynomial one of [`super::sine`], all lanes at once, in the
 //! operations the scalar loop takes it in). Runs with a data-driven term run alone
 //! ([`lane_key`] is `None`).
@@ -29,7 +30,7 @@ pub(crate) use super::dispatch::kernel;
 use super::dispatch::{by_switches, PATH_ENG, PATH_FX, PATH_PLAIN};
 pub use super::dispatch::{lane_isa, LaneF64, LANES};
 use super::events::{first_step_at, NEVER};
-use super::output::{check_row, row_ok, summarise};
+use super::output::{check_row, row_ok, summarise, ChannelSums};
 use super::sine::{sin1, sin_lanes};
 use super::spindle::{axes_independent, torque_path, TorquePath};
 use super::time_loop::Fork;
@@ -41,7 +42,7 @@ use crate::error::{CoreError, CoreResult};
 use crate::params::Params;
 use crate::pmsm::{DqLanes, TorquePair};
 use crate::tables::{CamProfile, Characteristic};
-use crate::transforms::{clamp, park_matrix, rotate_small, Lane};
+use crate::transforms::{clamp, park_matrix, rotate_small, Lane, Pair};
 use nalgebra::{Scalar, SimdBool, SimdRealField, SimdValue, Vector2, Vector3};
 use std::f64::consts::TAU;
 use std::time::Instant;
@@ -197,7 +198,14 @@ pub(crate) trait LaneLoop<T: Real>: Sized {
     fn toggles(&self, i: usize) -> [u64; 2];
     /// The rotational lane's state (compared step to step by the early end).
     fn rot_state(&self) -> T;
+    /// Lane `i` as its scalar loop, `like` being the loop it started as (its constants);
+    /// None where a lane's loop cannot be taken out (then no fork is taken in lanes).
+    fn lane(&self, i: usize, like: &Self::Scalar) -> Option<Self::Scalar>;
 }
+
+/// The forks of a lockstep prefix ([`run_lanes`] with `forks`), one per lane: None for a
+/// lane that has no step before contact to fork at, or ended before it.
+pub(crate) type Forks<S> = Vec<Option<Box<Fork<S>>>>;
 
 /// [`LagLoop`] over lanes.
 pub(crate) struct LagLanes<T> {
@@ -230,6 +238,12 @@ impl<T: Real> LaneLoop<T> for LagLanes<T> {
     #[inline(always)]
     fn rot_state(&self) -> T {
         self.iq[0]
+    }
+    fn lane(&self, i: usize, like: &LagLoop) -> Option<LagLoop> {
+        Some(LagLoop {
+            a: like.a,
+            iq: Pair::new(self.iq[0].extract(i), self.iq[1].extract(i)),
+        })
     }
 }
 
@@ -372,6 +386,9 @@ impl<T: Real> LaneLoop<T> for HystLanes<T> {
     fn rot_state(&self) -> T {
         <T as SimdValue>::splat(f64::NAN)
     }
+    fn lane(&self, _i: usize, _like: &HysteresisLoop) -> Option<HysteresisLoop> {
+        None // the switching prefix forks on the scalar path
+    }
 }
 
 /// One run of a lockstep group: its inputs, tables and initial current loop.
@@ -408,6 +425,8 @@ struct LaneCtl<'a> {
     early: bool,
     early_steps: i64,
     k_end: i64,
+    /// The step the lane forks after (`forks`): the one before contact; NEVER otherwise.
+    k_fork: i64,
     settled_from: [u64; 7],
     steps_done: i64,
     i_runaway: f64,
@@ -561,6 +580,12 @@ impl<T: Real> FxLanes<T> {
 /// (or, given `resume`, as its group's runs continue from the shared fork). The runs share
 /// [`lane_key`]. A run's `wall_time_s` is the group's time loop divided among its runs
 /// (plus the shared steps of a fork).
+///
+/// `forks` (without `resume`): each lane stops after the step before its contact, as the
+/// scalar time loop asked to fork does, and its state goes into `forks[i]`, the same state
+/// bit for bit (the cached cam reference block aside, left to be looked up again: it is a
+/// function of the step alone); the runs' results are not built and an empty Vec is
+/// returned.
 #[inline(always)]
 pub(crate) fn run_lanes<
     T: Real,
@@ -571,9 +596,15 @@ pub(crate) fn run_lanes<
 >(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
+    mut forks: Option<&mut Forks<L::Scalar>>,
 ) -> Vec<CoreResult<SimOutput>> {
     let wall = Instant::now();
     let nl = runs.len();
+    let forking = forks.is_some() && resume.is_none();
+    if let Some(f) = forks.as_deref_mut() {
+        f.clear();
+        f.resize_with(nl, || None);
+    }
     debug_assert!(nl >= 1 && nl <= T::LANES);
     let p0 = &runs[0].inp.params;
     let dt = p0.dt;
@@ -635,6 +666,11 @@ pub(crate) fn run_lanes<
             && axes_independent(p, &r.inp.dd_coeffs)
             && early_steps < n as f64;
         let n_rows = n_steps / out_every + 1;
+        let k_fork = if forking && k_contact != NEVER && k_contact > 1 {
+            k_contact - 1
+        } else {
+            NEVER
+        };
         ctl.push(LaneCtl {
             inp: r.inp,
             cam: r.cam,
@@ -660,6 +696,7 @@ pub(crate) fn run_lanes<
             early,
             early_steps: if early { early_steps as i64 } else { NEVER },
             k_end: NEVER,
+            k_fork,
             settled_from: [0; 7],
             steps_done: n,
             i_runaway: 50.0 * p.rot_i_lim.max(p.vert_i_lim),
@@ -668,7 +705,8 @@ pub(crate) fn run_lanes<
             // touches only the pages of its rows).
             data: super::tables_pool::table(n_rows * N_OUT),
             rows_done: 0,
-            done: err.is_some(),
+            // A lane asked to fork that has no step to fork at takes no part.
+            done: err.is_some() || (forking && k_fork == NEVER),
             toggles: [0, 0],
             err,
         });
@@ -928,6 +966,12 @@ pub(crate) fn run_lanes<
         .iter()
         .filter(|c| !c.done)
         .map(|c| c.n)
+        .min()
+        .unwrap_or(NEVER);
+    let mut next_fork = ctl
+        .iter()
+        .filter(|c| !c.done)
+        .map(|c| c.k_fork)
         .min()
         .unwrap_or(NEVER);
 
@@ -1292,6 +1336,78 @@ pub(crate) fn run_lanes<
             }
             sums = [zero; 10];
         }
+        // A lane asked to fork stops after the step before its contact, with its state
+        // as the scalar loop's fork holds it (`time_loop::run`, `k == k_fork`).
+        if k == next_fork {
+            if let Some(out) = forks.as_deref_mut() {
+                for (i, c) in ctl.iter_mut().enumerate() {
+                    if c.done || c.k_fork != k {
+                        continue;
+                    }
+                    let Some(cl_i) = cl.lane(i, &loops[i]) else {
+                        c.done = true;
+                        continue;
+                    };
+                    let x = |v: T| v.extract(i);
+                    let pair = |a: T, b: T| Pair::new(a.extract(i), b.extract(i));
+                    let mut pi = pis[i];
+                    pi.integ = pair(pi_r.integ, pi_v.integ);
+                    let mut data = std::mem::take(&mut c.data);
+                    data.truncate(c.rows_done * N_OUT);
+                    out[i] = Some(Box::new(Fork {
+                        k,
+                        wall_s: wall.elapsed().as_secs_f64() / nl as f64,
+                        rows: c.rows_done,
+                        data,
+                        th: pair(th[0], th[1]),
+                        om: pair(om[0], om[1]),
+                        th_at_contact: x(th_at_contact),
+                        om_ref: x(om_ref),
+                        tq_f1: x(tq_f1),
+                        tq_f2: x(tq_f2),
+                        t_trigger: c.t_trigger,
+                        t_slowing: c.t_slowing,
+                        tq_at_trigger: c.tq_at_trigger,
+                        k_slow: c.k_slow,
+                        next_event: c.next_event,
+                        rotating: c.rotating,
+                        contact: c.contact,
+                        slowed: c.slowed,
+                        armed: c.armed,
+                        triggered: c.triggered,
+                        target: x(target),
+                        held_from: c.held_from,
+                        released: c.released,
+                        pi,
+                        cl: cl_i,
+                        // The scalar sums' layout: [est], [shaft, load], [i_q refs],
+                        // [i_q], [axial force, i_d rot].
+                        acc: ChannelSums::new([
+                            pair(sums[0], sums[1]),
+                            pair(sums[2], sums[3]),
+                            pair(sums[4], sums[5]),
+                            pair(sums[6], sums[7]),
+                            pair(sums[9], sums[8]),
+                        ]),
+                        until_out,
+                        // A cache: a function of the step alone, looked up again.
+                        y_ref_blk: [0.0; REF_BLOCK],
+                        ref_i: REF_BLOCK,
+                        dist_last: (dist_bits[i], x(dist_val)),
+                    }));
+                    c.done = true;
+                }
+            }
+            next_fork = ctl
+                .iter()
+                .filter(|c| !c.done)
+                .map(|c| c.k_fork)
+                .min()
+                .unwrap_or(NEVER);
+            if ctl.iter().all(|c| c.done) {
+                break;
+            }
+        }
         // A lane ends on its last step, or ended on a row (early end, divergence).
         if k >= next_end || until_out == out_every {
             let mut all_done = true;
@@ -1314,6 +1430,9 @@ pub(crate) fn run_lanes<
         }
     }
 
+    if forking {
+        return Vec::new();
+    }
     let wall_s = wall.elapsed().as_secs_f64() / nl as f64;
     ctl.into_iter()
         .map(|c| {
@@ -1459,7 +1578,7 @@ pub fn simulate_lanes(
                         Loop::Hysteresis(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<LagLanes<LaneF64>>(runs, None, (key.0, key.1), force_base)
+                kernel::<LagLanes<LaneF64>>(runs, None, None, (key.0, key.1), force_base)
             }
             Fidelity::Switching => {
                 let runs = prepared
@@ -1474,7 +1593,7 @@ pub fn simulate_lanes(
                         Loop::Lag(_) => None,
                     })
                     .collect::<Vec<_>>();
-                kernel::<HystLanes<LaneF64>>(runs, None, (key.0, key.1), force_base)
+                kernel::<HystLanes<LaneF64>>(runs, None, None, (key.0, key.1), force_base)
             }
         };
         for (i, r) in idx.into_iter().zip(results) {
@@ -1504,7 +1623,11 @@ pub fn simulate_generic_f64(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<S
                 charac,
                 cl,
             }];
-            by_switches!(key.0, key.1, run_lanes::<f64, LagLanes<f64>>(runs, None))
+            by_switches!(
+                key.0,
+                key.1,
+                run_lanes::<f64, LagLanes<f64>>(runs, None, None)
+            )
         }
         Loop::Hysteresis(cl) => {
             let runs = vec![LaneRun {
@@ -1513,7 +1636,11 @@ pub fn simulate_generic_f64(inp: &RunInputs, fidelity: Fidelity) -> CoreResult<S
                 charac,
                 cl: *cl,
             }];
-            by_switches!(key.0, key.1, run_lanes::<f64, HystLanes<f64>>(runs, None))
+            by_switches!(
+                key.0,
+                key.1,
+                run_lanes::<f64, HystLanes<f64>>(runs, None, None)
+            )
         }
     };
     out.pop().unwrap_or_else(|| simulate(inp, fidelity))

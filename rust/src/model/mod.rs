@@ -39,6 +39,8 @@
 mod current;
 mod dispatch;
 mod events;
+#[cfg(test)]
+mod fork_tests;
 mod group;
 pub mod lanes;
 mod output;
@@ -49,7 +51,7 @@ mod time_loop;
 mod vertical;
 
 pub use crate::error::CoreError;
-pub use group::{contact_groups, simulate_group, simulate_group_lanes};
+pub use group::{contact_groups, simulate_group, simulate_group_lanes, simulate_groups_lanes};
 pub use lanes::{lane_isa, LANES};
 
 use crate::error::CoreResult;
