@@ -6,22 +6,13 @@ beside it), the report, and every line it printed through a pipe."""
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
 import subprocess
 import sys
 from pathlib import Path
 
-import capper_tune as ct
 from capper_tune import studies
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    src = str(Path(ct.__file__).resolve().parents[1])  # the checkout under test
-    env["PYTHONPATH"] = os.pathsep.join([src, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
-    env["MPLBACKEND"] = "Agg"
-    return env
+from test_cli_commands import _env  # the checkout under test on PYTHONPATH, Agg
 
 
 def test_a_command_leaves_its_sqlite_file_whole(tmp_path: Path) -> None:

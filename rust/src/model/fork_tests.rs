@@ -14,6 +14,7 @@ use super::lanes::{kernel, lane_key, Forks, LagLanes, LaneF64, LaneRun};
 use super::sine::sin1;
 use super::time_loop::{dispatch, Fork, Ran};
 use super::{prepare, Fidelity, Loop, RunInputs};
+use crate::tables::{CamProfile, Characteristic};
 use std::f64::consts::PI;
 
 fn recipes(extra: &[(&'static str, f64)]) -> Vec<RunInputs> {
@@ -102,40 +103,30 @@ fn same_fork(a: &Fork<LagLoop>, b: &Fork<LagLoop>, amp: f64) {
     }
 }
 
-fn check(extra: &[(&'static str, f64)], force_base: bool) {
-    let inputs = recipes(extra);
-    let prepared: Vec<_> = inputs
+type Prepared = (CamProfile, Characteristic, Loop);
+
+fn prepared(inputs: &[RunInputs]) -> Vec<Prepared> {
+    inputs
         .iter()
         .map(|i| prepare(i, Fidelity::Averaged).expect("prepares"))
-        .collect();
-    let lag = |l: &Loop| match l {
+        .collect()
+}
+
+fn lag(l: &Loop) -> LagLoop {
+    match l {
         Loop::Lag(l) => l.clone(),
         Loop::Hysteresis(_) => panic!("averaged"),
-    };
-    let scalar: Vec<Box<Fork<LagLoop>>> = inputs
-        .iter()
-        .zip(&prepared)
-        .map(
-            |(inp, (cam, ch, l))| match dispatch(inp, cam, ch, lag(l), None, true) {
-                Ok(Ran::Forked(f)) => f,
-                _ => panic!("the scalar run forks"),
-            },
-        )
-        .collect();
-    assert!(
-        scalar
-            .iter()
-            .map(|f| f.k)
-            .collect::<std::collections::BTreeSet<_>>()
-            .len()
-            >= 3,
-        "forks at different steps"
-    );
+    }
+}
+
+/// The inputs' prefixes in one lockstep chunk: their forks (a forking chunk builds no
+/// results).
+fn lane_forks(inputs: &[RunInputs], prepared: &[Prepared], force_base: bool) -> Forks<LagLoop> {
     let key = lane_key(&inputs[0]).expect("a lane key");
     assert!(inputs.iter().all(|i| lane_key(i) == Some(key)));
     let runs: Vec<LaneRun<'_, LagLoop>> = inputs
         .iter()
-        .zip(&prepared)
+        .zip(prepared)
         .map(|(inp, (cam, charac, l))| LaneRun {
             inp,
             cam,
@@ -147,6 +138,25 @@ fn check(extra: &[(&'static str, f64)], force_base: bool) {
     let out = kernel::<LagLanes<LaneF64>>(runs, None, Some(&mut forks), (key.0, key.1), force_base);
     assert!(out.is_empty());
     assert_eq!(forks.len(), inputs.len());
+    forks
+}
+
+fn check(extra: &[(&'static str, f64)], force_base: bool) {
+    let inputs = recipes(extra);
+    let prepared = prepared(&inputs);
+    let scalar: Vec<Box<Fork<LagLoop>>> = inputs
+        .iter()
+        .zip(&prepared)
+        .map(
+            |(inp, (cam, ch, l))| match dispatch(inp, cam, ch, lag(l), None, true) {
+                Ok(Ran::Forked(f)) => f,
+                _ => panic!("the scalar run forks"),
+            },
+        )
+        .collect();
+    let steps: std::collections::BTreeSet<i64> = scalar.iter().map(|f| f.k).collect();
+    assert!(steps.len() >= 3, "forks at different steps");
+    let forks = lane_forks(&inputs, &prepared, force_base);
     let amp = inputs[0].params.speed_dist_amp;
     for (lane, s) in forks.iter().zip(&scalar) {
         same_fork(lane.as_deref().expect("every lane forks"), s, amp);
@@ -183,32 +193,13 @@ fn a_lane_without_a_step_before_contact_does_not_fork() {
     // contact at the first step: the scalar loop takes no fork either
     let mut inputs = recipes(&[]);
     inputs[2] = common::inputs(common::params(&[("y_contact", 0.045)]));
-    let prepared: Vec<_> = inputs
-        .iter()
-        .map(|i| prepare(i, Fidelity::Averaged).expect("prepares"))
-        .collect();
-    let lag = |l: &Loop| match l {
-        Loop::Lag(l) => l.clone(),
-        Loop::Hysteresis(_) => panic!("averaged"),
-    };
+    let prepared = prepared(&inputs);
     let (cam, ch, l) = &prepared[2];
     assert!(!matches!(
         dispatch(&inputs[2], cam, ch, lag(l), None, true),
         Ok(Ran::Forked(_))
     ));
-    let key = lane_key(&inputs[0]).expect("a lane key");
-    let runs = inputs
-        .iter()
-        .zip(&prepared)
-        .map(|(inp, (cam, charac, l))| LaneRun {
-            inp,
-            cam,
-            charac,
-            cl: lag(l),
-        })
-        .collect();
-    let mut forks: Forks<LagLoop> = Vec::new();
-    kernel::<LagLanes<LaneF64>>(runs, None, Some(&mut forks), (key.0, key.1), false);
+    let forks = lane_forks(&inputs, &prepared, false);
     assert!(forks[2].is_none());
     assert!(forks
         .iter()

@@ -187,22 +187,13 @@ pub fn simulate_group_lanes(
     let switches = super::lanes::lane_key(&inputs[0])
         .map_or((super::dispatch::PATH_PLAIN, false), |k| (k.0, k.1));
     match fidelity {
-        Fidelity::Averaged => {
-            let ls: Option<Vec<LagLoop>> = prepared
-                .iter()
-                .map(|(_, _, l)| match l {
-                    Loop::Lag(l) => Some(l.clone()),
-                    Loop::Hysteresis(_) => None,
-                })
-                .collect();
-            match ls {
-                Some(ls) => lanes_from_fork::<super::lanes::LagLanes<_>>(
-                    inputs, &prepared, ls, switches, force_base,
-                )
-                .unwrap_or_else(alone),
-                None => alone(),
-            }
-        }
+        Fidelity::Averaged => match lag_loops(&prepared) {
+            Some(ls) => lanes_from_fork::<super::lanes::LagLanes<_>>(
+                inputs, &prepared, ls, switches, force_base,
+            )
+            .unwrap_or_else(alone),
+            None => alone(),
+        },
         Fidelity::Switching => {
             let ls: Option<Vec<HysteresisLoop>> = prepared
                 .iter()
@@ -264,6 +255,17 @@ where
 /// A run's tables and current loop ([`prepare_with`]).
 type Prepared = (CamProfile, Characteristic, Loop);
 
+/// The runs' averaged current loops (None if any is a switching one).
+fn lag_loops(prepared: &[Prepared]) -> Option<Vec<LagLoop>> {
+    prepared
+        .iter()
+        .map(|(_, _, l)| match l {
+            Loop::Lag(l) => Some(l.clone()),
+            Loop::Hysteresis(_) => None,
+        })
+        .collect()
+}
+
 /// Several contact groups of averaged runs (a sweep batch's recipes, each with its
 /// draws), each result exactly that of [`simulate`] (but `wall_time_s`): the steps up to
 /// contact of the groups' first runs in lockstep chunks of up to [`super::LANES`] (the
@@ -296,14 +298,7 @@ pub fn simulate_groups_lanes(
                     Err(_) => break,
                 }
             }
-            let loops: Option<Vec<LagLoop>> = prepared
-                .iter()
-                .map(|(_, _, l)| match l {
-                    Loop::Lag(l) => Some(l.clone()),
-                    Loop::Hysteresis(_) => None,
-                })
-                .collect();
-            match loops {
+            match lag_loops(&prepared) {
                 Some(ls) if prepared.len() == g.len() => ready.push((gi, prepared, ls)),
                 _ => {}
             }

@@ -439,6 +439,15 @@ struct LaneCtl<'a> {
     err: Option<CoreError>,
 }
 
+/// The soonest step `at` gives of the lanes still running (NEVER if none is).
+fn soonest(ctl: &[LaneCtl], at: impl Fn(&LaneCtl) -> i64) -> i64 {
+    ctl.iter()
+        .filter(|c| !c.done)
+        .map(at)
+        .min()
+        .unwrap_or(NEVER)
+}
+
 /// The characteristic f(arg) of the lanes in contact (0 elsewhere): all lanes at once
 /// where they share one, else lane by lane.
 #[inline(always)]
@@ -931,12 +940,7 @@ pub(crate) fn run_lanes<
         f_released.replace(i, on(c.released));
         f_rotating.replace(i, on(c.rotating));
     }
-    let mut next_any = ctl
-        .iter()
-        .filter(|c| !c.done)
-        .map(|c| c.next_event)
-        .min()
-        .unwrap_or(NEVER);
+    let mut next_any = soonest(&ctl, |c| c.next_event);
     let k_last = ctl
         .iter()
         .filter(|c| !c.done)
@@ -962,18 +966,8 @@ pub(crate) fn run_lanes<
         .iter()
         .any(|c| !c.done && c.slowed && !c.released && c.release_steps != NEVER);
     let early_any = ctl.iter().any(|c| c.early);
-    let mut next_end = ctl
-        .iter()
-        .filter(|c| !c.done)
-        .map(|c| c.n)
-        .min()
-        .unwrap_or(NEVER);
-    let mut next_fork = ctl
-        .iter()
-        .filter(|c| !c.done)
-        .map(|c| c.k_fork)
-        .min()
-        .unwrap_or(NEVER);
+    let mut next_end = soonest(&ctl, |c| c.n);
+    let mut next_fork = soonest(&ctl, |c| c.k_fork);
 
     macro_rules! lane_bits {
         ($i:expr) => {
@@ -1040,12 +1034,7 @@ pub(crate) fn run_lanes<
             release_any = ctl
                 .iter()
                 .any(|c| !c.done && c.slowed && !c.released && c.release_steps != NEVER);
-            next_any = ctl
-                .iter()
-                .filter(|c| !c.done)
-                .map(|c| c.next_event)
-                .min()
-                .unwrap_or(NEVER);
+            next_any = soonest(&ctl, |c| c.next_event);
         }
         if armed_any && tq_f2.simd_ge(t_slow).any() {
             for (i, c) in ctl.iter_mut().enumerate() {
@@ -1077,12 +1066,7 @@ pub(crate) fn run_lanes<
             release_any = ctl
                 .iter()
                 .any(|c| !c.done && c.slowed && !c.released && c.release_steps != NEVER);
-            next_any = ctl
-                .iter()
-                .filter(|c| !c.done)
-                .map(|c| c.next_event)
-                .min()
-                .unwrap_or(NEVER);
+            next_any = soonest(&ctl, |c| c.next_event);
         }
         om_ref += clamp_lanes(target - om_ref, neg_ramp, ramp);
 
@@ -1398,12 +1382,7 @@ pub(crate) fn run_lanes<
                     c.done = true;
                 }
             }
-            next_fork = ctl
-                .iter()
-                .filter(|c| !c.done)
-                .map(|c| c.k_fork)
-                .min()
-                .unwrap_or(NEVER);
+            next_fork = soonest(&ctl, |c| c.k_fork);
             if ctl.iter().all(|c| c.done) {
                 break;
             }
@@ -1421,12 +1400,7 @@ pub(crate) fn run_lanes<
             if all_done {
                 break;
             }
-            next_end = ctl
-                .iter()
-                .filter(|c| !c.done)
-                .map(|c| c.n)
-                .min()
-                .unwrap_or(NEVER);
+            next_end = soonest(&ctl, |c| c.n);
         }
     }
 
