@@ -6,7 +6,7 @@
 
 use super::current::{CurrentLoop, HysteresisLoop, LagLoop};
 use super::spindle::torque_path;
-use super::time_loop::{dispatch, unreachable_fork, Ran};
+use super::time_loop::{dispatch, unreachable_fork, Fork, Ran};
 use super::{prepare_with, simulate, Fidelity, Loop, RunInputs, SimOutput};
 use crate::effects::Effects;
 use crate::error::CoreResult;
@@ -226,30 +226,48 @@ where
     L: super::lanes::LaneLoop<super::lanes::LaneF64>,
     L::Scalar: CurrentLoop + Send + Sync,
 {
-    use rayon::prelude::*;
     let (cam, charac, _) = &prepared[0];
     let first = loops.first()?.clone();
     let f = match dispatch(&inputs[0], cam, charac, first, None, true) {
         Ok(Ran::Forked(f)) => f,
         _ => return None,
     };
+    Some(from_fork::<L>(
+        inputs, prepared, &loops, &f, switches, force_base,
+    ))
+}
+
+/// Every input of a group from the group's fork `f`, in lockstep chunks of
+/// [`super::LANES`], each chunk a task of its own.
+fn from_fork<L>(
+    inputs: &[RunInputs],
+    prepared: &[Prepared],
+    loops: &[L::Scalar],
+    f: &Fork<L::Scalar>,
+    switches: (u8, bool),
+    force_base: bool,
+) -> Vec<CoreResult<SimOutput>>
+where
+    L: super::lanes::LaneLoop<super::lanes::LaneF64>,
+    L::Scalar: CurrentLoop + Send + Sync,
+{
+    use rayon::prelude::*;
+    let cam = &prepared[0].0; // the group's one profile (its runs share the cam table)
     let idx: Vec<usize> = (0..inputs.len()).collect();
-    Some(
-        idx.par_chunks(super::LANES)
-            .flat_map_iter(|c| {
-                let runs = c
-                    .iter()
-                    .map(|&i| super::lanes::LaneRun {
-                        inp: &inputs[i],
-                        cam, // the group's one profile (its runs share the cam table)
-                        charac: &prepared[i].1,
-                        cl: loops[i].clone(),
-                    })
-                    .collect();
-                super::lanes::kernel::<L>(runs, Some(&f), None, switches, force_base)
-            })
-            .collect(),
-    )
+    idx.par_chunks(super::LANES)
+        .flat_map_iter(|c| {
+            let runs = c
+                .iter()
+                .map(|&i| super::lanes::LaneRun {
+                    inp: &inputs[i],
+                    cam,
+                    charac: &prepared[i].1,
+                    cl: loops[i].clone(),
+                })
+                .collect();
+            super::lanes::kernel::<L>(runs, Some(f), None, switches, force_base)
+        })
+        .collect()
 }
 
 /// A run's tables and current loop ([`prepare_with`]).
@@ -334,24 +352,14 @@ pub fn simulate_groups_lanes(
             .into_par_iter()
             .map(|(j, f)| {
                 let (gi, prepared, loops) = &ready[j];
-                let g = groups[*gi];
-                let cam = &prepared[0].0;
-                let idx: Vec<usize> = (0..g.len()).collect();
-                let rs = idx
-                    .par_chunks(super::LANES)
-                    .flat_map_iter(|c| {
-                        let runs = c
-                            .iter()
-                            .map(|&i| LaneRun {
-                                inp: &g[i],
-                                cam, // the group's one profile (its runs share the cam table)
-                                charac: &prepared[i].1,
-                                cl: loops[i].clone(),
-                            })
-                            .collect();
-                        kernel::<LagLanes<LaneF64>>(runs, Some(&f), None, switches, force_base)
-                    })
-                    .collect();
+                let rs = from_fork::<LagLanes<LaneF64>>(
+                    groups[*gi],
+                    prepared,
+                    loops,
+                    &f,
+                    switches,
+                    force_base,
+                );
                 (*gi, rs)
             })
             .collect();
