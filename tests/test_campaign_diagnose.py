@@ -442,6 +442,7 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
     drag. The friction is accepted (lower held-out loss, identifiable), its fitted torque
     within 20 % of the planted one and inside its interval; the report has the contract's
     keys, every held-out test a 90 % interval and a fold."""
+    from capper_tune.identify.campaign_plots import campaign_plots, torque_angle_curves
     from capper_tune.io.campaign import load_lab
     from capper_tune.twin.synthetic import generate_campaign
 
@@ -468,6 +469,13 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
             assert lo is not None and lo <= hi
             assert k in r["measured"]
     assert set(rep["cv"]) >= {"folds", "heldout_loss_before", "heldout_loss_after"}
+    # the torque-angle picture: its curves are the runs behind the report's figures
+    paths = campaign_plots(rep, tmp_path / "plots", lab)
+    assert [p.name for p in paths] == ["predictions.png", "alphas.png", "torque_angle.png"]
+    for cv, row in zip(torque_angle_curves(rep, lab), rep["tests"], strict=True):
+        assert cv.test == row["test"]
+        assert cv.rms("heldout") == pytest.approx(row["after"]["torque_angle_rms_Nm"], rel=1e-12)
+        assert cv.rms("fitted") == pytest.approx(row["fitted"]["torque_angle_rms_Nm"], rel=1e-12)
     for side in ("before", "after"):  # the intervals' draws: weighted, a discrepancy per output
         d = rep["interval_draws"][side]
         assert [f["fold"] for f in d] == [1, 2, 3, 4]

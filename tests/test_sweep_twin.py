@@ -316,6 +316,15 @@ def test_twin_of_a_real_fit_tests_report(tmp_path, monkeypatch, lab):
     assert tw.config.cap.engagement_offset_deg == fm["base"]["engagement_offset_deg"]
     for k, v in rep["measured_settings"].items():
         assert getattr(tw.config.model, k) == v
+    # the torque-angle picture's curves are the runs behind the report's figures
+    assert (tmp_path / "fit" / "plots" / "torque_angle.png").stat().st_size > 0
+    from capper_tune.identify.campaign_plots import torque_angle_curves
+
+    curves = torque_angle_curves(rep, lab)
+    assert [cv.test for cv in curves] == [r["test"] for r in rep["tests"]]
+    for cv, row in zip(curves, rep["tests"], strict=True):
+        assert cv.rms("heldout") == pytest.approx(row["after"]["torque_angle_rms_Nm"], rel=1e-12)
+        assert cv.rms("fitted") == pytest.approx(row["fitted"]["torque_angle_rms_Nm"], rel=1e-12)
     s = sw.SweepSpec(params=(sw.ParamRange("head_speed_rpm", 250.0, 450.0),), recipes=4, samples=3)
     res = sw.run_sweep(s, lab, twin=tw, storage=str(tmp_path / "sw.journal"), out=tmp_path / "sw" / "runs.parquet",
                        progress=False, log=lambda s: None)

@@ -83,12 +83,12 @@ from capper_tune.identify.campaign import (
     spin_term,
     vert_term,
 )
+from capper_tune.identify.campaign_plots import campaign_plots
 from capper_tune.identify.campaign_report import _changes, _dmetrics, build_report, print_summary
 from capper_tune.identify.campaign_run import (
     _clean,
     _full_runs,
     campaign_cases,
-    campaign_plots,
     check_folds,
     resolve_folds,
     tester_mean_prior,
@@ -354,7 +354,7 @@ class _Search:
             for c, r in zip(held, res, strict=True):
                 pred[c.test] = {"after": _dmetrics(c, r)}
             per_fold.append({"fold": k + 1, "held_out": [c.test for c in held], **fo.shared, "alpha_mean": fo.profile.mean,
-                             "alpha_sd": fo.profile.sd})
+                             "alpha_sd": fo.profile.sd, "settings": dict(fo.settings)})
             fits.append(fo)
         if prev is not None and group:
             self._mend_failed_folds(fits, per_fold, group, alpha_of, kappa)
@@ -397,7 +397,7 @@ class _Search:
             for c, r in zip(held, res, strict=True):
                 pred[c.test] = {"after": _dmetrics(c, r)}
             per_fold[k] = {"fold": k + 1, "held_out": [c.test for c in held], **point, "alpha_mean": v_new.mean, "alpha_sd": v_new.sd,
-                           "best_point_of": "+".join(group)}
+                           "best_point_of": "+".join(group), "settings": dict(own.settings)}
         h = self.heldout(pred)
         self.log(f"folds: {'+'.join(group)}'s fold searches with its effect out: " + (", ".join(moved) or "no fold improved")
                  + f"; typical held-out loss {cur_cv:.4g} -> {h:.4g}")
@@ -629,7 +629,7 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
                                 draws=a.interval_draws if getattr(a, "interval_draws", None) is not None else predictive.N_DRAWS)
     print_summary(rep)
     report_path.parent.mkdir(parents=True, exist_ok=True)
-    plots = campaign_plots(rep, plots_dir)
+    plots = campaign_plots(rep, plots_dir, lab, a.fidelity)
     for p in plots:
         print(f"wrote plot: {p}")
     write_text(report_path, json.dumps(_clean(rep), indent=2))

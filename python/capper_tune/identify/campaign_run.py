@@ -31,6 +31,7 @@ from capper_tune.identify.campaign import (
     fit_campaign,
     profile_intervals,
 )
+from capper_tune.identify.campaign_plots import campaign_plots
 from capper_tune.identify.cases import (
     LOSS_SCALES,
     Case,
@@ -286,7 +287,8 @@ def run_campaign(lab: Lab, spec: str, *, trials: int = DEFAULT_CAMPAIGN_TRIALS, 
             "heldout_loss_after": typical([pred[c.test]["after"] for c in cs]),
             "heldout_loss_note": "typical fit loss over the tests, geometric mean of (1 + L) minus 1; after: each test predicted by the fold that did not see it, at alpha_mean",
             "per_fold": [{"fold": k + 1, "held_out": [c.test for c in cases if fold_of[c.test] == k], **fo.shared,
-                          "alpha_mean": fo.profile.mean, "alpha_sd": fo.profile.sd} for k, fo in fold_fit.items()],
+                          "alpha_mean": fo.profile.mean, "alpha_sd": fo.profile.sd, "settings": dict(fo.settings)}
+                         for k, fo in fold_fit.items()],
         },
         "prior": {"alpha_sd_relative_tester": prior_cv, "pseudo_tests": PRIOR_NU},
         "measured_settings": full.settings,
@@ -322,53 +324,6 @@ def _print_table(rep: Mapping[str, Any]) -> None:
             print(f" 90 % interval of {k}: coverage {100 * c['coverage']:.0f} % of {c['n']} tests, mean width {c['mean_width']:.2f}")
 
 
-def campaign_plots(rep: Mapping[str, Any], outdir: Path) -> list[Path]:
-    """What a person looks at: per test, the measured final angle and closure time against
-    the cross-validated prediction and its 90 % interval; each sample's alpha against the
-    population."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from capper_tune.plots import save_figure
-
-    outdir.mkdir(parents=True, exist_ok=True)
-    rows = rep["tests"]
-    x = np.arange(len(rows))
-    labels = [str(r["test"]) for r in rows]
-    fig, axs = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
-    for ax, key, unit in ((axs[0], "final_wrap_angle_deg", "final wrap angle [deg]"), (axs[1], "closure_time_ms", "closure time [ms]")):
-        lo = np.array([np.nan if r["interval90"][key][0] is None else r["interval90"][key][0] for r in rows], float)
-        hi = np.array([np.nan if r["interval90"][key][1] is None else r["interval90"][key][1] for r in rows], float)
-        meas = np.array([r["measured"][key] for r in rows], float)
-        err = {"final_wrap_angle_deg": "final_angle_error_deg", "closure_time_ms": "closure_time_error_ms"}[key]
-        pred = meas + np.array([r["after"].get(err, np.nan) for r in rows], float)
-        ax.vlines(x, lo, hi, color="tab:blue", lw=6, alpha=0.35, label="twin, 90 % interval (cross-validated)")
-        ax.plot(x, pred, "o", color="tab:blue", ms=5, label="twin at the population's mean alpha")
-        ax.plot(x, meas, "kx", ms=8, label="measured")
-        ax.set_ylabel(unit)
-        ax.grid(alpha=0.3)
-    axs[0].legend(loc="best")
-    axs[1].set_xticks(x, labels)
-    axs[1].set_xlabel("test")
-    fig.suptitle(f"campaign fit on tests {rep['tests_spec']}: predictions of held-out tests")
-    paths = [save_figure(fig, outdir / "predictions.png")]
-    pop = rep["final_model"]["population"]
-    fig, ax = plt.subplots(figsize=(10, 4))
-    ax.axhspan(pop["alpha_mean"] - pop["alpha_sd"], pop["alpha_mean"] + pop["alpha_sd"], color="tab:orange", alpha=0.2,
-               label="population mean +- sd")
-    ax.axhline(pop["alpha_mean"], color="tab:orange")
-    ax.plot(x, [r["alpha"] for r in rows], "o", label="sample's alpha_i")
-    ax.set_xticks(x, labels)
-    ax.set_xlabel("test")
-    ax.set_ylabel("alpha [-]")
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    paths.append(save_figure(fig, outdir / "alphas.png"))
-    return paths
-
-
 def campaign_command(a: argparse.Namespace) -> int:
     """``capper-tune fit --tests SPEC``."""
     lab = load_lab(a.data)
@@ -391,7 +346,7 @@ def campaign_command(a: argparse.Namespace) -> int:
     print(f"cv: {rep['cv']['folds']} folds, typical held-out loss before {rep['cv']['heldout_loss_before']:.4g}, after {rep['cv']['heldout_loss_after']:.4g}")
     print(f"studies '{name}' and '{name}-fold*of{folds}' in {a.storage or 'sqlite:///studies/capper.db'}")
     report_path.parent.mkdir(parents=True, exist_ok=True)
-    plots = campaign_plots(rep, plots_dir)
+    plots = campaign_plots(rep, plots_dir, lab, a.fidelity)
     for p in plots:
         print(f"wrote plot: {p}")
     write_text(report_path, json.dumps(_clean(rep), indent=2))
