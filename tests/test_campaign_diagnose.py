@@ -199,6 +199,38 @@ def test_final_model_takes_the_best_point_of_its_form_the_last_round_found() -> 
     assert full.shared["slowing_torque_Nm"] == 0.70  # the model's own fit is not changed in place
 
 
+def test_final_model_takes_a_folds_optimum_that_scores_better_on_all_the_tests() -> None:
+    """The model's own point scores 30 on all the tests (re-profiled on the model's grids),
+    fold 1's optimum 40 and fold 2's -5: the final model is fold 2's point, re-profiled,
+    and the record names it. Where no fold's optimum is better, nothing moves."""
+    import dataclasses
+
+    @dataclasses.dataclass
+    class Fo:  # the fields of FitOutcome that best_of_folds reads and replaces
+        shared: dict
+        profile: SimpleNamespace
+
+    full = Fo({"slowing_torque_Nm": 0.70, "engagement_offset_deg": 20.0}, SimpleNamespace(value=111.0))
+    folds = [Fo({"slowing_torque_Nm": 0.68, "engagement_offset_deg": 14.0}, SimpleNamespace(value=-8.0)),
+             Fo({"slowing_torque_Nm": 0.71, "engagement_offset_deg": 13.0}, SimpleNamespace(value=-22.0))]
+    scores = {0.70: 30.0, 0.68: 40.0, 0.71: -5.0}
+    seen = []
+
+    def profile(fo: Fo, cen: list[float]) -> SimpleNamespace:
+        seen.append((dict(fo.shared), list(cen)))
+        return SimpleNamespace(value=scores[fo.shared["slowing_torque_Nm"]], mean=1.5)
+
+    point, info = cd.best_of_folds(full, folds, profile, [1.0, 1.1], lambda *_: None)
+    assert point.shared == folds[1].shared and point.shared is not folds[1].shared
+    assert point.profile.value == -5.0
+    assert info == {"round": None, "search": "fold 2's optimum", "value": -5.0, "fit_value": 30.0}
+    assert [sh for sh, _c in seen] == [full.shared, folds[0].shared, folds[1].shared]
+    assert all(c == [1.0, 1.1] for _sh, c in seen)
+    assert full.shared["slowing_torque_Nm"] == 0.70  # the model's own fit is not changed in place
+    scores[0.71] = 31.0
+    assert cd.best_of_folds(full, folds, profile, [1.0, 1.1], lambda *_: None) is None
+
+
 def test_folds_take_the_best_point_of_their_own_search_and_predict_again(monkeypatch: pytest.MonkeyPatch) -> None:
     """Two folds; the candidate's fold searches, its effect taken out, score fold 1's own
     objective better (5 against 10) and fold 2's worse (30 against 20): fold 1 takes that

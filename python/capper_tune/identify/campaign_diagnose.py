@@ -95,10 +95,11 @@ from capper_tune.identify.campaign_run import (
 )
 from capper_tune.identify.cases import Case, fit_loss
 from capper_tune.identify.jackknife import Jackknife
+from capper_tune.identify.screening import best_of_folds, rescore
+from capper_tune.identify.screening import best_point as _best_point
 from capper_tune.identify.screening import line_start as _line
 from capper_tune.identify.screening import n_effect_dims as _n_effect_dims
 from capper_tune.identify.screening import off_point as _off_point
-from capper_tune.identify.screening import rescore
 from capper_tune.identify.screening import warm_points as _warm_points
 from capper_tune.identify.testspec import parse_tests, spec_label
 from capper_tune.io.campaign import Lab, load_lab
@@ -578,13 +579,16 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         centers = list(full.profile.alpha)
         cur_value = full.profile.value
 
+    moved = best_of_folds(full, fits, local_profile, centers, log)
+    if moved is not None:
+        full, best_info = moved
     log(f"the 90 % intervals of the held-out predictions (Monte Carlo over the population and the parameters, {draws} draws a fold)")
     t_iv = time.perf_counter()
     kappa_base = dispersion(base_full.profile.loss, len(base_full.shared), terms=5)
     jk_base, draws_base = s.intervals([], base_full, fits_base, pred_base, kappa_base)
     if model:
         jk, draws_after = s.intervals(model, full, fits, pred, kappa)
-    elif pred is pred_base:  # nothing accepted, the base fit stands
+    elif pred is pred_base and full is base_full:  # nothing accepted, the base fit stands
         jk, draws_after = jk_base, draws_base
     else:  # nothing accepted, the base model at its best point (and its folds at theirs)
         jk, draws_after = s.intervals([], full, fits, pred, kappa_base)
@@ -593,23 +597,6 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
     rep["interval_draws"] = {"before": draws_base, "after": draws_after}
     rep["final_model_point"] = best_info or {"round": None, "search": None, "value": float(full.profile.value), "fit_value": float(full.profile.value)}
     return rep
-
-
-def _best_point(full: FitOutcome, screened: Sequence[tuple[float, list[str], FitOutcome, dict[str, Any]]], sp_m: Mapping[str, tuple],
-                rnd: int, local_profile: Any, centers: Sequence[float], log: Any) -> tuple[FitOutcome, dict[str, Any]]:
-    """The final model at the best point of its own form that the last round found: the
-    search of the candidate whose optimum, with its effect taken out, scores the model
-    best (``model_value_without``, :func:`rescore`), re-profiled on the model's alpha grids:
-    the full-data estimate, its samples' alphas and the jackknife's centre (its value below
-    the model's own fit: the better optimum of the same objective). The folds are moved by
-    :meth:`_Search.fold_best_points`, from their own searches."""
-    _d, group, fo, row = min(screened, key=lambda x: x[3]["model_value_without"])
-    point = dataclasses.replace(full, shared={k: fo.shared[k] for k in sp_m})
-    point = dataclasses.replace(point, profile=local_profile(point, centers))
-    log(f"final model: the best point of its form found in round {rnd + 1} ({'+'.join(group)}'s search with its effect out), "
-        f"value {point.profile.value:.4g} against its own fit's {full.profile.value:.4g}")
-    return point, {"round": rnd + 1, "search": "+".join(group), "value": float(point.profile.value), "fit_value": float(full.profile.value),
-                   "group": group, "fit": fo}
 
 
 def campaign_diagnose_command(a: argparse.Namespace) -> int:

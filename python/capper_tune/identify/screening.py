@@ -2,20 +2,25 @@
 (the model's optimum with the new effect off, :func:`off_point`, and at points of the new
 parameters' ranges, :func:`warm_points`; the slowing-torque line search's start and bracket,
 :func:`line_start`) and the scoring of the screened candidates against
-the model's best known point (:func:`rescore`).
+the model's best known point (:func:`rescore`); the final model's point (:func:`best_point`,
+:func:`best_of_folds`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from capper_tune.identify.campaign import space_for
 
-__all__ = ["LINE_WIDEN", "line_start", "n_effect_dims", "off_point", "rescore", "warm_points"]
+if TYPE_CHECKING:
+    from capper_tune.identify.campaign import FitOutcome
+
+__all__ = ["LINE_WIDEN", "best_of_folds", "best_point", "line_start", "n_effect_dims", "off_point", "rescore", "warm_points"]
 
 #: the slowing-torque line search from a candidate's traced point
 #: (:func:`~capper_tune.identify.campaign._line_search`) spans the slowing torques of
@@ -95,3 +100,46 @@ def line_start(traced: Sequence[Mapping[str, float]]) -> tuple[Mapping[str, floa
     if not ts:
         return None, None
     return traced[0], (min(ts) * (1.0 - LINE_WIDEN), max(ts) * (1.0 + LINE_WIDEN))
+
+
+def best_point(full: FitOutcome, screened: Sequence[tuple[float, list[str], FitOutcome, dict[str, Any]]], sp_m: Mapping[str, tuple],
+                rnd: int, local_profile: Any, centers: Sequence[float], log: Any) -> tuple[FitOutcome, dict[str, Any]]:
+    """The final model at the best point of its own form that the last round found: the
+    search of the candidate whose optimum, with its effect taken out, scores the model
+    best (``model_value_without``, :func:`rescore`), re-profiled on the model's alpha grids:
+    the full-data estimate, its samples' alphas and the jackknife's centre (its value below
+    the model's own fit: the better optimum of the same objective). The folds are moved by
+    :meth:`_Search.fold_best_points`, from their own searches."""
+    _d, group, fo, row = min(screened, key=lambda x: x[3]["model_value_without"])
+    point = dataclasses.replace(full, shared={k: fo.shared[k] for k in sp_m})
+    point = dataclasses.replace(point, profile=local_profile(point, centers))
+    log(f"final model: the best point of its form found in round {rnd + 1} ({'+'.join(group)}'s search with its effect out), "
+        f"value {point.profile.value:.4g} against its own fit's {full.profile.value:.4g}")
+    return point, {"round": rnd + 1, "search": "+".join(group), "value": float(point.profile.value), "fit_value": float(full.profile.value),
+                   "group": group, "fit": fo}
+
+
+def best_of_folds(full: FitOutcome, fits: Sequence[FitOutcome], local_profile: Any, centers: Sequence[float], log: Any
+                  ) -> tuple[FitOutcome, dict[str, Any]] | None:
+    """The final model at the best of its own point and its folds' optima, each scored on
+    all the tests (``local_profile`` on the model's alpha grids around ``centers``), or
+    None where its own point scores best.
+
+    A fold's optimum was searched without the fold's tests. As a start point for the fit on
+    all the tests it is as good as any, since that fit sees every test anyway; the folds'
+    held-out predictions keep their own optima. On the bundled lab (session 19) fold 2's
+    optimum scored -28.8 on all 20 tests against the final model's 34.3: the fit on all the
+    tests had stopped in a worse basin of the same objective."""
+    own = local_profile(full, centers)
+    best = None
+    for k, fo in enumerate(fits):
+        point = dataclasses.replace(full, shared=dict(fo.shared))
+        pf = local_profile(point, centers)
+        if pf.value < (best[0] if best is not None else own.value):
+            best = (float(pf.value), k, point, pf)
+    if best is None:
+        log(f"final model: no fold's optimum scores better on all the tests than its own point ({own.value:.4g})")
+        return None
+    v, k, point, pf = best
+    log(f"final model: fold {k + 1}'s optimum scores {v:.4g} on all the tests against the model's own point's {own.value:.4g}: taken")
+    return dataclasses.replace(point, profile=pf), {"round": None, "search": f"fold {k + 1}'s optimum", "value": v, "fit_value": float(own.value)}
