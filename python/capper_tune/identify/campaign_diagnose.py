@@ -95,6 +95,7 @@ from capper_tune.identify.campaign_run import (
 )
 from capper_tune.identify.cases import Case, fit_loss
 from capper_tune.identify.jackknife import Jackknife
+from capper_tune.identify.polish import polish_final
 from capper_tune.identify.screening import best_of_folds, rescore
 from capper_tune.identify.screening import best_point as _best_point
 from capper_tune.identify.screening import line_start as _line
@@ -579,6 +580,7 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
         centers = list(full.profile.alpha)
         cur_value = full.profile.value
 
+    full, fits, pred, per_fold, cur_cv, best_info = polish_final(s, model, full, fits, pred, per_fold, centers, kappa, best_info)
     moved = best_of_folds(full, fits, local_profile, centers, log)
     if moved is not None:
         full, best_info = moved

@@ -1,0 +1,225 @@
+"""The campaign diagnose's last search stage: line searches along the base parameters from a
+fit's optimum, for the final model and each of its folds.
+
+Why. The engagement offset shifts the characteristic f along the wrap angle and each
+sample's alpha scales it, so the objective has a long, flat valley in which a later
+offset and a larger alpha seat every cap at nearly the same angle. Nelder-Mead crawls
+along it slowly. On the bundled lab (session 19) the final model stopped at an offset of
++13 deg and alpha_mean 1.52, value -34.9, while offsets of 0-9 deg at a slowing torque of
+0.71-0.72 Nm scored -53 to -55 with alpha_mean 1.09-1.38. There the torque-angle RMS at
+each sample's own alpha was 0.035-0.067 Nm, against 0.091. The slowing torque's valley is
+narrow, and it moves with the offset.
+
+How. From the fit's best point, with its other parameters held:
+
+1. the engagement offset on a grid of :data:`OFFSET_GRID` points over its whole range,
+   the slowing torque searched at each grid point (at most :data:`GRID_SLOWING_TRIALS`),
+   since its valley moves with the offset; then scipy's bounded Brent within one grid
+   step either side of the best (at most :data:`REFINE_TRIALS`), the slowing torque held;
+2. the slowing torque by bounded Brent within +-:data:`SLOWING_SPAN` (relative) of the
+   best (at most ``LINE_TRIALS``, to ``LINE_XATOL_NM``);
+3. each effect parameter by bounded Brent within a factor :data:`EFFECT_FACTOR` of the
+   best (log parameters) or +-:data:`EFFECT_SPAN` of its range (at most
+   :data:`EFFECT_TRIALS`).
+
+The cycle repeats, the offset's line within half the previous window and without the
+grid, until a cycle gains less than :data:`CYCLE_GAIN` (at most :data:`MAX_CYCLES`). On
+the lab's fold 4 (session 19) the first two steps took the fold's objective from 15.2 to
+-9.8; the spring's stiffness and preload then took it to -52.8, and a second cycle to
+-57.8.
+
+Each evaluation profiles the samples' alphas on the fit's own local grids (its best
+point's alphas as the centres). A point is taken only where it scores better than the
+fit's best point on that same objective. A fold is polished on its own training tests
+only, so its held-out predictions stay cross-validated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from capper_tune.identify.campaign import (
+    LINE_TRIALS,
+    LINE_XATOL_NM,
+    SHARED_PARAMS,
+    CampaignFit,
+    FitOutcome,
+)
+
+__all__ = ["CYCLE_GAIN", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "polish", "polish_final", "polish_folds"]
+
+#: points of the engagement offset's grid over its range (every 10 deg on -30..30)
+OFFSET_GRID = 7
+#: at each of the grid's offsets, the slowing torque's line (bounded Brent, this many
+#: evaluations at most): its valley is narrow and moves with the offset. Searching it at
+#: every offset of the refining lines too (session 19, on the lab) cost 1,232 points
+#: against 548, and left the typical held-out loss at 5.39 against 5.09
+GRID_SLOWING_TRIALS = 5
+#: Brent's evaluations within one grid step either side of the grid's best offset
+REFINE_TRIALS = 6
+#: the slowing torque's line: +- this fraction of the best point's
+SLOWING_SPAN = 0.08
+#: an effect parameter's line: within this factor either side (log parameters), or +- this
+#: fraction of its range (the others), at most EFFECT_TRIALS evaluations
+EFFECT_FACTOR = 1.5
+EFFECT_SPAN = 0.25
+EFFECT_TRIALS = 6
+#: the cycles of line searches stop once one gains less than this (the objective's units),
+#: or after MAX_CYCLES
+CYCLE_GAIN = 0.5
+MAX_CYCLES = 3
+_OFFSET = "engagement_offset_deg"
+_SLOWING = "slowing_torque_Nm"
+
+
+def _brent(f: Any, a: float, b: float, maxiter: int, xatol: float) -> None:
+    from scipy.optimize import minimize_scalar
+
+    if b > a:
+        minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": xatol, "maxiter": maxiter})
+
+
+def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tuple[float, float, bool]] | None = None
+           ) -> tuple[dict[str, float], Any, Any, int]:
+    """The line searches of the module docstring from ``shared`` on ``cf``'s objective,
+    cycle after cycle (at most :data:`MAX_CYCLES`) until one gains less than
+    :data:`CYCLE_GAIN`. ``space``: the searched parameters' bounds and log flags
+    (:func:`~capper_tune.identify.campaign.space_for`; default the base parameters').
+
+    Returns the best point, its profile, the profile at ``shared`` itself, and the number
+    of points evaluated."""
+    space = dict(space if space is not None else {k: (lo, hi, False) for k, (lo, hi) in SHARED_PARAMS.items()})
+    start = cf.profile(dict(shared))
+    best: list[Any] = [start.value, dict(shared), start]
+    n = 0
+
+    def value(point: dict[str, float]) -> float:
+        nonlocal n
+        n += 1
+        p = cf.profile(point)
+        if p.value < best[0]:
+            best[:] = [p.value, dict(point), p]
+        return float(p.value)
+
+    def line(key: str, a: float, b: float, maxiter: int, xatol: float, log: bool = False) -> None:
+        base = dict(best[1])
+        if log:
+            _brent(lambda u: value({**base, key: float(math.exp(u))}), math.log(a), math.log(b), maxiter, xatol)
+        else:
+            _brent(lambda x: value({**base, key: float(x)}), a, b, maxiter, xatol)
+
+    def offset_value(base: dict[str, float], x: float) -> float:
+        """The objective at offset x, the slowing torque searched there."""
+        at_x = {**base, _OFFSET: x}
+        v = value(at_x)
+        if _SLOWING not in shared:
+            return v
+        s_lo, s_hi, _l = space.get(_SLOWING, (*SHARED_PARAMS[_SLOWING], False))
+        x0 = base[_SLOWING]
+        got = [v]
+
+        def at(u: float) -> float:
+            w = value({**at_x, _SLOWING: float(u)})
+            got.append(w)
+            return w
+
+        _brent(at, max(s_lo, x0 * (1 - SLOWING_SPAN)), min(s_hi, x0 * (1 + SLOWING_SPAN)), GRID_SLOWING_TRIALS, LINE_XATOL_NM)
+        return min(got)
+
+    for cycle in range(MAX_CYCLES):
+        at = best[0]
+        if _OFFSET in shared:
+            lo, hi, _lg = space.get(_OFFSET, (*SHARED_PARAMS[_OFFSET], False))
+            base = dict(best[1])
+            if cycle == 0:
+                for x in np.linspace(lo, hi, OFFSET_GRID):
+                    offset_value(base, float(x))
+            step = (hi - lo) / (OFFSET_GRID - 1) / (1 + cycle)
+            x0 = best[1][_OFFSET]
+            base = dict(best[1])
+            _brent(lambda x, base=base: value({**base, _OFFSET: float(x)}), max(lo, x0 - step), min(hi, x0 + step), REFINE_TRIALS, 0.25)
+        if _SLOWING in shared:
+            lo, hi, _lg = space.get(_SLOWING, (*SHARED_PARAMS[_SLOWING], False))
+            x0 = best[1][_SLOWING]
+            line(_SLOWING, max(lo, x0 * (1 - SLOWING_SPAN)), min(hi, x0 * (1 + SLOWING_SPAN)), LINE_TRIALS, LINE_XATOL_NM)
+        for key, (lo, hi, lg) in space.items():
+            if key in (_OFFSET, _SLOWING) or key not in shared:
+                continue
+            x0 = best[1][key]
+            if lg:
+                line(key, max(lo, x0 / EFFECT_FACTOR), min(hi, x0 * EFFECT_FACTOR), EFFECT_TRIALS, 1e-3, log=True)
+            else:
+                w = EFFECT_SPAN * (hi - lo)
+                line(key, max(lo, x0 - w), min(hi, x0 + w), EFFECT_TRIALS, 1e-3 * (hi - lo))
+        if at - best[0] < CYCLE_GAIN:
+            break
+    return best[1], best[2], start, n
+
+
+def polish_folds(fits: list[FitOutcome], cases: Sequence[Any], fold_of: Mapping[int, int], make_fit: Any, predict: Any,
+                 pred: dict[int, dict[str, Any]], per_fold: list[dict[str, Any]], log: Any, space: Mapping[str, Any] | None = None) -> tuple[list[FitOutcome], int]:
+    """Polish each fold's fit (:func:`polish` on ``make_fit(fo)``, the fold's own objective
+    on its training tests) and, where that finds a better point, predict the fold's
+    held-out tests again from it at its alpha_mean (``predict(held, shared, mean)`` returns
+    one metrics dict a test). Updates ``pred`` and ``per_fold`` in place; returns the fold
+    fits and the points evaluated."""
+    fits = list(fits)
+    total = 0
+    for k, fo in enumerate(fits):
+        point, pf, start, n = polish(make_fit(fo), fo.shared, space)
+        total += n
+        if not pf.value < start.value:
+            log(f"  fold {k + 1}: the line searches found no better point ({start.value:.4g})")
+            continue
+        log(f"  fold {k + 1}: {start.value:.4g} -> {pf.value:.4g} (offset {fo.shared.get(_OFFSET, math.nan):+.2f} -> "
+            f"{point.get(_OFFSET, math.nan):+.2f} deg, slowing torque {fo.shared.get(_SLOWING, math.nan):.4f} -> "
+            f"{point.get(_SLOWING, math.nan):.4f} Nm)")
+        fits[k] = dataclasses.replace(fo, shared=point, profile=pf, jackknife_shared=None)
+        held = [c for c in cases if fold_of[c.test] == k]
+        for c, m in zip(held, predict(held, fits[k], point, pf.mean), strict=True):
+            pred[c.test] = {"after": m}
+        per_fold[k] = {**{kk: v for kk, v in per_fold[k].items() if kk not in fo.shared and kk != "jackknife_point"}, **point,
+                       "alpha_mean": pf.mean, "alpha_sd": pf.sd, "polished": {"from": float(start.value), "to": float(pf.value)}}
+    return fits, total
+
+
+def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutcome], pred: dict[int, dict[str, Any]],
+                  per_fold: list[dict[str, Any]], centers: Sequence[float], kappa: float, best_info: dict[str, Any] | None) -> tuple:
+    """The final model's fit and its folds' (of the campaign diagnose's search ``s``) after the line searches of
+    :mod:`capper_tune.identify.polish`, each on its own objective; the folds whose point
+    moved predict their held-out tests again. Returns the fits, the predictions, the
+    per-fold rows, the typical held-out loss and the final model's point record."""
+    from capper_tune.identify.campaign import _with_settings, space_for
+    from capper_tune.identify.campaign_report import _changes, _dmetrics
+    from capper_tune.identify.campaign_run import _full_runs
+
+    def fit_of(fo: FitOutcome, cen: Sequence[float] | None = None) -> CampaignFit:
+        return CampaignFit(fo.cases, s.prior_cv, s.fidelity, centers=list(fo.profile.alpha if cen is None else cen), vert=True,
+                           mean_prior=s.mean_prior)
+
+    def predict(held: Sequence[Any], fo: FitOutcome, point: Mapping[str, float], mean: float) -> list[dict[str, float]]:
+        res = _full_runs(_with_settings(held, fo.settings), [_changes(point, mean) for _ in held], s.fidelity)
+        return [_dmetrics(c, r) for c, r in zip(held, res, strict=True)]
+
+    before = s.heldout(pred)
+    pred = {t: dict(v) for t, v in pred.items()}  # the base model's predictions stay as they were
+    per_fold = [dict(r) for r in per_fold]
+    s.log("line searches along the engagement offset and the slowing torque from the final model's folds' optima (polish.py):")
+    space = space_for(model)
+    fits, n = polish_folds(fits, s.cases, s.fold_of, fit_of, predict, pred, per_fold, s.log, space)
+    s._mend_failed_folds(fits, per_fold, model, {c.test: float(a) for c, a in zip(s.cases, full.profile.alpha, strict=True)}, kappa)
+    point, pf, start, n_full = polish(fit_of(full, centers), full.shared, space)
+    cur_cv = s.heldout(pred)
+    s.log(f"  the model on all the tests: {start.value:.4g} -> {pf.value:.4g}; {n + n_full} points in all; "
+          f"typical held-out loss {before:.4g} -> {cur_cv:.4g}")
+    if pf.value < start.value:
+        was = (best_info or {}).get("search")
+        full = dataclasses.replace(full, shared=point, profile=pf)
+        best_info = {"round": (best_info or {}).get("round"), "search": f"{was + ', then ' if was else ''}the line searches",
+                     "value": float(pf.value), "fit_value": float(start.value)}
+    return full, fits, pred, per_fold, cur_cv, best_info

@@ -1,0 +1,135 @@
+"""The campaign diagnose's line searches from a fit's optimum (``identify/polish.py``), on
+objectives whose minimum is known: a valley along the engagement offset with a narrow,
+moving valley in the slowing torque, as the lab's objective has (module docstring)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from types import SimpleNamespace
+
+import pytest
+from capper_tune.identify import polish as pol
+
+
+class Valley:
+    """value = 1e4 (st - 0.71 - 0.001 off)^2 + 0.5 (off - 4)^2 - 55: the minimum at offset 4
+    deg and slowing torque 0.714 Nm; alpha_mean falls with the offset."""
+
+    def __init__(self) -> None:
+        self.calls: list[dict[str, float]] = []
+
+    def profile(self, p: dict[str, float]) -> SimpleNamespace:
+        self.calls.append(dict(p))
+        off, st = p["engagement_offset_deg"], p["slowing_torque_Nm"]
+        v = 1e4 * (st - 0.71 - 0.001 * off) ** 2 + 0.5 * (off - 4.0) ** 2 - 55.0
+        return SimpleNamespace(value=v, mean=1.0 + 0.03 * off, sd=0.05, alpha=[1.0])
+
+
+def test_line_searches_walk_the_offset_valley_and_its_slowing_torque() -> None:
+    """From offset 13 deg and 0.706 Nm (value -7.7, the lab's stuck point in form), the
+    grid finds the offset's basin, Brent its bottom, then the slowing torque's line the
+    narrow valley: within 0.3 deg and 4 mNm of the minimum, every other parameter held."""
+    cf = Valley()
+    start = {"slowing_torque_Nm": 0.706, "engagement_offset_deg": 13.0, "axial_load.preload_N": 40.0}
+    point, pf, at_start, n = pol.polish(cf, start)  # type: ignore[arg-type]
+    assert at_start.value == pytest.approx(1e4 * (0.706 - 0.723) ** 2 + 0.5 * 81 - 55)
+    assert point["engagement_offset_deg"] == pytest.approx(4.0, abs=0.3)
+    assert point["slowing_torque_Nm"] == pytest.approx(0.714, abs=0.004)
+    assert point["axial_load.preload_N"] == 40.0
+    assert pf.value < -54.9 and pf.value == cf.profile(point).value
+    assert n == len(cf.calls) - 2  # the start and the check above are not counted
+    per_offset = pol.GRID_SLOWING_TRIALS + 2  # Brent may evaluate once more than its maxiter
+    assert n <= pol.OFFSET_GRID * per_offset + pol.MAX_CYCLES * (pol.REFINE_TRIALS + 8 + 2)
+    assert start["engagement_offset_deg"] == 13.0  # not changed in place
+
+
+def test_effect_parameters_take_their_lines_and_the_cycle_repeats() -> None:
+    """A preload (linear, range 0-300 N) whose best value, 52 N, moves the offset's
+    optimum (off* = 4 + 0.1 (F0 - 40)): the first cycle's offset line is off by 1.2 deg
+    after the preload's line, so a second cycle runs, and both end within tolerance; a
+    log parameter (stiffness) walks within its factor."""
+
+    class Coupled(Valley):
+        def profile(self, p: dict[str, float]) -> SimpleNamespace:
+            base = super().profile(p)
+            f0, k = p["axial_load.preload_N"], p["axial_load.stiffness_N_per_m"]
+            off_star = 4.0 + 0.1 * (f0 - 40.0)
+            v = base.value - 0.5 * (p["engagement_offset_deg"] - 4.0) ** 2 + 0.5 * (p["engagement_offset_deg"] - off_star) ** 2
+            return SimpleNamespace(value=v + 0.02 * (f0 - 52.0) ** 2 + 30.0 * (math.log(k / 3.0e4)) ** 2, mean=base.mean, sd=0.05, alpha=[1.0])
+
+    space = {"slowing_torque_Nm": (0.2, 1.6, False), "engagement_offset_deg": (-30.0, 30.0, False),
+             "axial_load.stiffness_N_per_m": (5e3, 5e5, True), "axial_load.preload_N": (0.0, 300.0, False)}
+    start = {"slowing_torque_Nm": 0.706, "engagement_offset_deg": 13.0, "axial_load.stiffness_N_per_m": 4.0e4, "axial_load.preload_N": 40.0}
+    point, pf, _s, _n = pol.polish(Coupled(), start, space)  # type: ignore[arg-type]
+    assert point["axial_load.preload_N"] == pytest.approx(52.0, abs=1.0)
+    assert point["engagement_offset_deg"] == pytest.approx(4.0 + 0.1 * (point["axial_load.preload_N"] - 40.0), abs=0.4)
+    assert point["axial_load.stiffness_N_per_m"] == pytest.approx(3.0e4, rel=0.02)
+    assert pf.value < -54.5
+
+
+def test_the_grid_follows_the_slowing_torques_moving_valley() -> None:
+    """The lab's fold 1 in form: the slowing torque's narrow valley moves by 4 mNm a degree
+    of offset, so with the slowing torque held at the start's 0.68 Nm every grid offset far
+    from the start's 17 deg scores worse than it. The slowing torque's line at each grid
+    offset finds the basin anyway (the grid point at 0 deg). The lines that follow hold one
+    parameter each, so along this diagonal valley they end short of its bottom at 4 deg:
+    within one third of a grid step, and within 5 of the minimum's value."""
+
+    class Moving(Valley):
+        def profile(self, p: dict[str, float]) -> SimpleNamespace:
+            off, st = p["engagement_offset_deg"], p["slowing_torque_Nm"]
+            v = 1e5 * (st - 0.68 - 0.004 * (off - 17.0)) ** 2 + 0.5 * (off - 4.0) ** 2 - 55.0
+            return SimpleNamespace(value=v, mean=1.0, sd=0.05, alpha=[1.0])
+
+    cf = Moving()
+    start = {"slowing_torque_Nm": 0.68, "engagement_offset_deg": 17.0}
+    assert min(cf.profile({**start, "engagement_offset_deg": x}).value for x in (-30, -20, -10, 0, 10, 20, 30)) > cf.profile(start).value
+    point, pf, _s, _n = pol.polish(cf, start)  # type: ignore[arg-type]
+    assert point["engagement_offset_deg"] == pytest.approx(4.0, abs=10.0 / 3.0)
+    assert point["slowing_torque_Nm"] == pytest.approx(0.68 + 0.004 * (point["engagement_offset_deg"] - 17.0), abs=0.002)
+    assert pf.value < -50.0
+
+
+def test_a_point_at_the_minimum_stays() -> None:
+    cf = Valley()
+    start = {"slowing_torque_Nm": 0.714, "engagement_offset_deg": 4.0}
+    point, pf, at_start, _n = pol.polish(cf, start)  # type: ignore[arg-type]
+    assert point == start and pf is at_start
+
+
+def test_only_folds_with_a_better_point_predict_again() -> None:
+    """Fold 1 starts off the minimum and moves: its held-out test is predicted again from
+    the new point at its alpha_mean, its row records the move and loses the jackknife's
+    borrowed point; fold 2 starts at the minimum and keeps its prediction and row."""
+
+    @dataclasses.dataclass
+    class Fo:  # the fields of FitOutcome that polish_folds reads and replaces
+        shared: dict
+        profile: SimpleNamespace
+        jackknife_shared: dict | None = None
+
+    fits = [Fo({"slowing_torque_Nm": 0.706, "engagement_offset_deg": 13.0}, SimpleNamespace(value=0.0), {"x": 1.0}),
+            Fo({"slowing_torque_Nm": 0.714, "engagement_offset_deg": 4.0}, SimpleNamespace(value=-55.0))]
+    cases = [SimpleNamespace(test=1), SimpleNamespace(test=2)]
+    fold_of = {1: 0, 2: 1}
+    pred = {1: {"after": {"m": 1.0}}, 2: {"after": {"m": 2.0}}}
+    rows = [{"fold": 1, "held_out": [1], **fits[0].shared, "alpha_mean": 1.4, "alpha_sd": 0.1, "settings": {"a": 1.0},
+             "jackknife_point": {"fold": 2}},
+            {"fold": 2, "held_out": [2], **fits[1].shared, "alpha_mean": 1.1, "alpha_sd": 0.1}]
+    row2 = rows[1]
+    calls = []
+
+    def predict(held, fo, point, mean):  # type: ignore[no-untyped-def]
+        calls.append(([c.test for c in held], dict(point), mean))
+        return [{"m": -1.0}]
+
+    new, n = pol.polish_folds(fits, cases, fold_of, lambda fo: Valley(), predict, pred, rows, lambda *_: None)  # type: ignore[arg-type]
+    assert n > 0 and len(calls) == 1
+    (held, point, mean), = calls
+    assert held == [1] and point == new[0].shared and mean == pytest.approx(1.0 + 0.03 * point["engagement_offset_deg"])
+    assert pred == {1: {"after": {"m": -1.0}}, 2: {"after": {"m": 2.0}}}
+    assert new[0].jackknife_shared is None and new[1] is fits[1]
+    assert rows[0]["polished"]["to"] < rows[0]["polished"]["from"] and "jackknife_point" not in rows[0]
+    assert rows[0]["settings"] == {"a": 1.0} and rows[0]["engagement_offset_deg"] == point["engagement_offset_deg"]
+    assert rows[1] is row2
