@@ -357,10 +357,8 @@ class _Search:
                               space=space, warm=warm, centers=[alpha_of[c.test] for c in train], explore=4 if warm else FOLD_EXPLORE,
                               kind="diagnose-tests", vert=True, mean_prior=self.mean_prior,
                               last=_off_point(prev[k].shared, space) if prev is not None else ())
-            held_s = _with_settings(held, fo.settings)
-            res = _full_runs(held_s, [_changes(fo.shared, fo.profile.mean) for _ in held_s], self.fidelity)
-            for c, r in zip(held, res, strict=True):
-                pred[c.test] = {"after": _dmetrics(c, r)}
+            for c, m in zip(held, self.predict(held, fo.settings, fo.shared, fo.profile.mean), strict=True):
+                pred[c.test] = {"after": m}
             per_fold.append({"fold": k + 1, "held_out": [c.test for c in held], **fo.shared, "alpha_mean": fo.profile.mean,
                              "alpha_sd": fo.profile.sd, "settings": dict(fo.settings)})
             fits.append(fo)
@@ -400,10 +398,8 @@ class _Search:
             moved.append(f"fold {k + 1} {v_own.value:.4g} -> {v_new.value:.4g}")
             fits[k] = dataclasses.replace(own, shared=point, profile=v_new, jackknife_shared=None)
             held = [c for c in self.cases if self.fold_of[c.test] == k]
-            held_s = _with_settings(held, own.settings)
-            res = _full_runs(held_s, [_changes(point, v_new.mean) for _ in held_s], self.fidelity)
-            for c, r in zip(held, res, strict=True):
-                pred[c.test] = {"after": _dmetrics(c, r)}
+            for c, m in zip(held, self.predict(held, own.settings, point, v_new.mean), strict=True):
+                pred[c.test] = {"after": m}
             per_fold[k] = {"fold": k + 1, "held_out": [c.test for c in held], **point, "alpha_mean": v_new.mean, "alpha_sd": v_new.sd,
                            "best_point_of": "+".join(group), "settings": dict(own.settings)}
         h = self.heldout(pred)
@@ -472,6 +468,13 @@ class _Search:
         for t, v in iv.items():
             pred[t]["interval90"] = v
         return jk, predictive.fold_summary(draws, sds)
+
+    def predict(self, held: Sequence[Case], settings: Mapping[str, float], point: Mapping[str, float], mean: float
+                ) -> list[dict[str, float]]:
+        """The metrics of each held-out test (:func:`_dmetrics`) predicted from ``point`` at
+        alpha = ``mean``, with a fold's drive ``settings``."""
+        res = _full_runs(_with_settings(held, settings), [_changes(point, mean) for _ in held], self.fidelity)
+        return [_dmetrics(c, r) for c, r in zip(held, res, strict=True)]
 
     def heldout(self, pred: Mapping[int, Mapping[str, Any]]) -> float:
         return _typical([pred[c.test]["after"] for c in self.cases])

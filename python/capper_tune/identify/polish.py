@@ -194,17 +194,14 @@ def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutco
     :mod:`capper_tune.identify.polish`, each on its own objective; the folds whose point
     moved predict their held-out tests again. Returns the fits, the predictions, the
     per-fold rows, the typical held-out loss and the final model's point record."""
-    from capper_tune.identify.campaign import _with_settings, space_for
-    from capper_tune.identify.campaign_report import _changes, _dmetrics
-    from capper_tune.identify.campaign_run import _full_runs
+    from capper_tune.identify.campaign import space_for
 
     def fit_of(fo: FitOutcome, cen: Sequence[float] | None = None) -> CampaignFit:
         return CampaignFit(fo.cases, s.prior_cv, s.fidelity, centers=list(fo.profile.alpha if cen is None else cen), vert=True,
                            mean_prior=s.mean_prior)
 
     def predict(held: Sequence[Any], fo: FitOutcome, point: Mapping[str, float], mean: float) -> list[dict[str, float]]:
-        res = _full_runs(_with_settings(held, fo.settings), [_changes(point, mean) for _ in held], s.fidelity)
-        return [_dmetrics(c, r) for c, r in zip(held, res, strict=True)]
+        return s.predict(held, fo.settings, point, mean)
 
     before = s.heldout(pred)
     pred = {t: dict(v) for t, v in pred.items()}  # the base model's predictions stay as they were
