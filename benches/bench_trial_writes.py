@@ -25,8 +25,8 @@ import capper_tune as ct
 import optuna
 from capper_tune.studies import make_storage
 from capper_tune.sweep import load_spec, run_sweep
-from capper_tune.sweep._fast_rows import _store_trials
 from capper_tune.sweep.twin import make_twin
+from capper_tune.trial_rows import store_trials as _store_trials
 
 
 def sweep_trials(n: int, tmp: Path) -> tuple[list[optuna.trial.FrozenTrial], list[optuna.study.StudyDirection]]:

@@ -426,3 +426,70 @@ def test_profile_local_reaches_the_tester_basin_only_with_its_grid(deep: float) 
     both = _Bimodal(cases, 0.03, centers=[2.35] * 4, mean_prior=(1.0, 0.5)).profile_local({})  # type: ignore[arg-type]
     assert np.allclose(both.alpha, deep, atol=0.01)
     assert both.value < alone.value
+
+
+# --------------------------------------------------------------------------------------
+# a search's trials reach the storage whole, in one write
+# --------------------------------------------------------------------------------------
+
+
+def test_a_new_search_reaches_the_storage_whole_in_one_write(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A new campaign search runs in an in-memory study, and its trials go to the storage in
+    one write at its end (``trial_rows.store_trials``):
+
+    - the stored study holds exactly the trials the search made (numbers, parameters,
+      values and user attributes), and a second call evaluates nothing again;
+    - interrupted in the middle, the storage holds no trial of it, and the search run
+      again whole gives the uninterrupted search's optimum (its trials do not depend on
+      the trials a lost run made);
+    - a search found part-done in the storage (an older run's) goes on there."""
+    import optuna
+
+    lab = load_lab()
+    cases, _, prior_cv = camp_run.campaign_cases(lab, [2, 6, 12, 16], progress=False, log=lambda *_: None, need=3, what="the test")
+    st = f"sqlite:///{tmp_path / 's.db'}"
+    kw = dict(trials=5, prior_cv=prior_cv, storage=st, progress=False, vert=True)
+    written: list[list[optuna.trial.FrozenTrial]] = []
+    orig_store = camp.store_trials
+
+    def spy_store(study, trials):  # type: ignore[no-untyped-def]
+        written.append(list(trials))
+        return orig_store(study, trials)
+
+    monkeypatch.setattr(camp, "store_trials", spy_store)
+    a = camp.fit_campaign(lab, cases, study_name="a", **kw)
+    assert len(written) == 1 and len(written[0]) == 5
+    stored = optuna.load_study(study_name="a", storage=st).get_trials(deepcopy=False)
+    assert [t.number for t in stored] == list(range(5))
+    for s, w in zip(stored, written[0], strict=True):
+        assert (s.params, s.value, s.user_attrs, s.state) == (w.params, w.value, w.user_attrs, w.state)
+        assert {"alpha_mean", "alpha_sd", "runs", "worker_pid"} <= set(s.user_attrs)
+    assert a.shared == {k: v for k, v in min(stored, key=lambda t: t.value).params.items()}
+
+    calls = {"n": 0}
+    orig_profile = camp.CampaignFit.profile
+
+    def counting(self, shared):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls.get("stop") and calls["n"] == calls["stop"]:
+            raise KeyboardInterrupt
+        return orig_profile(self, shared)
+
+    monkeypatch.setattr(camp.CampaignFit, "profile", counting)
+    again = camp.fit_campaign(lab, cases, study_name="a", **kw)
+    assert calls["n"] == 1 and again.shared == a.shared and len(written) == 1  # the best point's profile alone
+
+    calls.update(n=0, stop=3)
+    with pytest.raises(KeyboardInterrupt):
+        camp.fit_campaign(lab, cases, study_name="b", **kw)
+    assert optuna.load_study(study_name="b", storage=st).get_trials(deepcopy=False) == []
+    calls.update(n=0, stop=0)
+    b = camp.fit_campaign(lab, cases, study_name="b", **kw)
+    assert b.shared == a.shared and [t.value for t in b.study.get_trials()] == [t.value for t in stored]
+
+    # part-done in the storage: the search goes on there, trial by trial
+    c_study = optuna.create_study(study_name="c", storage=st)
+    c_study.add_trial(stored[0])
+    n_written = len(written)
+    c = camp.fit_campaign(lab, cases, study_name="c", **kw)
+    assert len(written) == n_written and len(c.study.get_trials()) == 5

@@ -115,6 +115,30 @@ def test_switching_lanes_are_bit_identical(run6: dict) -> None:
     assert auto == one
 
 
+def test_batch_of_contact_groups_is_the_scalar_path(run6: dict) -> None:
+    """A campaign fit's batch: each test at several alphas (consecutive runs sharing their
+    steps up to contact fork once, ``simulate_groups_lanes``), with the lab's axial load
+    and top-load friction, the speed-sensor disturbance on one test, an engagement angle,
+    the early end, a lone run between the groups and a group of nine (more than one lane
+    chunk): outputs and summaries bit for bit those of the scalar path, whatever the
+    threads."""
+    lab = ct.load_lab()
+    eff = {"top_load_k": 3.9e4, "top_load_preload": 45.0, "top_load_mu_r": 2.0e-3, "theta_eng": 0.05,
+           "end_after_stop_s": EARLY}
+    bases = [ct.config_for_test(lab, t).to_core("averaged") for t in (2, 12, 6)]
+    bases[1] = _with(bases[1], speed_dist_amp=1.0, speed_dist_per_rev=2.0)
+    bases[2] = _with(bases[2], T_slow=0.55)  # tests 2 and 6 share their recipe
+    runs = []
+    for b, n in zip(bases, (7, 9, 5), strict=True):
+        runs += [_with(b, **eff, alpha=0.9 + 0.07 * i) for i in range(n)]
+        runs.append(_with(run6, alpha=1.3 + 0.1 * len(runs)))  # a group of one between the groups
+    one = [_key(r) for r in _core.simulate_batch(runs, "averaged", 1, True, 1)]
+    assert len({k[0] for k in one}) == len(runs), "every run differs"
+    for threads in (1, 2):
+        auto = [_key(r) for r in _core.simulate_batch(runs, "averaged", threads, True, None)]
+        assert auto == one, f"lanes=None, threads={threads}"
+
+
 def test_overrides_in_lanes_are_the_scalar_path(run6: dict) -> None:
     names = ["alpha", "theta_eng", "T_slow", "end_after_stop_s"]
     rows = []

@@ -24,7 +24,7 @@ from capper_tune.cli import build_parser, main
 from capper_tune.errors import InputError
 from capper_tune.identify.fit import run_fit
 from capper_tune.sweep import runs as sweep_runs
-from capper_tune.sweep._fast_rows import _store_trials
+from capper_tune.trial_rows import store_trials as _store_trials
 
 SMALL_SPEC = """
 name = "small"

@@ -48,10 +48,13 @@ fn inputs_results<T>(
     r.unwrap_or_else(|e| inputs.iter().map(|_| Err(e.clone())).collect())
 }
 
-/// [`simulate_batch`] with the lane count chosen ([`check_lanes`]): runs that share a
-/// lane key (fidelity, resistant-torque path, step, output interval) go in lockstep
-/// chunks of [`LANES`], the others one at a time. Results are bit-identical to
-/// `lanes = Some(1)` (but `wall_time_s`, a chunk's time loop divided among its runs).
+/// [`simulate_batch`] with the lane count chosen ([`check_lanes`]): consecutive runs
+/// that share their steps up to contact (one test at several alphas: a campaign fit's
+/// profile) take those steps once and continue from the fork ([`simulate_groups_lanes`]);
+/// the other runs that share a lane key (fidelity, resistant-torque path, step, output
+/// interval) go in lockstep chunks of [`LANES`], the rest one at a time. Results are
+/// bit-identical to `lanes = Some(1)` (but `wall_time_s`: a chunk's time loop divided
+/// among its runs, and a group's shared steps in each of its runs).
 pub fn simulate_batch_lanes(
     inputs: &[RunInputs],
     fidelity: Fidelity,
@@ -59,8 +62,6 @@ pub fn simulate_batch_lanes(
     lanes: Option<usize>,
 ) -> CoreResult<Vec<CoreResult<SimOutput>>> {
     let lanes = check_lanes(lanes)?;
-    let refs: Vec<&RunInputs> = inputs.iter().collect();
-    let chunks = lane_chunks(&refs, lanes);
     let work = || {
         if lanes == 1 {
             return inputs
@@ -68,23 +69,7 @@ pub fn simulate_batch_lanes(
                 .map(|inp| simulate(inp, fidelity))
                 .collect::<Vec<_>>();
         }
-        let done: Vec<(Vec<usize>, Vec<CoreResult<SimOutput>>)> = chunks
-            .par_iter()
-            .map(|c| {
-                let chunk: Vec<&RunInputs> = c.iter().map(|&i| refs[i]).collect();
-                (c.clone(), simulate_lanes(&chunk, fidelity, false))
-            })
-            .collect();
-        let mut out: Vec<Option<CoreResult<SimOutput>>> = inputs.iter().map(|_| None).collect();
-        for (idx, rs) in done {
-            for (i, r) in idx.into_iter().zip(rs) {
-                out[i] = Some(r);
-            }
-        }
-        out.into_iter()
-            .zip(inputs)
-            .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity)))
-            .collect()
+        grouped_lanes(inputs, fidelity, lanes, |r| r)
     };
     match rayon::ThreadPoolBuilder::new()
         .num_threads(threads.unwrap_or(0))
@@ -93,6 +78,70 @@ pub fn simulate_batch_lanes(
         Ok(pool) => Ok(pool.install(work)),
         Err(_) => Ok(inputs.iter().map(|inp| simulate(inp, fidelity)).collect()),
     }
+}
+
+/// The lanes path of a batch, each result mapped by `keep` as soon as its item is done
+/// (a summary only: its table goes back to the pool for the next items): the contact
+/// groups of consecutive inputs ([`contact_groups`]) of two runs or more fork once and
+/// continue in lockstep, their steps up to contact taken in lockstep too, up to `lanes`
+/// groups at a time ([`simulate_groups_lanes`]); groups of one run go in lockstep chunks
+/// with each other ([`lane_chunks`]).
+fn grouped_lanes<T: Send>(
+    inputs: &[RunInputs],
+    fidelity: Fidelity,
+    lanes: usize,
+    keep: impl Fn(CoreResult<SimOutput>) -> CoreResult<T> + Sync,
+) -> Vec<CoreResult<T>> {
+    enum Item {
+        Groups(Vec<std::ops::Range<usize>>),
+        Chunk(Vec<usize>),
+    }
+    let mut items: Vec<Item> = Vec::new();
+    let mut singles: Vec<usize> = Vec::new();
+    let mut set: Vec<std::ops::Range<usize>> = Vec::new();
+    for g in contact_groups(inputs) {
+        if g.len() == 1 {
+            singles.push(g.start);
+        } else {
+            set.push(g);
+            if set.len() == lanes {
+                items.push(Item::Groups(std::mem::take(&mut set)));
+            }
+        }
+    }
+    if !set.is_empty() {
+        items.push(Item::Groups(set));
+    }
+    let single_refs: Vec<&RunInputs> = singles.iter().map(|&i| &inputs[i]).collect();
+    for c in lane_chunks(&single_refs, lanes) {
+        items.push(Item::Chunk(c.into_iter().map(|j| singles[j]).collect()));
+    }
+    let done: Vec<(Vec<usize>, Vec<CoreResult<T>>)> = items
+        .into_par_iter()
+        .map(|item| match item {
+            Item::Groups(gs) => {
+                let slices: Vec<&[RunInputs]> = gs.iter().map(|g| &inputs[g.clone()]).collect();
+                let rs = simulate_groups_lanes(&slices, fidelity, false);
+                let idx: Vec<usize> = gs.into_iter().flatten().collect();
+                (idx, rs.into_iter().flatten().map(&keep).collect())
+            }
+            Item::Chunk(idx) => {
+                let chunk: Vec<&RunInputs> = idx.iter().map(|&i| &inputs[i]).collect();
+                let rs = simulate_lanes(&chunk, fidelity, false);
+                (idx, rs.into_iter().map(&keep).collect())
+            }
+        })
+        .collect();
+    let mut out: Vec<Option<CoreResult<T>>> = inputs.iter().map(|_| None).collect();
+    for (idx, rs) in done {
+        for (i, r) in idx.into_iter().zip(rs) {
+            out[i] = Some(r);
+        }
+    }
+    out.into_iter()
+        .zip(inputs)
+        .map(|(o, inp)| o.unwrap_or_else(|| keep(simulate(inp, fidelity))))
+        .collect()
 }
 
 /// A run's summary; its table goes back to the pool for the next runs.
@@ -160,76 +209,15 @@ pub fn simulate_overrides_lanes(
         inputs.push(inp);
     }
     // Runs that share their steps up to contact (a recipe's draws) run them once.
-    let groups = contact_groups(&inputs);
     let work = || {
         if lanes == 1 {
-            return groups
+            return contact_groups(&inputs)
                 .par_iter()
                 .flat_map_iter(|g| simulate_group(&inputs[g.clone()], fidelity))
                 .map(|r| r.map(summary_of))
                 .collect::<Vec<_>>();
         }
-        // Groups of one run (different recipes) go in lockstep with each other; larger
-        // groups fork once and continue in lockstep, their steps up to contact taken
-        // in lockstep too, up to `lanes` groups at a time (`simulate_groups_lanes`).
-        enum Item {
-            Groups(Vec<std::ops::Range<usize>>),
-            Chunk(Vec<usize>),
-        }
-        let mut items: Vec<Item> = Vec::new();
-        let mut singles: Vec<usize> = Vec::new();
-        let mut set: Vec<std::ops::Range<usize>> = Vec::new();
-        for g in &groups {
-            if g.len() == 1 {
-                singles.push(g.start);
-            } else {
-                set.push(g.clone());
-                if set.len() == lanes {
-                    items.push(Item::Groups(std::mem::take(&mut set)));
-                }
-            }
-        }
-        if !set.is_empty() {
-            items.push(Item::Groups(set));
-        }
-        let single_refs: Vec<&RunInputs> = singles.iter().map(|&i| &inputs[i]).collect();
-        for c in lane_chunks(&single_refs, lanes) {
-            items.push(Item::Chunk(c.into_iter().map(|j| singles[j]).collect()));
-        }
-        // Each item's tables go back to the pool as soon as it is done (the next items
-        // fill them again).
-        let done: Vec<(Vec<usize>, Vec<CoreResult<Summary>>)> = items
-            .into_par_iter()
-            .map(|item| match item {
-                Item::Groups(gs) => {
-                    let slices: Vec<&[RunInputs]> = gs.iter().map(|g| &inputs[g.clone()]).collect();
-                    let rs = simulate_groups_lanes(&slices, fidelity, false);
-                    let idx: Vec<usize> = gs.into_iter().flatten().collect();
-                    (
-                        idx,
-                        rs.into_iter()
-                            .flatten()
-                            .map(|r| r.map(summary_of))
-                            .collect(),
-                    )
-                }
-                Item::Chunk(idx) => {
-                    let chunk: Vec<&RunInputs> = idx.iter().map(|&i| &inputs[i]).collect();
-                    let rs = simulate_lanes(&chunk, fidelity, false);
-                    (idx, rs.into_iter().map(|r| r.map(summary_of)).collect())
-                }
-            })
-            .collect();
-        let mut out: Vec<Option<CoreResult<Summary>>> = inputs.iter().map(|_| None).collect();
-        for (idx, rs) in done {
-            for (i, r) in idx.into_iter().zip(rs) {
-                out[i] = Some(r);
-            }
-        }
-        out.into_iter()
-            .zip(&inputs)
-            .map(|(o, inp)| o.unwrap_or_else(|| simulate(inp, fidelity).map(summary_of)))
-            .collect()
+        grouped_lanes(&inputs, fidelity, lanes, |r| r.map(summary_of))
     };
     Ok(
         match rayon::ThreadPoolBuilder::new()

@@ -96,6 +96,7 @@ from capper_tune.io.campaign import Lab
 from capper_tune.paths import check_study_name
 from capper_tune.progress import progress_bar
 from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
+from capper_tune.trial_rows import store_trials
 from capper_tune.twin.sim import simulate_batch
 
 __all__ = [
@@ -437,10 +438,17 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     cs = _with_settings(cases, settings)
     dims = _dims(space if space is not None else SHARED_PARAMS)
     cf = CampaignFit(cs, prior_cv, fidelity, centers=centers, vert=vert, mean_prior=mean_prior)
-    study = open_study(storage, check_study_name(study_name), _sobol(seed))
-    study.set_user_attr("kind", kind)
-    study.set_user_attr("tests", [c.test for c in cases])
-    study.set_user_attr("measured_settings", settings)
+    stored = open_study(storage, check_study_name(study_name), _sobol(seed))
+    stored.set_user_attr("kind", kind)
+    stored.set_user_attr("tests", [c.test for c in cases])
+    stored.set_user_attr("measured_settings", settings)
+    # A new search runs in memory and its trials go to the storage in one write at its end
+    # (:func:`capper_tune.trial_rows.store_trials`): through the storage, each trial's
+    # dozen round trips took a third of a lab diagnose's Python time (session 20,
+    # py-spy). A search found in the storage part-done (an older run's) goes on there.
+    fresh = count_trials(stored, states=tuple(optuna.trial.TrialState)) == 0
+    study = optuna.create_study(storage=optuna.storages.InMemoryStorage(), study_name=stored.study_name, sampler=_sobol(seed),
+                                direction="minimize") if fresh else stored
     if count_trials(study) == 0:
         for w in warm:
             study.enqueue_trial({k: float(np.clip(w[k], lo, hi)) for k, lo, hi, _ in dims if k in w}, skip_if_exists=False)
@@ -475,6 +483,11 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
         if not any(t.params == q for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))):
             study.enqueue_trial(q, skip_if_exists=False)
             study.optimize(objective, n_trials=1)
+    if fresh:
+        store_trials(stored, study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
+        if study.user_attrs.get("line_done"):
+            stored.set_user_attr("line_done", True)
+        study = stored
     best = study.best_trial
     shared = {k: float(best.params[k]) for k, *_ in dims}
     prof = cf.profile(shared)  # the best point's alphas (the bracket centred on them)

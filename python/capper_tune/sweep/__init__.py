@@ -48,7 +48,7 @@ Objectives (per recipe, over its draws; a run that errors or never stops is a fa
 - ``peak_rot_torque_Nm``, ``peak_vert_torque_Nm``: the largest peak over the draws.
 
 Modules: :mod:`.spec` -> :mod:`.twin` -> :mod:`.runs` (run matrices) -> :mod:`.runners`
-(local cores, Dask) -> :mod:`.stats` -> :mod:`.trials` (and :mod:`._fast_rows`) ->
+(local cores, Dask) -> :mod:`.stats` -> :mod:`.trials` (and :mod:`capper_tune.trial_rows`) ->
 :mod:`.run` (batches, checkpoints, study) -> :mod:`.report`, :mod:`.plots` ->
 :mod:`.command`.
 """

@@ -1,5 +1,5 @@
 """A recipe as an optuna trial: its parameters, objective values, constraint and user
-attributes, written through optuna's public ``add_trials`` (or :mod:`._fast_rows`).
+attributes, written through optuna's public ``add_trials`` (or :mod:`capper_tune.trial_rows`).
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ import numpy as np
 import optuna
 import pandas as pd
 
-from capper_tune.sweep._fast_rows import _store_trials
 from capper_tune.sweep.runs import STAT_OUTCOMES
 from capper_tune.sweep.spec import RECIPE_COLUMNS, SweepSpec
 from capper_tune.sweep.stats import recipe_stats
+from capper_tune.trial_rows import store_trials as _store_trials
 
 
 def _num_attr(x: Any) -> Any:

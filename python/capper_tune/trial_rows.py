@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import optuna
 
 
-def _store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial]) -> list[int] | None:
+def store_trials(study: optuna.Study, trials: Sequence[optuna.trial.FrozenTrial]) -> list[int] | None:
     """``study.add_trials(trials)`` for finished trials, in one transaction on an RDB
     storage.
 
