@@ -22,6 +22,14 @@ Measured side by side in one run, each as the median of ``--reps`` repetitions:
    the lab (:data:`LAB_EFFECTS`: the axial load and its friction, the general path, which
    is what every diagnose trial runs; no target of its own), and the same with the
    thread's speed weakening (:data:`WEAK_EFFECTS`, opt-in in diagnose; no target).
+   The variants differ in alpha and, by one part in 1e9 a run, in the no-load torque
+   (:func:`_distinct`), so that no two share their steps up to contact: these figures
+   are the lanes alone, as before session 20;
+6. contact groups (session 20): ``--batch`` averaged runs with the lab's effects as a
+   campaign profile makes them, 8 configs (distinct before contact) at 8 alphas each, so
+   each config's steps up to contact run once and its alphas go on from the fork in
+   lockstep; against the same runs made distinct (:func:`_distinct`), both ``lanes=None``
+   on one thread, alternated (no target of its own).
    Each as wall-clock and as process CPU time (on a shared machine the CPU time is the
    steadier of the two).
 
@@ -85,14 +93,23 @@ def _timed_lanes(runs: list, fid: str, lanes: int | None, reps: int) -> tuple[fl
     return statistics.median(walls), statistics.median(cpus), out
 
 
+def _distinct(run: dict, i: int) -> dict:
+    """``run`` with its no-load torque changed by i parts in 1e9: it acts from the rotation
+    start, so runs made distinct this way share no steps up to contact (the core forks
+    runs that do, ``contact_groups``), at the same cost per run."""
+    p = run["params"]
+    return {**run, "params": {**p, "rot_T_noload": p["rot_T_noload"] * (1.0 + 1e-9 * i)}}
+
+
 def bench_lanes(cfg: Any, n_batch: int, n_sw: int, reps: int, sw_reps: int) -> dict[str, float]:
-    """Figure 5: the lanes ratio, lanes=None against lanes=1, one thread."""
+    """Figures 5 and 6: the lanes ratio, lanes=None against lanes=1, one thread; and the
+    contact groups' ratio."""
     fig: dict[str, float] = {}
     cases = (("averaged", "averaged", n_batch, reps, cfg), ("switching", "switching", n_sw, sw_reps, cfg),
              ("effects", "averaged", n_batch, reps, cfg.replace(effects=LAB_EFFECTS)),
              ("weakening", "averaged", n_batch, reps, cfg.replace(effects=WEAK_EFFECTS)))
     for tag, fid, n, r, c in cases:
-        runs = [c.replace(alpha=0.8 + 0.4 * i / n).to_core(fid) for i in range(n)]
+        runs = [_distinct(c.replace(alpha=0.8 + 0.4 * i / n).to_core(fid), i) for i in range(n)]
         w1, c1, o1 = _timed_lanes(runs, fid, 1, r)
         wn, cn, on = _timed_lanes(runs, fid, None, r)
         same = all(
@@ -108,6 +125,22 @@ def bench_lanes(cfg: Any, n_batch: int, n_sw: int, reps: int, sw_reps: int) -> d
         fig[f"lanes_{tag}_lanes_cpu_ms"] = 1e3 * cn
         fig[f"lanes_{tag}_ratio_cpu"] = c1 / cn
         fig[f"lanes_{tag}_summaries_identical"] = float(same)
+    # 6. contact groups: 8 configs at n/8 alphas each (consecutive), against the same runs
+    # made distinct before contact; alternated, lanes=None, one thread
+    c = cfg.replace(effects=LAB_EFFECTS)
+    alphas = [c.replace(alpha=0.8 + 0.4 * (i % 8) / 8).to_core("averaged") for i in range(n_batch)]
+    grouped = [_distinct(r, i // 8) for i, r in enumerate(alphas)]
+    distinct = [_distinct(r, i) for i, r in enumerate(alphas)]
+    tg, td = [], []
+    for _ in range(reps):
+        for runs, acc in ((grouped, tg), (distinct, td)):
+            t0 = time.perf_counter()
+            _core.simulate_batch(runs, "averaged", 1, False, None)
+            acc.append(time.perf_counter() - t0)
+    fig["groups_n"] = float(n_batch)
+    fig["groups_grouped_ms"] = 1e3 * statistics.median(tg)
+    fig["groups_distinct_ms"] = 1e3 * statistics.median(td)
+    fig["groups_ratio_wall"] = statistics.median(td) / statistics.median(tg)
     return fig
 
 
@@ -180,14 +213,14 @@ def bench(reps: int, n_batch: int, window_ms: float) -> dict[str, float]:
     fig["reference_over_core_python"] = ref_wall / core_py
     fig["reference_over_core_core"] = ref_wall / statistics.median(core_walls)
 
-    # 4. batch scaling
-    cfgs = [cfg.replace(alpha=0.8 + 0.4 * i / n_batch) for i in range(n_batch)]
+    # 4. batch scaling (runs distinct before contact, as in figure 5)
+    runs4 = [_distinct(cfg.replace(alpha=0.8 + 0.4 * i / n_batch).to_core("averaged"), i) for i in range(n_batch)]
     for threads in (1, 2):
         core_sums: list[float] = []
 
         def batch(threads: int = threads, sums: list[float] = core_sums) -> Any:
-            rs = ct.simulate_batch(cfgs, "averaged", threads=threads, outputs=True)
-            sums.append(sum(x.summary["wall_time_s"] for x in rs))
+            rs = _core.simulate_batch(runs4, "averaged", threads, True, None)
+            sums.append(sum(x["summary"]["wall_time_s"] for x in rs))
             return rs
 
         w, _ = _median_timed(batch, reps)
@@ -238,6 +271,11 @@ def _table(fig: dict[str, float], n_batch: int) -> str:
             (f"lanes ratio, {tag} (cpu)", f"{fig[f'lanes_{tag}_ratio_cpu']:.2f}x", f">= {target:g}x" if target else "",
              ok(fig[f"lanes_{tag}_ratio_cpu"] >= target) if target else ""),
         ]  # fmt: skip
+    rows += [
+        (f"contact groups, {int(fig['groups_n'])} runs as 8 configs x 8 alphas, lanes=None", f"{fig['groups_grouped_ms']:.1f} ms", "", ""),
+        ("  the same runs distinct before contact", f"{fig['groups_distinct_ms']:.1f} ms", "", ""),
+        ("contact groups ratio, distinct / grouped (wall)", f"{fig['groups_ratio_wall']:.2f}x", "", ""),
+    ]  # fmt: skip
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
     lines = [f"{'figure':<{w0}}  {'median':>{w1}}  {'target':<8}  ", "-" * (w0 + w1 + 20)]

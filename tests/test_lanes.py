@@ -9,6 +9,8 @@ another grouping (the batch reversed). ``wall_time_s`` is a timing and is left o
 
 from __future__ import annotations
 
+import dataclasses
+
 import capper_tune as ct
 import numpy as np
 import pytest
@@ -202,3 +204,27 @@ def test_lanes_other_than_one_or_auto_are_refused(run6: dict) -> None:
     with pytest.raises(_core.InvalidParameterError, match="lanes"):
         _core.simulate_overrides(run6, ["alpha"], np.ones((2, 1)), "averaged", None, 0)
     assert _core.LANE_ISA in ("avx2+fma", "sse2")
+
+
+def test_simulate_alphas_is_simulate_batch_of_the_replaced_configs() -> None:
+    """``sim.simulate_alphas`` (the campaign profile's batch: each test's run dict made
+    once, only its alpha changed) gives, result for result, ``simulate_batch`` of
+    ``config.replace(alpha=a)``: the same outputs and summaries bit for bit, the same
+    configs, with the early end, effects and a config without alphas."""
+    from capper_tune.twin.sim import simulate_alphas, simulate_batch
+
+    lab = ct.load_lab()
+    c2 = ct.config_for_test(lab, 2).replace(effects={"axial_load": {"stiffness_N_per_m": 3.9e4, "preload_N": 45.0},
+                                                        "top_load_friction": {"mu_r_m": 2e-3}})
+    c12 = ct.config_for_test(lab, 12).replace(slowing_torque_Nm=0.55)
+    cfgs, alphas = [c2, ct.config_for_test(lab, 6), c12], [[0.9, 1.1, 1.3], [], [1.0, 1.2]]
+    got = simulate_alphas(cfgs, alphas, "averaged", return_exceptions=True, end_after_stop_s=EARLY)
+    flat = [c.replace(alpha=a) for c, al in zip(cfgs, alphas, strict=True) for a in al]
+    want = simulate_batch(flat, "averaged", return_exceptions=True, end_after_stop_s=EARLY)
+    assert [len(g) for g in got] == [3, 0, 2]
+    for g, w in zip([r for rs in got for r in rs], want, strict=True):
+        assert all(getattr(g.config, f.name) == getattr(w.config, f.name) for f in dataclasses.fields(w.config))
+        assert g.data.tobytes() == w.data.tobytes()
+        assert {k: v for k, v in g.summary.items() if k != "wall_time_s"} == {k: v for k, v in w.summary.items() if k != "wall_time_s"}
+    full = simulate_batch([flat[-1]], "averaged")[0]
+    assert got[2][-1].summary["steps"] < full.summary["steps"], "the run without effects ended early"

@@ -97,7 +97,7 @@ from capper_tune.paths import check_study_name
 from capper_tune.progress import progress_bar
 from capper_tune.studies import TrialCounter, count_trials, open_study, tag_trial
 from capper_tune.trial_rows import store_trials
-from capper_tune.twin.sim import simulate_batch
+from capper_tune.twin.sim import simulate_alphas
 
 __all__ = [
     "ALPHA_BOUNDS", "DEFAULT_CAMPAIGN_TRIALS", "DEFAULT_FOLDS", "SHARED_PARAMS", "CampaignFit", "FitOutcome",
@@ -226,23 +226,18 @@ class CampaignFit:
 
     def losses(self, shared: Mapping[str, float], points: Sequence[Sequence[float]]) -> list[list[float]]:
         """The fit loss of each test at each of its alphas (one batch of the core)."""
-        cfgs, owner = [], []
         base, eff = split_params(shared, self.fixed_effects)
         extra = {"effects": eff} if eff else {}
-        for i, (c, al) in enumerate(zip(self.cases, points, strict=True)):
-            if len(al) == 0:
-                continue
-            shared_cfg = c.config.replace(**base, **extra)  # once a test; each alpha replaces the cap only
-            for a in al:
-                cfgs.append(shared_cfg.replace(alpha=float(a)))
-                owner.append(i)
-        end = 0.03 + 2.0 * self.cases[0].config.model.out_dt_s + 1e-3 if cfgs else 0.0
-        res = simulate_batch(cfgs, self.fidelity, threads=self.threads, return_exceptions=True, end_after_stop_s=end)
+        # once a test; each alpha replaces the cap only
+        cfgs = [c.config.replace(**base, **extra) if len(al) else c.config for c, al in zip(self.cases, points, strict=True)]
+        end = 0.03 + 2.0 * self.cases[0].config.model.out_dt_s + 1e-3 if self.cases else 0.0
+        res = simulate_alphas(cfgs, points, self.fidelity, threads=self.threads, return_exceptions=True, end_after_stop_s=end)
         out: list[list[float]] = [[] for _ in self.cases]
-        for i, r in zip(owner, res, strict=True):
-            if isinstance(r, Exception):
-                out[i].append(3e4)
-            else:
+        for i, rs in enumerate(res):
+            for r in rs:
+                if isinstance(r, Exception):
+                    out[i].append(3e4)
+                    continue
                 v = fit_loss(fast_loss_metrics(self.meas[i], r))
                 if self.vert:
                     v += vert_term(fast_vert_rms(self.meas[i], r)) + spin_term(fast_free_spin_error(self.meas[i], r))

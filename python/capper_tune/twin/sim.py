@@ -7,6 +7,7 @@ the keys. The GIL is released inside the core while it runs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ import pandas as pd
 from capper_tune import _core
 from capper_tune.twin.config import Config
 
-__all__ = ["CoreException", "DivergedError", "InvalidParameterError", "InvalidTableError", "SimResult", "simulate", "simulate_batch"]
+__all__ = ["CoreException", "DivergedError", "InvalidParameterError", "InvalidTableError", "SimResult", "simulate", "simulate_alphas", "simulate_batch"]
 
 
 
@@ -152,4 +153,48 @@ def simulate_batch(
             out.append(r)
         else:
             out.append(SimResult(c, fid, _summary(r["summary"]), r.get("data")))
+    return out
+
+
+def simulate_alphas(
+    configs: Sequence[Config],
+    alphas: Sequence[Sequence[float]],
+    fidelity: str | None = None,
+    threads: int | None = None,
+    return_exceptions: bool = False,
+    end_after_stop_s: float = 0.0,
+    lanes: int | None = None,
+) -> list[list[SimResult | Exception]]:
+    """Each config at each of its alphas: ``simulate_batch`` of
+    ``[c.replace(alpha=a) for c, al in zip(configs, alphas) for a in al]``, result for
+    result (bit for bit: the same run dicts), in the same order, one list per config.
+
+    The run dict of each config is built once and only its alpha changes, and a result's
+    config is the cap's alpha replaced (``dataclasses.replace``, its checks run): a
+    campaign profile runs each test at 7-19 alphas, and ``Config.replace`` plus
+    ``to_core`` per run cost about 50 us. A config's runs go to the core side by side, so
+    they take their common steps up to contact once (``simulate_batch``)."""
+    fid = fidelity or (configs[0].model.fidelity if configs else "averaged")
+    runs, owners = [], []
+    for i, (c, al) in enumerate(zip(configs, alphas, strict=True)):
+        if len(al) == 0:
+            continue
+        run = c.to_core(fid)
+        if end_after_stop_s > 0.0:
+            run["params"]["end_after_stop_s"] = float(end_after_stop_s)
+        for a in al:
+            cfg = dataclasses.replace(c, cap=dataclasses.replace(c.cap, alpha=float(a)))
+            runs.append({**run, "params": {**run["params"], "alpha": cfg.cap.alpha}})
+            owners.append((i, cfg))
+    out: list[list[SimResult | Exception]] = [[] for _ in configs]
+    if not runs:
+        return out
+    raw = _core.simulate_batch(runs, fid, threads, True, lanes)
+    for (i, cfg), r in zip(owners, raw, strict=True):
+        if isinstance(r, BaseException):
+            if not return_exceptions:
+                raise r
+            out[i].append(r)
+        else:
+            out[i].append(SimResult(cfg, fid, _summary(r["summary"]), r.get("data")))
     return out
