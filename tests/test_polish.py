@@ -133,3 +133,19 @@ def test_only_folds_with_a_better_point_predict_again() -> None:
     assert rows[0]["polished"]["to"] < rows[0]["polished"]["from"] and "jackknife_point" not in rows[0]
     assert rows[0]["settings"] == {"a": 1.0} and rows[0]["engagement_offset_deg"] == point["engagement_offset_deg"]
     assert rows[1] is row2
+
+
+def test_the_final_model_starts_from_its_point_and_the_best_fold_optimum() -> None:
+    """The final model's line searches start from its own point and, where one scores
+    lower on the objective on all the tests, from the best of the folds' optima; its own
+    point's profile is returned for the comparison."""
+    cf = Valley()
+    own = {"slowing_torque_Nm": 0.706, "engagement_offset_deg": 13.0}
+    near = {"slowing_torque_Nm": 0.714, "engagement_offset_deg": 4.5}
+    far = {"slowing_torque_Nm": 0.69, "engagement_offset_deg": 20.0}
+    starts, own_pf = pol.final_starts(cf, own, [far, near])  # type: ignore[arg-type]
+    assert [p for _, p in starts] == [own, near] and starts[1][0].startswith("fold 2's optimum")
+    assert own_pf.value == cf.profile(own).value
+    starts, _pf = pol.final_starts(cf, near, [far, own])  # type: ignore[arg-type]
+    assert [p for _, p in starts] == [near]  # no fold's optimum scores better: its own point alone
+    assert [p for _, p in pol.final_starts(cf, own, [])[0]] == [own]

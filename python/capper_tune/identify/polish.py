@@ -28,6 +28,10 @@ the lab's fold 4 (session 19) the first two steps took the fold's objective from
 -9.8; the spring's stiffness and preload then took it to -52.8, and a second cycle to
 -57.8.
 
+The final model's line searches run from its own point and, where it scores better on the
+model's objective, from the best of the folds' optima (:func:`final_starts`), after the
+folds have taken theirs; the better end is kept.
+
 Each evaluation profiles the samples' alphas on the fit's own local grids (its best
 point's alphas as the centres). A point is taken only where it scores better than the
 fit's best point on that same objective. A fold is polished on its own training tests
@@ -51,7 +55,7 @@ from capper_tune.identify.campaign import (
     FitOutcome,
 )
 
-__all__ = ["CYCLE_GAIN", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "polish", "polish_final", "polish_folds"]
+__all__ = ["CYCLE_GAIN", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "final_starts", "polish", "polish_final", "polish_folds"]
 
 #: points of the engagement offset's grid over its range (every 10 deg on -30..30)
 OFFSET_GRID = 7
@@ -188,6 +192,26 @@ def polish_folds(fits: list[FitOutcome], cases: Sequence[Any], fold_of: Mapping[
     return fits, total
 
 
+def final_starts(cf: CampaignFit, own: Mapping[str, float], fold_points: Sequence[Mapping[str, float]]
+                 ) -> tuple[list[tuple[str, dict[str, float]]], Any]:
+    """Where the final model's line searches start: its own point ``own``, and the best of
+    the folds' optima where that scores better on ``cf`` (the objective on all the tests).
+    A fold's optimum was searched without its tests, but as a start for the fit on all
+    the tests it is as good as any. The lines run from each, and the better end is kept:
+    on the bundled lab (session 20) they ended at -47.6 from the model's own point and at
+    -71.4 from fold 2's optimum (-62.6 there), while on the shared campaign ``topload``
+    they ended at 6.0 from the model's own point and at 33.1 from fold 2's (37.0 there).
+
+    Returns the starts, each with its name, and the profile at ``own``."""
+    own_pf = cf.profile(dict(own))
+    scored = [(float(cf.profile(dict(p)).value), k) for k, p in enumerate(fold_points)]
+    starts = [("its own point", dict(own))]
+    v0, k0 = min(scored, default=(math.inf, -1))
+    if v0 < own_pf.value:
+        starts.append((f"fold {k0 + 1}'s optimum ({v0:.4g})", dict(fold_points[k0])))
+    return starts, own_pf
+
+
 def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutcome], pred: dict[int, dict[str, Any]],
                   per_fold: list[dict[str, Any]], centers: Sequence[float], kappa: float, best_info: dict[str, Any] | None) -> tuple:
     """The final model's fit and its folds' (of the campaign diagnose's search ``s``) after the line searches of
@@ -210,13 +234,26 @@ def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutco
     space = space_for(model)
     fits, n = polish_folds(fits, s.cases, s.fold_of, fit_of, predict, pred, per_fold, s.log, space)
     s._mend_failed_folds(fits, per_fold, model, {c.test: float(a) for c, a in zip(s.cases, full.profile.alpha, strict=True)}, kappa)
-    point, pf, start, n_full = polish(fit_of(full, centers), full.shared, space)
+    # the model on all the tests, from the best of its own point and the (polished) folds'
+    # optima on its objective: a fold's optimum is as good a start as any for a fit that
+    # sees every test (:func:`~capper_tune.identify.screening.best_of_folds`)
+    cf = fit_of(full, centers)
+    starts, own = final_starts(cf, full.shared, [fo.shared for fo in fits])
+    n_full = len(fits)
+    ends = []
+    for name, first in starts:
+        point, pf, _start, n_k = polish(cf, first, space)
+        n_full += n_k
+        ends.append((float(pf.value), name, point, pf))
+        s.log(f"  the model on all the tests, from {name}: {own.value:.4g} -> {pf.value:.4g}")
+    v_end, name, point, pf = min(ends, key=lambda e: e[0])
     cur_cv = s.heldout(pred)
-    s.log(f"  the model on all the tests: {start.value:.4g} -> {pf.value:.4g}; {n + n_full} points in all; "
+    s.log(f"  the model on all the tests: {own.value:.4g} -> {v_end:.4g} (from {name}); {n + n_full} points in all; "
           f"typical held-out loss {before:.4g} -> {cur_cv:.4g}")
-    if pf.value < start.value:
+    if pf.value < own.value:
         was = (best_info or {}).get("search")
+        how = "the line searches" if name == "its own point" else f"the line searches from {name.split(' (')[0]}"
         full = dataclasses.replace(full, shared=point, profile=pf)
-        best_info = {"round": (best_info or {}).get("round"), "search": f"{was + ', then ' if was else ''}the line searches",
-                     "value": float(pf.value), "fit_value": float(start.value)}
+        best_info = {"round": (best_info or {}).get("round"), "search": f"{was + ', then ' if was else ''}{how}",
+                     "value": float(pf.value), "fit_value": float(own.value)}
     return full, fits, pred, per_fold, cur_cv, best_info
