@@ -438,9 +438,11 @@ def fit_campaign(lab: Lab, cases: Sequence[Case], *, trials: int, prior_cv: floa
     stored.set_user_attr("tests", [c.test for c in cases])
     stored.set_user_attr("measured_settings", settings)
     # A new search runs in memory and its trials go to the storage in one write at its end
-    # (:func:`capper_tune.trial_rows.store_trials`): through the storage, each trial's
-    # dozen round trips took a third of a lab diagnose's Python time (session 20,
-    # py-spy). A search found in the storage part-done (an older run's) goes on there.
+    # (:func:`capper_tune.trial_rows.store_trials`), so a killed search leaves nothing
+    # part-done and its rerun makes the same trials (a part-done Nelder-Mead resumed from a
+    # new simplex). It saved 7 s of the lab diagnose's 10 min (session 20), though py-spy
+    # had put a third of the Python samples in the storage. A search found part-done in the
+    # storage (an older run's) goes on there.
     fresh = count_trials(stored, states=tuple(optuna.trial.TrialState)) == 0
     study = optuna.create_study(storage=optuna.storages.InMemoryStorage(), study_name=stored.study_name, sampler=_sobol(seed),
                                 direction="minimize") if fresh else stored

@@ -234,9 +234,9 @@ def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutco
     space = space_for(model)
     fits, n = polish_folds(fits, s.cases, s.fold_of, fit_of, predict, pred, per_fold, s.log, space)
     s._mend_failed_folds(fits, per_fold, model, {c.test: float(a) for c, a in zip(s.cases, full.profile.alpha, strict=True)}, kappa)
-    # the model on all the tests, from the best of its own point and the (polished) folds'
-    # optima on its objective: a fold's optimum is as good a start as any for a fit that
-    # sees every test (:func:`~capper_tune.identify.screening.best_of_folds`)
+    # the model on all the tests, from its own point and, where it scores better on the
+    # model's objective, from the best of the (polished) folds' optima; the better end is
+    # kept (:func:`final_starts`)
     cf = fit_of(full, centers)
     starts, own = final_starts(cf, full.shared, [fo.shared for fo in fits])
     n_full = len(fits)
