@@ -1,4 +1,4 @@
-//! Run-time CPU dispatch of the lockstep kernels.
+//! Run-time CPU dispatch of the lockstep kernels and of the one-run time loop.
 //!
 //! The wheel is built for the x86-64 baseline (SSE2), so that it loads on any CPU. The
 //! lockstep step [`run_lanes`] is therefore compiled twice here: once inside a function
@@ -9,14 +9,22 @@
 //! runs changes no bit of a result; `force_base` runs the baseline one on any CPU, which
 //! is how the tests check that.
 //!
+//! The one-run time loop ([`super::time_loop::run`]) is compiled the same two ways
+//! ([`scalar_kernel`]). Its two-wide [`crate::transforms::Pair`] lanes stay 128-bit, but
+//! the AVX2 kernel takes the three-operand VEX forms: callgrind counted 294 instructions
+//! a switching dual-axis step there against 480 in the baseline one, which spends the
+//! difference on register copies and on the spills of two-operand code.
+//!
 //! [`kernel`] also turns the runs' two run-time switches (the engagement-angle torque
 //! path, the speed-sensor disturbance) into the const generics `ENG` and `DIST` of the
 //! step, so each of the four combinations is its own monomorphised kernel.
 
+use super::current::CurrentLoop;
 use super::lanes::{run_lanes, Forks, LaneLoop, LaneRun};
-use super::time_loop::Fork;
-use super::SimOutput;
+use super::time_loop::{by_switches as scalar_by_switches, Fork, Ran};
+use super::{RunInputs, SimOutput};
 use crate::error::CoreResult;
+use crate::tables::{CamProfile, Characteristic};
 
 /// The lockstep scalar: eight f64 lanes, simba's `AutoF64x8` (an array of f64 with
 /// lane-wise operations). Not `WideF64x4`: the `wide` crate picks its instructions when
@@ -124,4 +132,56 @@ pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
     }
     let _ = force_base;
     by_switches!(path, dist, kernel_base::<L>(runs, resume, forks))
+}
+
+/// The one-run time loop compiled for AVX2 and FMA (see [`kernel_avx2`]: no fused
+/// multiply-add is taken, so the results are the baseline kernel's bit for bit).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline(never)]
+unsafe fn scalar_avx2<L: CurrentLoop>(
+    inp: &RunInputs,
+    cam: &CamProfile,
+    charac: &Characteristic,
+    cl: L,
+    resume: Option<&Fork<L>>,
+    fork: bool,
+) -> CoreResult<Ran<L>> {
+    scalar_by_switches(inp, cam, charac, cl, resume, fork)
+}
+
+/// The one-run time loop for the baseline instruction set.
+#[inline(never)]
+fn scalar_base<L: CurrentLoop>(
+    inp: &RunInputs,
+    cam: &CamProfile,
+    charac: &Characteristic,
+    cl: L,
+    resume: Option<&Fork<L>>,
+    fork: bool,
+) -> CoreResult<Ran<L>> {
+    scalar_by_switches(inp, cam, charac, cl, resume, fork)
+}
+
+/// The one-run time loop for this CPU (`force_base`: the baseline one whatever the CPU);
+/// the arguments as [`super::time_loop::run`] takes them.
+pub(crate) fn scalar_kernel<L: CurrentLoop>(
+    inp: &RunInputs,
+    cam: &CamProfile,
+    charac: &Characteristic,
+    cl: L,
+    resume: Option<&Fork<L>>,
+    fork: bool,
+    force_base: bool,
+) -> CoreResult<Ran<L>> {
+    #[cfg(target_arch = "x86_64")]
+    if !force_base && has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        return unsafe { scalar_avx2(inp, cam, charac, cl, resume, fork) };
+    }
+    let _ = force_base;
+    scalar_base(inp, cam, charac, cl, resume, fork)
 }

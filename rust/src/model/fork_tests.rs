@@ -6,8 +6,7 @@
 //! the step alone, which both paths look up again from `ref_i = REF_BLOCK`; the
 //! disturbance's cached sine must be the sine of its cached argument.
 
-#[path = "../../tests/common/mod.rs"]
-mod common;
+use super::test_common as common;
 
 use super::current::LagLoop;
 use super::lanes::{kernel, lane_key, Forks, LagLanes, LaneF64, LaneRun};

@@ -38,6 +38,8 @@
 
 mod current;
 mod dispatch;
+#[cfg(test)]
+mod dispatch_tests;
 mod events;
 #[cfg(test)]
 mod fork_tests;
@@ -47,6 +49,10 @@ mod output;
 pub mod sine;
 mod spindle;
 pub(crate) mod tables_pool;
+/// The integration tests' helpers (inputs, parameters, cams), for the unit tests here.
+#[cfg(test)]
+#[path = "../../tests/common/mod.rs"]
+mod test_common;
 mod time_loop;
 mod vertical;
 

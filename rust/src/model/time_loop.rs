@@ -18,9 +18,25 @@ use crate::transforms::{clamp, Lane, Pair};
 use std::f64::consts::TAU;
 use std::time::Instant;
 
-/// Picks the time loop compiled for the run's constant switches (effects, speed-sensor
-/// disturbance).
+/// One run's time loop in the instruction set chosen for this CPU at run time
+/// ([`super::dispatch::scalar_kernel`]): the same source compiled for AVX2 or the
+/// baseline, the same results bit for bit.
 pub(crate) fn dispatch<L: CurrentLoop>(
+    inp: &RunInputs,
+    cam: &CamProfile,
+    charac: &Characteristic,
+    cl: L,
+    resume: Option<&Fork<L>>,
+    fork: bool,
+) -> CoreResult<Ran<L>> {
+    super::dispatch::scalar_kernel(inp, cam, charac, cl, resume, fork, false)
+}
+
+/// Picks the time loop compiled for the run's constant switches (effects, speed-sensor
+/// disturbance). Inlined into each kernel of [`super::dispatch::scalar_kernel`], so that
+/// the loop is compiled for that kernel's instruction set.
+#[inline(always)]
+pub(crate) fn by_switches<L: CurrentLoop>(
     inp: &RunInputs,
     cam: &CamProfile,
     charac: &Characteristic,
@@ -111,6 +127,7 @@ pub(crate) struct Fork<L> {
 /// `resume`: continue from a [`Fork`] of a run with the same parameters up to contact
 /// (see [`simulate_group`]) instead of from the start. `fork`: stop after the step before
 /// contact and return the state (only where contact comes after step 1).
+#[inline(always)]
 pub(crate) fn run<L: CurrentLoop, const FX: bool, const DIST: bool, const ENG: bool>(
     inp: &RunInputs,
     cam: &CamProfile,
