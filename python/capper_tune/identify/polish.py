@@ -54,6 +54,7 @@ from capper_tune.identify.campaign import (
     CampaignFit,
     FitOutcome,
 )
+from capper_tune.progress import progress_bar
 
 __all__ = ["CYCLE_GAIN", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "final_starts", "polish", "polish_final", "polish_folds"]
 
@@ -88,12 +89,13 @@ def _brent(f: Any, a: float, b: float, maxiter: int, xatol: float) -> None:
         minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": xatol, "maxiter": maxiter})
 
 
-def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tuple[float, float, bool]] | None = None
-           ) -> tuple[dict[str, float], Any, Any, int]:
+def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tuple[float, float, bool]] | None = None,
+           tick: Any = None) -> tuple[dict[str, float], Any, Any, int]:
     """The line searches of the module docstring from ``shared`` on ``cf``'s objective,
     cycle after cycle (at most :data:`MAX_CYCLES`) until one gains less than
     :data:`CYCLE_GAIN`. ``space``: the searched parameters' bounds and log flags
     (:func:`~capper_tune.identify.campaign.space_for`; default the base parameters').
+    ``tick``: called once a point evaluated (a progress bar's ``update``), if given.
 
     Returns the best point, its profile, the profile at ``shared`` itself, and the number
     of points evaluated."""
@@ -106,6 +108,8 @@ def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tup
         nonlocal n
         n += 1
         p = cf.profile(point)
+        if tick is not None:
+            tick()
         if p.value < best[0]:
             best[:] = [p.value, dict(point), p]
         return float(p.value)
@@ -166,16 +170,17 @@ def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tup
 
 
 def polish_folds(fits: list[FitOutcome], cases: Sequence[Any], fold_of: Mapping[int, int], make_fit: Any, predict: Any,
-                 pred: dict[int, dict[str, Any]], per_fold: list[dict[str, Any]], log: Any, space: Mapping[str, Any] | None = None) -> tuple[list[FitOutcome], int]:
+                 pred: dict[int, dict[str, Any]], per_fold: list[dict[str, Any]], log: Any, space: Mapping[str, Any] | None = None,
+                 tick: Any = None) -> tuple[list[FitOutcome], int]:
     """Polish each fold's fit (:func:`polish` on ``make_fit(fo)``, the fold's own objective
     on its training tests) and, where that finds a better point, predict the fold's
     held-out tests again from it at its alpha_mean (``predict(held, shared, mean)`` returns
     one metrics dict a test). Updates ``pred`` and ``per_fold`` in place; returns the fold
-    fits and the points evaluated."""
+    fits and the points evaluated. ``tick``: as in :func:`polish`."""
     fits = list(fits)
     total = 0
     for k, fo in enumerate(fits):
-        point, pf, start, n = polish(make_fit(fo), fo.shared, space)
+        point, pf, start, n = polish(make_fit(fo), fo.shared, space, tick)
         total += n
         if not pf.value < start.value:
             log(f"  fold {k + 1}: the line searches found no better point ({start.value:.4g})")
@@ -232,7 +237,16 @@ def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutco
     per_fold = [dict(r) for r in per_fold]
     s.log("line searches along the engagement offset and the slowing torque from the final model's folds' optima (polish.py):")
     space = space_for(model)
-    fits, n = polish_folds(fits, s.cases, s.fold_of, fit_of, predict, pred, per_fold, s.log, space)
+    # one bar over every point the line searches evaluate (their count is not known
+    # beforehand: each Brent search stops at its tolerance)
+    bar = progress_bar(desc="line searches", unit="point", enabled=s.progress, leave=False)
+    tick = bar.update
+
+    def log(msg: str) -> None:  # a line printed while the bar is up: clear it first, then redraw it
+        with bar.external_write_mode():
+            s.log(msg)
+
+    fits, n = polish_folds(fits, s.cases, s.fold_of, fit_of, predict, pred, per_fold, log, space, tick)
     s._mend_failed_folds(fits, per_fold, model, {c.test: float(a) for c, a in zip(s.cases, full.profile.alpha, strict=True)}, kappa)
     # the model on all the tests, from its own point and, where it scores better on the
     # model's objective, from the best of the (polished) folds' optima; the better end is
@@ -242,10 +256,11 @@ def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutco
     n_full = len(fits)
     ends = []
     for name, first in starts:
-        point, pf, _start, n_k = polish(cf, first, space)
+        point, pf, _start, n_k = polish(cf, first, space, tick)
         n_full += n_k
         ends.append((float(pf.value), name, point, pf))
-        s.log(f"  the model on all the tests, from {name}: {own.value:.4g} -> {pf.value:.4g}")
+        log(f"  the model on all the tests, from {name}: {own.value:.4g} -> {pf.value:.4g}")
+    bar.close()
     v_end, name, point, pf = min(ends, key=lambda e: e[0])
     cur_cv = s.heldout(pred)
     s.log(f"  the model on all the tests: {own.value:.4g} -> {v_end:.4g} (from {name}); {n + n_full} points in all; "
