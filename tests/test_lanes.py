@@ -203,7 +203,51 @@ def test_lanes_other_than_one_or_auto_are_refused(run6: dict) -> None:
         _core.simulate_batch([run6], "averaged", None, False, 3)
     with pytest.raises(_core.InvalidParameterError, match="lanes"):
         _core.simulate_overrides(run6, ["alpha"], np.ones((2, 1)), "averaged", None, 0)
-    assert _core.LANE_ISA in ("avx2+fma", "sse2")
+    assert _core.LANE_ISA in ("avx512", "avx2+fma", "sse2")
+
+
+#: a child process: the mixed batch and runs with effects, both fidelities, lanes=1 and
+#: lanes=None; prints the kernels' instruction set and a digest of every output's bytes
+_ISA_CHILD = """
+import hashlib, sys
+import capper_tune as ct
+import numpy as np
+from capper_tune import _core
+sys.path.insert(0, {tests!r})
+from test_lanes import _EFFECTS, _key, _mixed, _with
+run6 = ct.config_for_test(ct.load_lab(), 6).to_core("averaged")
+runs = _mixed(run6) + [_with(run6, **fx) for fx in _EFFECTS]
+h = hashlib.sha256()
+for fid, rs in (("averaged", runs), ("switching", runs[:3] + runs[-2:])):
+    for lanes in (1, None):
+        for k in map(_key, _core.simulate_batch(rs, fid, 1, True, lanes)):
+            h.update(repr(k).encode())
+print(_core.LANE_ISA, h.hexdigest())
+"""
+
+
+@pytest.mark.slow
+def test_every_instruction_set_gives_the_same_bits() -> None:
+    """The kernels compiled for AVX-512, for AVX2 and for the baseline (each picked by
+    capping ``CAPPER_TUNE_ISA`` in a fresh process) give the same bytes for every run of a
+    mixed batch, lockstep and scalar, both fidelities. A cap above what the CPU has runs
+    the CPU's best, so on an older CPU the higher rows repeat a lower one."""
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    code = _ISA_CHILD.format(tests=str(pathlib.Path(__file__).parent))
+    order = ["sse2", "avx2+fma", "avx512"]
+    best = order.index(_core.LANE_ISA)
+    got = {}
+    for cap in order:
+        env = {**os.environ, "CAPPER_TUNE_ISA": cap}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        isa, digest = out.stdout.split()
+        assert isa == order[min(order.index(cap), best)], f"cap {cap} ran {isa}"
+        got[cap] = digest
+    assert len(set(got.values())) == 1, got
 
 
 def test_simulate_alphas_is_simulate_batch_of_the_replaced_configs() -> None:

@@ -28,7 +28,7 @@ PARAM_NAMES: list[str]
 SUMMARY_NAMES: list[str]
 DATA_DRIVEN_FEATURES: list[str]
 LANES: int  # runs per lockstep SIMD group
-LANE_ISA: str  # the lockstep kernels' instruction set on this CPU: "avx2+fma" or "sse2"
+LANE_ISA: str  # the kernels' instruction set on this CPU: "avx512", "avx2+fma" or "sse2" (capped by CAPPER_TUNE_ISA)
 
 class CoreException(Exception): ...
 class InvalidParameterError(CoreException): ...

@@ -1,19 +1,28 @@
 //! Run-time CPU dispatch of the lockstep kernels and of the one-run time loop.
 //!
 //! The wheel is built for the x86-64 baseline (SSE2), so that it loads on any CPU. The
-//! lockstep step [`run_lanes`] is therefore compiled twice here: once inside a function
-//! with `#[target_feature(enable = "avx2,fma")]`, where the array operations of
-//! [`LaneF64`] vectorise to 256-bit instructions, and once for the baseline. [`kernel`]
-//! picks one when it is called, from `is_x86_feature_detected!`. Both compile the same
-//! source with no fused multiply-adds (Rust never contracts `a * b + c`), so which one
-//! runs changes no bit of a result; `force_base` runs the baseline one on any CPU, which
-//! is how the tests check that.
+//! lockstep step [`run_lanes`] is therefore compiled three times here: inside functions
+//! with `#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]` and with
+//! `#[target_feature(enable = "avx2,fma")]`, where the array operations of [`LaneF64`]
+//! vectorise to 512-bit and 256-bit instructions, and once for the baseline. [`kernel`]
+//! picks one when it is called, from `is_x86_feature_detected!` ([`isa`]), capped by the
+//! environment variable [`ISA_ENV`]. All compile the same source with no fused
+//! multiply-adds (Rust never contracts `a * b + c`), so which one runs changes no bit of
+//! a result; `force_base` runs the baseline one on any CPU, and the cap runs any of the
+//! three, which is how the tests check that.
 //!
-//! The one-run time loop ([`super::time_loop::run`]) is compiled the same two ways
-//! ([`scalar_kernel`]). Its two-wide [`crate::transforms::Pair`] lanes stay 128-bit, but
-//! the AVX2 kernel takes the three-operand VEX forms: callgrind counted 294 instructions
-//! a switching dual-axis step there against 480 in the baseline one, which spends the
-//! difference on register copies and on the spills of two-operand code.
+//! Which loop takes AVX-512 is measured, not assumed ([`LaneLoop::AVX512`]): on AMD Zen 4
+//! the switching (hysteresis) lanes ran 1.24x and 1.65x faster with it than with AVX2
+//! (two series), the averaged lanes no faster (+4 % / -11 %, within the noise), so only
+//! the former take it.
+//!
+//! The one-run time loop ([`super::time_loop::run`]) is compiled for AVX2 and for the
+//! baseline ([`scalar_kernel`]). Its two-wide [`crate::transforms::Pair`] lanes stay
+//! 128-bit, but the AVX2 kernel takes the three-operand VEX forms: callgrind counted 294
+//! instructions a switching dual-axis step there against 480 in the baseline one, which
+//! spends the difference on register copies and on the spills of two-operand code. An
+//! AVX-512 build of it was no faster on Zen 4 (session 21; -20 % for the averaged loop
+//! in session 25, about the noise), and is not kept.
 //!
 //! [`kernel`] also turns the runs' two run-time switches (the engagement-angle torque
 //! path, the speed-sensor disturbance) into the const generics `ENG` and `DIST` of the
@@ -39,27 +48,68 @@ pub type LaneF64 = simba::simd::AutoF64x8;
 /// Runs per lockstep group.
 pub const LANES: usize = 8;
 
-/// The instruction set the lockstep kernels run with on this CPU: "avx2+fma" or "sse2"
-/// (chosen at run time; the wheel is built for the baseline).
-pub fn lane_isa() -> &'static str {
-    if has_avx2_fma() {
-        "avx2+fma"
-    } else {
-        "sse2"
+/// The instruction sets a kernel is compiled for, in increasing order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub(crate) enum Isa {
+    /// The x86-64 baseline (SSE2), or whatever the target's baseline is elsewhere.
+    Base,
+    /// AVX2 with FMA.
+    Avx2,
+    /// AVX-512F and AVX-512VL, with AVX2 and FMA.
+    Avx512,
+}
+
+impl Isa {
+    /// The name [`lane_isa`] reports and [`ISA_ENV`] takes.
+    fn name(self) -> &'static str {
+        match self {
+            Isa::Base => "sse2",
+            Isa::Avx2 => "avx2+fma",
+            Isa::Avx512 => "avx512",
+        }
     }
 }
 
-/// Whether this CPU has AVX2 and FMA (`is_x86_feature_detected!` caches its answer, so
-/// a call per kernel costs a load); false on other architectures.
-fn has_avx2_fma() -> bool {
+/// The environment variable that caps the instruction set of the kernels: `sse2`,
+/// `avx2+fma` (or `avx2`) or `avx512`. Read once, at the first kernel call. A cap above
+/// what the CPU has changes nothing; an unknown value is ignored. For benchmarks and for
+/// the tests that check every kernel gives the same bits; results never depend on it.
+pub const ISA_ENV: &str = "CAPPER_TUNE_ISA";
+
+/// The best instruction set this CPU has (`is_x86_feature_detected!`).
+fn detected() -> Isa {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+        use std::is_x86_feature_detected as has;
+        if has!("avx2") && has!("fma") {
+            if has!("avx512f") && has!("avx512vl") {
+                return Isa::Avx512;
+            }
+            return Isa::Avx2;
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    Isa::Base
+}
+
+/// The instruction set the kernels run with: [`detected`], capped by [`ISA_ENV`].
+pub(crate) fn isa() -> Isa {
+    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| {
+        let cap = match std::env::var(ISA_ENV).as_deref() {
+            Ok("sse2") => Isa::Base,
+            Ok("avx2" | "avx2+fma") => Isa::Avx2,
+            _ => Isa::Avx512,
+        };
+        detected().min(cap)
+    })
+}
+
+/// The best instruction set the kernels run with on this CPU: "avx512", "avx2+fma" or
+/// "sse2" (chosen at run time, capped by [`ISA_ENV`]; the wheel is built for the
+/// baseline). "avx512" is the switching lockstep kernel's; the other kernels take AVX2
+/// there ([`LaneLoop::AVX512`], [`scalar_kernel`]).
+pub fn lane_isa() -> &'static str {
+    isa().name()
 }
 
 /// The kernel compiled for AVX2 and FMA. FMA being available changes nothing in the
@@ -72,6 +122,23 @@ fn has_avx2_fma() -> bool {
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
 unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
+    runs: Vec<LaneRun<'_, L::Scalar>>,
+    resume: Option<&Fork<L::Scalar>>,
+    forks: Option<&mut Forks<L::Scalar>>,
+) -> Vec<CoreResult<SimOutput>> {
+    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume, forks)
+}
+
+/// The kernel compiled for AVX-512 (F and VL) with AVX2 and FMA: the eight lanes of
+/// [`LaneF64`] fit one 512-bit register. As in [`kernel_avx2`], no fused multiply-add
+/// is taken, so the results are the baseline kernel's bit for bit.
+///
+/// # Safety
+/// The CPU must have AVX-512F, AVX-512VL, AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+#[inline(never)]
+unsafe fn kernel_avx512<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
     runs: Vec<LaneRun<'_, L::Scalar>>,
     resume: Option<&Fork<L::Scalar>>,
     forks: Option<&mut Forks<L::Scalar>>,
@@ -125,12 +192,24 @@ pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
     (path, dist): (u8, bool),
     force_base: bool,
 ) -> Vec<CoreResult<SimOutput>> {
+    let level = match (force_base, L::AVX512) {
+        (true, _) => Isa::Base,
+        (false, true) => isa(),
+        (false, false) => isa().min(Isa::Avx2),
+    };
     #[cfg(target_arch = "x86_64")]
-    if !force_base && has_avx2_fma() {
-        // SAFETY: the CPU has AVX2 and FMA (checked above).
-        return unsafe { by_switches!(path, dist, kernel_avx2::<L>(runs, resume, forks)) };
+    match level {
+        // SAFETY: `isa` found AVX-512F/VL, AVX2 and FMA on this CPU.
+        Isa::Avx512 => {
+            return unsafe { by_switches!(path, dist, kernel_avx512::<L>(runs, resume, forks)) }
+        }
+        // SAFETY: `isa` found AVX2 and FMA on this CPU.
+        Isa::Avx2 => {
+            return unsafe { by_switches!(path, dist, kernel_avx2::<L>(runs, resume, forks)) }
+        }
+        Isa::Base => {}
     }
-    let _ = force_base;
+    let _ = level;
     by_switches!(path, dist, kernel_base::<L>(runs, resume, forks))
 }
 
@@ -177,11 +256,20 @@ pub(crate) fn scalar_kernel<L: CurrentLoop>(
     fork: bool,
     force_base: bool,
 ) -> CoreResult<Ran<L>> {
+    // Not AVX-512: no faster than AVX2 on Zen 4 (benches/bench_core.py, sessions 21, 25).
+    let level = if force_base {
+        Isa::Base
+    } else {
+        isa().min(Isa::Avx2)
+    };
     #[cfg(target_arch = "x86_64")]
-    if !force_base && has_avx2_fma() {
-        // SAFETY: the CPU has AVX2 and FMA (checked above).
-        return unsafe { scalar_avx2(inp, cam, charac, cl, resume, fork) };
+    match level {
+        // SAFETY: `isa` found AVX2 and FMA on this CPU.
+        Isa::Avx2 | Isa::Avx512 => {
+            return unsafe { scalar_avx2(inp, cam, charac, cl, resume, fork) }
+        }
+        Isa::Base => {}
     }
-    let _ = force_base;
+    let _ = level;
     scalar_base(inp, cam, charac, cl, resume, fork)
 }

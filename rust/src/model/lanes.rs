@@ -191,6 +191,13 @@ pub(crate) trait LaneLoop<T: Real>: Sized {
     type Scalar: Clone;
     const ZERO_ID: bool;
     const SETTLES: bool;
+    /// Whether this loop's lockstep kernel runs with AVX-512 on a CPU that has it
+    /// ([`super::dispatch::kernel`]); otherwise with AVX2 at most. Measured side by side
+    /// (`benches/bench_core.py`, AMD Zen 4, session 25, two A/B series): the hysteresis
+    /// lanes 1.24x and 1.65x faster with AVX-512 than with AVX2; the lag lanes +4 %
+    /// without effects and -11 % with them, inside this machine's noise (the same code
+    /// differed by up to 20 % between runs), so they stay on AVX2.
+    const AVX512: bool;
     fn gather(loops: &[Self::Scalar]) -> Self;
     /// Returns ([i_q rot, i_q vert], [i_d rot, i_d vert]) [A].
     fn step(&mut self, iq_ref: [T; 2], theta_m: [T; 2], omega_m: [T; 2]) -> ([T; 2], [T; 2]);
@@ -217,6 +224,7 @@ impl<T: Real> LaneLoop<T> for LagLanes<T> {
     type Scalar = LagLoop;
     const ZERO_ID: bool = true;
     const SETTLES: bool = true;
+    const AVX512: bool = false;
     fn gather(l: &[LagLoop]) -> Self {
         let n = l.len();
         Self {
@@ -361,6 +369,7 @@ impl<T: Real> LaneLoop<T> for HystLanes<T> {
     type Scalar = HysteresisLoop;
     const ZERO_ID: bool = false;
     const SETTLES: bool = false;
+    const AVX512: bool = true;
     fn gather(l: &[HysteresisLoop]) -> Self {
         Self {
             rot: HystAxis::gather(l, 0),
