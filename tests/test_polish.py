@@ -91,6 +91,50 @@ def test_the_grid_follows_the_slowing_torques_moving_valley() -> None:
     assert pf.value < -50.0
 
 
+class TwoBasins(Valley):
+    """The lab's fold 1 in form (README, "Where the held-out torque-angle RMS goes"): a deep
+    basin at offset 0 deg and mu_r 2.2 mm, a shallow one at 17 deg, and mu_r's optimum
+    falling with the offset, mu*(off) = 2.2 mm exp(-off / 40). Held at the start's mu_r,
+    every grid offset scores worse than the start; with mu_r's line there, offset 0 wins."""
+
+    MU0 = 2.2e-3
+
+    def profile(self, p: dict[str, float]) -> SimpleNamespace:
+        self.calls.append(dict(p))
+        off, st, mu = p["engagement_offset_deg"], p["slowing_torque_Nm"], p["top_load_friction.mu_r_m"]
+        wells = -70.0 * math.exp(-(off**2) / 50.0) - 10.0 * math.exp(-((off - 17.0) ** 2) / 32.0)
+        v = 1e4 * (st - 0.71 - 0.001 * off) ** 2 + wells + 500.0 * math.log(mu / (self.MU0 * math.exp(-off / 40.0))) ** 2
+        return SimpleNamespace(value=v, mean=1.0 + 0.05 * off, sd=0.05, alpha=[1.0])
+
+
+_TWO_SPACE = {"slowing_torque_Nm": (0.2, 1.6, False), "engagement_offset_deg": (-30.0, 30.0, False),
+              "top_load_friction.mu_r_m": (1e-5, 1e-2, True)}
+
+
+def test_the_grid_takes_the_effect_lines_at_each_offset() -> None:
+    """From the shallow basin (offset 17 deg, mu_r at its optimum there, value about -10),
+    the effect lines at the grid's offsets reach the deep basin: offset within 1 deg of 0,
+    mu_r within 3 % of 2.2 mm, value below -69."""
+    cf = TwoBasins()
+    start = {"slowing_torque_Nm": 0.727, "engagement_offset_deg": 17.0, "top_load_friction.mu_r_m": TwoBasins.MU0 * math.exp(-17.0 / 40.0)}
+    v0 = cf.profile(start).value
+    held = [cf.profile({**start, "engagement_offset_deg": float(x), "slowing_torque_Nm": 0.71 + 0.001 * x}).value for x in range(-30, 31, 10)]
+    assert min(held) > v0 > -11.0  # the grid alone cannot see the deep basin
+    point, pf, _s, _n = pol.polish(cf, start, _TWO_SPACE)  # type: ignore[arg-type]
+    assert point["engagement_offset_deg"] == pytest.approx(0.0, abs=1.0)
+    assert point["top_load_friction.mu_r_m"] == pytest.approx(TwoBasins.MU0, rel=0.03)
+    assert pf.value < -69.0
+
+
+def test_without_the_grids_effect_lines_the_search_stays_in_the_shallow_basin(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same start with GRID_EFFECT_TRIALS = 0 (the line searches before session 25)
+    ends in the shallow basin: what the test above guards against."""
+    monkeypatch.setattr(pol, "GRID_EFFECT_TRIALS", 0)
+    start = {"slowing_torque_Nm": 0.727, "engagement_offset_deg": 17.0, "top_load_friction.mu_r_m": TwoBasins.MU0 * math.exp(-17.0 / 40.0)}
+    point, pf, _s, _n = pol.polish(TwoBasins(), start, _TWO_SPACE)  # type: ignore[arg-type]
+    assert point["engagement_offset_deg"] > 8.0 and pf.value > -20.0
+
+
 def test_a_point_at_the_minimum_stays() -> None:
     cf = Valley()
     start = {"slowing_torque_Nm": 0.714, "engagement_offset_deg": 4.0}

@@ -46,8 +46,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    holds the optimiser's own scatter too (each fold is a search of a few dozen trials).
 4a. **The last search stage** (after the rounds, :mod:`capper_tune.identify.polish`): line
    searches from the final model's optimum and each of its folds', each on its own
-   objective (the engagement offset on a grid, the slowing torque searched at each grid
-   point, then each parameter's line, in cycles); a fold that moves predicts its held-out
+   objective (the engagement offset on a grid, the slowing torque and each effect
+   parameter searched at each grid point, then each parameter's line, in cycles); a fold that moves predicts its held-out
    tests again. Then the final model takes the best of its point and the folds' optima,
    scored on all the tests (:func:`~capper_tune.identify.screening.best_of_folds`).
 5. **The predictions with intervals**: each held-out test's 90 % interval of the final

@@ -14,7 +14,8 @@ How. From the fit's best point, with its other parameters held:
 
 1. the engagement offset on a grid of :data:`OFFSET_GRID` points over its whole range,
    the slowing torque searched at each grid point (at most :data:`GRID_SLOWING_TRIALS`),
-   since its valley moves with the offset; then scipy's bounded Brent within one grid
+   since its valley moves with the offset, then each effect parameter's line there (at
+   most :data:`GRID_EFFECT_TRIALS`, within the bounds of step 3); then scipy's bounded Brent within one grid
    step either side of the best (at most :data:`REFINE_TRIALS`), the slowing torque held;
 2. the slowing torque by bounded Brent within +-:data:`SLOWING_SPAN` (relative) of the
    best (at most ``LINE_TRIALS``, to ``LINE_XATOL_NM``);
@@ -56,7 +57,7 @@ from capper_tune.identify.campaign import (
 )
 from capper_tune.progress import progress_bar
 
-__all__ = ["CYCLE_GAIN", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "final_starts", "polish", "polish_final", "polish_folds"]
+__all__ = ["CYCLE_GAIN", "GRID_EFFECT_TRIALS", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "final_starts", "polish", "polish_final", "polish_folds"]
 
 #: points of the engagement offset's grid over its range (every 10 deg on -30..30)
 OFFSET_GRID = 7
@@ -67,6 +68,10 @@ OFFSET_GRID = 7
 GRID_SLOWING_TRIALS = 5
 #: Brent's evaluations within one grid step either side of the grid's best offset
 REFINE_TRIALS = 6
+#: at each of the grid's offsets, after the slowing torque's line, each effect
+#: parameter's line (bounded Brent, this many evaluations at most; 0: none): a grid step
+#: moves the effect parameters' optimum with it, as it moves the slowing torque's
+GRID_EFFECT_TRIALS = 4
 #: the slowing torque's line: +- this fraction of the best point's
 SLOWING_SPAN = 0.08
 #: an effect parameter's line: within this factor either side (log parameters), or +- this
@@ -121,23 +126,35 @@ def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tup
         else:
             _brent(lambda x: value({**base, key: float(x)}), a, b, maxiter, xatol)
 
-    def offset_value(base: dict[str, float], x: float) -> float:
-        """The objective at offset x, the slowing torque searched there."""
-        at_x = {**base, _OFFSET: x}
-        v = value(at_x)
-        if _SLOWING not in shared:
-            return v
-        s_lo, s_hi, _l = space.get(_SLOWING, (*SHARED_PARAMS[_SLOWING], False))
-        x0 = base[_SLOWING]
-        got = [v]
+    def offset_value(base: dict[str, float], x: float) -> None:
+        """The objective at offset x, the slowing torque searched there, then each effect
+        parameter's line (:data:`GRID_EFFECT_TRIALS`), each from the best point at x."""
+        here: list[Any] = [math.inf, {**base, _OFFSET: x}]
 
-        def at(u: float) -> float:
-            w = value({**at_x, _SLOWING: float(u)})
-            got.append(w)
+        def at(point: dict[str, float]) -> float:
+            w = value(point)
+            if w < here[0]:
+                here[:] = [w, point]
             return w
 
-        _brent(at, max(s_lo, x0 * (1 - SLOWING_SPAN)), min(s_hi, x0 * (1 + SLOWING_SPAN)), GRID_SLOWING_TRIALS, LINE_XATOL_NM)
-        return min(got)
+        at(here[1])
+        if _SLOWING in shared:
+            s_lo, s_hi, _l = space.get(_SLOWING, (*SHARED_PARAMS[_SLOWING], False))
+            x0, at_x = base[_SLOWING], dict(here[1])
+            _brent(lambda u: at({**at_x, _SLOWING: float(u)}), max(s_lo, x0 * (1 - SLOWING_SPAN)), min(s_hi, x0 * (1 + SLOWING_SPAN)),
+                   GRID_SLOWING_TRIALS, LINE_XATOL_NM)
+        if not GRID_EFFECT_TRIALS:
+            return
+        for key, (lo, hi, lg) in space.items():
+            if key in (_OFFSET, _SLOWING) or key not in shared:
+                continue
+            b, x0 = dict(here[1]), here[1][key]
+            if lg:
+                _brent(lambda u, b=b, key=key: at({**b, key: float(math.exp(u))}), math.log(max(lo, x0 / EFFECT_FACTOR)),
+                       math.log(min(hi, x0 * EFFECT_FACTOR)), GRID_EFFECT_TRIALS, 1e-3)
+            else:
+                w = EFFECT_SPAN * (hi - lo)
+                _brent(lambda u, b=b, key=key: at({**b, key: float(u)}), max(lo, x0 - w), min(hi, x0 + w), GRID_EFFECT_TRIALS, 1e-3 * (hi - lo))
 
     for cycle in range(MAX_CYCLES):
         at = best[0]

@@ -112,48 +112,68 @@ pub fn lane_isa() -> &'static str {
     isa().name()
 }
 
-/// The kernel compiled for AVX2 and FMA. FMA being available changes nothing in the
-/// results: Rust never contracts a multiply and an add, and the step calls no fused
-/// multiply-add, so the lanes stay bit for bit the scalar runs.
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline(never)]
-unsafe fn kernel_avx2<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
-    runs: Vec<LaneRun<'_, L::Scalar>>,
-    resume: Option<&Fork<L::Scalar>>,
-    forks: Option<&mut Forks<L::Scalar>>,
-) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume, forks)
+/// Declares a kernel, never inlined so that each is compiled for its own instruction set:
+/// `=> lanes`, the lockstep step [`run_lanes`] over [`LaneF64`]; `=> scalar`, the one-run
+/// time loop; with the attributes given (the instruction set's `target_feature`, the
+/// docs). The body is the same source in every kernel, which is what keeps their results
+/// the same bits.
+macro_rules! kernel {
+    ($(#[$a:meta])* unsafe fn $name:ident => $kind:ident) => { kernel!(@$kind [$(#[$a])*] [unsafe] $name); };
+    ($(#[$a:meta])* fn $name:ident => $kind:ident) => { kernel!(@$kind [$(#[$a])*] [] $name); };
+    (@lanes [$($a:tt)*] [$($u:tt)*] $name:ident) => {
+        $($a)*
+        #[inline(never)]
+        $($u)* fn $name<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
+            runs: Vec<LaneRun<'_, L::Scalar>>,
+            resume: Option<&Fork<L::Scalar>>,
+            forks: Option<&mut Forks<L::Scalar>>,
+        ) -> Vec<CoreResult<SimOutput>> {
+            run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume, forks)
+        }
+    };
+    (@scalar [$($a:tt)*] [$($u:tt)*] $name:ident) => {
+        $($a)*
+        #[inline(never)]
+        $($u)* fn $name<L: CurrentLoop>(
+            inp: &RunInputs,
+            cam: &CamProfile,
+            charac: &Characteristic,
+            cl: L,
+            resume: Option<&Fork<L>>,
+            fork: bool,
+        ) -> CoreResult<Ran<L>> {
+            scalar_by_switches(inp, cam, charac, cl, resume, fork)
+        }
+    };
 }
 
-/// The kernel compiled for AVX-512 (F and VL) with AVX2 and FMA: the eight lanes of
-/// [`LaneF64`] fit one 512-bit register. As in [`kernel_avx2`], no fused multiply-add
-/// is taken, so the results are the baseline kernel's bit for bit.
-///
-/// # Safety
-/// The CPU must have AVX-512F, AVX-512VL, AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-#[inline(never)]
-unsafe fn kernel_avx512<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
-    runs: Vec<LaneRun<'_, L::Scalar>>,
-    resume: Option<&Fork<L::Scalar>>,
-    forks: Option<&mut Forks<L::Scalar>>,
-) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume, forks)
+kernel! {
+    /// The kernel compiled for AVX2 and FMA. FMA being available changes nothing in the
+    /// results: Rust never contracts a multiply and an add, and the step calls no fused
+    /// multiply-add, so the lanes stay bit for bit the scalar runs.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn kernel_avx2 => lanes
 }
 
-/// The kernel for the baseline instruction set (SSE2 on x86-64).
-#[inline(never)]
-fn kernel_base<L: LaneLoop<LaneF64>, const ENG: bool, const DIST: bool, const FX: bool>(
-    runs: Vec<LaneRun<'_, L::Scalar>>,
-    resume: Option<&Fork<L::Scalar>>,
-    forks: Option<&mut Forks<L::Scalar>>,
-) -> Vec<CoreResult<SimOutput>> {
-    run_lanes::<LaneF64, L, ENG, DIST, FX>(runs, resume, forks)
+kernel! {
+    /// The kernel compiled for AVX-512 (F and VL) with AVX2 and FMA: the eight lanes of
+    /// [`LaneF64`] fit one 512-bit register. As in [`kernel_avx2`], no fused multiply-add
+    /// is taken, so the results are the baseline kernel's bit for bit.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F, AVX-512VL, AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+    unsafe fn kernel_avx512 => lanes
+}
+
+kernel! {
+    /// The kernel for the baseline instruction set (SSE2 on x86-64).
+    fn kernel_base => lanes
 }
 
 /// `f::<.., ENG, DIST, FX>(args)` for the run-time switches `(path, dist)` (`path`:
@@ -213,36 +233,20 @@ pub(crate) fn kernel<L: LaneLoop<LaneF64>>(
     by_switches!(path, dist, kernel_base::<L>(runs, resume, forks))
 }
 
-/// The one-run time loop compiled for AVX2 and FMA (see [`kernel_avx2`]: no fused
-/// multiply-add is taken, so the results are the baseline kernel's bit for bit).
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline(never)]
-unsafe fn scalar_avx2<L: CurrentLoop>(
-    inp: &RunInputs,
-    cam: &CamProfile,
-    charac: &Characteristic,
-    cl: L,
-    resume: Option<&Fork<L>>,
-    fork: bool,
-) -> CoreResult<Ran<L>> {
-    scalar_by_switches(inp, cam, charac, cl, resume, fork)
+kernel! {
+    /// The one-run time loop compiled for AVX2 and FMA (see [`kernel_avx2`]: no fused
+    /// multiply-add is taken, so the results are the baseline kernel's bit for bit).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn scalar_avx2 => scalar
 }
 
-/// The one-run time loop for the baseline instruction set.
-#[inline(never)]
-fn scalar_base<L: CurrentLoop>(
-    inp: &RunInputs,
-    cam: &CamProfile,
-    charac: &Characteristic,
-    cl: L,
-    resume: Option<&Fork<L>>,
-    fork: bool,
-) -> CoreResult<Ran<L>> {
-    scalar_by_switches(inp, cam, charac, cl, resume, fork)
+kernel! {
+    /// The one-run time loop for the baseline instruction set.
+    fn scalar_base => scalar
 }
 
 /// The one-run time loop for this CPU (`force_base`: the baseline one whatever the CPU);
