@@ -119,12 +119,28 @@ def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tup
             best[:] = [p.value, dict(point), p]
         return float(p.value)
 
-    def line(key: str, a: float, b: float, maxiter: int, xatol: float, log: bool = False) -> None:
-        base = dict(best[1])
+    def line(key: str, a: float, b: float, maxiter: int, xatol: float, log: bool = False, origin: Any = None, ev: Any = value) -> None:
+        """Bounded Brent in ``key`` on ``ev`` (default :func:`value`), the other
+        parameters those of ``origin`` (default the best point)."""
+        base = dict(best[1] if origin is None else origin)
         if log:
-            _brent(lambda u: value({**base, key: float(math.exp(u))}), math.log(a), math.log(b), maxiter, xatol)
+            _brent(lambda u: ev({**base, key: float(math.exp(u))}), math.log(a), math.log(b), maxiter, xatol)
         else:
-            _brent(lambda x: value({**base, key: float(x)}), a, b, maxiter, xatol)
+            _brent(lambda x: ev({**base, key: float(x)}), a, b, maxiter, xatol)
+
+    def effect_lines(trials: int, origin: Any, ev: Any = value) -> None:
+        """Each effect parameter's line (step 3) from the point ``origin()`` gives when
+        its line starts, on ``ev``."""
+        for key, (lo, hi, lg) in space.items():
+            if key in (_OFFSET, _SLOWING) or key not in shared:
+                continue
+            o = origin()
+            x0 = o[key]
+            if lg:
+                line(key, max(lo, x0 / EFFECT_FACTOR), min(hi, x0 * EFFECT_FACTOR), trials, 1e-3, True, o, ev)
+            else:
+                w = EFFECT_SPAN * (hi - lo)
+                line(key, max(lo, x0 - w), min(hi, x0 + w), trials, 1e-3 * (hi - lo), False, o, ev)
 
     def offset_value(base: dict[str, float], x: float) -> None:
         """The objective at offset x, the slowing torque searched there, then each effect
@@ -143,18 +159,8 @@ def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tup
             x0, at_x = base[_SLOWING], dict(here[1])
             _brent(lambda u: at({**at_x, _SLOWING: float(u)}), max(s_lo, x0 * (1 - SLOWING_SPAN)), min(s_hi, x0 * (1 + SLOWING_SPAN)),
                    GRID_SLOWING_TRIALS, LINE_XATOL_NM)
-        if not GRID_EFFECT_TRIALS:
-            return
-        for key, (lo, hi, lg) in space.items():
-            if key in (_OFFSET, _SLOWING) or key not in shared:
-                continue
-            b, x0 = dict(here[1]), here[1][key]
-            if lg:
-                _brent(lambda u, b=b, key=key: at({**b, key: float(math.exp(u))}), math.log(max(lo, x0 / EFFECT_FACTOR)),
-                       math.log(min(hi, x0 * EFFECT_FACTOR)), GRID_EFFECT_TRIALS, 1e-3)
-            else:
-                w = EFFECT_SPAN * (hi - lo)
-                _brent(lambda u, b=b, key=key: at({**b, key: float(u)}), max(lo, x0 - w), min(hi, x0 + w), GRID_EFFECT_TRIALS, 1e-3 * (hi - lo))
+        if GRID_EFFECT_TRIALS:
+            effect_lines(GRID_EFFECT_TRIALS, lambda: here[1], at)
 
     for cycle in range(MAX_CYCLES):
         at = best[0]
@@ -172,15 +178,7 @@ def polish(cf: CampaignFit, shared: Mapping[str, float], space: Mapping[str, tup
             lo, hi, _lg = space.get(_SLOWING, (*SHARED_PARAMS[_SLOWING], False))
             x0 = best[1][_SLOWING]
             line(_SLOWING, max(lo, x0 * (1 - SLOWING_SPAN)), min(hi, x0 * (1 + SLOWING_SPAN)), LINE_TRIALS, LINE_XATOL_NM)
-        for key, (lo, hi, lg) in space.items():
-            if key in (_OFFSET, _SLOWING) or key not in shared:
-                continue
-            x0 = best[1][key]
-            if lg:
-                line(key, max(lo, x0 / EFFECT_FACTOR), min(hi, x0 * EFFECT_FACTOR), EFFECT_TRIALS, 1e-3, log=True)
-            else:
-                w = EFFECT_SPAN * (hi - lo)
-                line(key, max(lo, x0 - w), min(hi, x0 + w), EFFECT_TRIALS, 1e-3 * (hi - lo))
+        effect_lines(EFFECT_TRIALS, lambda: best[1])
         if at - best[0] < CYCLE_GAIN:
             break
     return best[1], best[2], start, n
