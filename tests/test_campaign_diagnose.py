@@ -501,6 +501,22 @@ def test_planted_dry_friction_is_named_with_its_size(tmp_path: Path, monkeypatch
             assert lo is not None and lo <= hi
             assert k in r["measured"]
     assert set(rep["cv"]) >= {"folds", "heldout_loss_before", "heldout_loss_after"}
+    # the free spin: the base model lacks the planted friction there, as a constant (no
+    # drag: the campaign is the project's own model); the final model lacks far less
+    fs = rep["free_spin"]
+    assert fs["base"]["coulomb_Nm"]["value"] == pytest.approx(0.08, rel=0.10)
+    assert fs["base"]["viscous_Nms_per_rad"]["lo95"] <= 0.0 <= fs["base"]["viscous_Nms_per_rad"]["hi95"]
+    assert abs(fs["final"]["coulomb_Nm"]["value"]) < 0.25 * fs["base"]["coulomb_Nm"]["value"]
+    assert fs["base"]["reading"].startswith("the twin lacks a dry friction of +0.0")
+    from capper_tune.report_html import write_html
+    from capper_tune.summary import campaign_doc
+
+    doc = campaign_doc(rep)
+    page = doc.markdown()
+    assert page.startswith("# campaign diagnose on tests all") and "**coulomb_friction**" in page
+    assert "free spin before contact" in page and fs["base"]["reading"] in page
+    html = write_html(tmp_path / "report.html", doc).read_text()
+    assert "free spin before contact" in html and "coulomb_friction" in html
     # the torque-angle picture: its curves are the runs behind the report's figures
     paths = campaign_plots(rep, tmp_path / "plots", lab)
     assert [p.name for p in paths] == ["predictions.png", "alphas.png", "torque_angle.png"]

@@ -151,13 +151,23 @@ def fit_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
 
 
 def campaign_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
-    """The campaign fit's summary from its report (``capper-tune fit --tests SPEC``)."""
+    """The campaign fit's or campaign diagnose's summary from its report (``capper-tune fit
+    --tests SPEC``, ``capper-tune diagnose --tests SPEC``)."""
     fm, st, cv = rep["final_model"], rep["study"], rep["cv"]
-    doc = Doc(f"campaign fit on tests {rep['tests_spec']}")
+    diag = rep.get("kind") == "diagnose-tests"
+    doc = Doc(f"campaign {'diagnose' if diag else 'fit'} on tests {rep['tests_spec']}")
+    budget = f", {st['trials_per_fit']} trials per fit ({st['sampler']})" if "trials_per_fit" in st else ""
     doc.p(f"Tests fitted: {', '.join(str(t) for t in rep['tests_fitted'])}"
           + (f"; left out: {', '.join(f'{k} ({v})' for k, v in rep['left_out'].items())}" if rep.get("left_out") else "")
-          + f". Study `{st['name']}`, {st['trials_per_fit']} trials per fit ({st['sampler']}). Every machine parameter is "
+          + f". Study `{st['name']}`{budget}. Every machine parameter is "
           "shared by the tests; each cap sample has its own alpha from a population whose mean and spread are estimated.")
+    if diag:
+        acc = rep.get("accepted") or []
+        doc.p("Accepted effects: " + (", ".join(f"**{a}**" for a in acc) if acc else "none") + f". {rep['method']['acceptance']}.")
+        doc.h("candidates (Delta BIC over all tests; held-out loss where cross-validated)")
+        doc.table(["round", "effect", "with", "Delta BIC", "held-out loss", "identifiable", "accepted"],
+                  [[c["round"], c["effect"], "+".join(c["with"]), c["delta_bic"], c["heldout_loss"], c["identifiable"], c["accepted"]]
+                   for c in rep.get("candidates", [])])
     doc.h("shared parameters and population (95 % intervals)")
     doc.table(["parameter", "value", "lo95", "hi95", "identifiable"],
               [[k, u["value"], u["lo95"], u["hi95"], u["identifiable"]] for k, u in rep["uncertainty"].items()]
@@ -178,9 +188,27 @@ def campaign_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:
         rows.append([r["test"], r["series"], r["fold"], r["alpha"], r["measured"]["final_wrap_angle_deg"], f"[{fmt(fa[0])}, {fmt(fa[1])}]",
                      r["measured"]["closure_time_ms"], f"[{fmt(ct[0])}, {fmt(ct[1])}]"])
     doc.table(["test", "series", "fold", "alpha_i", "final angle [deg]", "90 % interval", "closure time [ms]", "90 % interval"], rows)
+    if rep.get("free_spin"):
+        _free_spin(doc, rep["free_spin"])
     if plots_note:
         doc.p(plots_note)
     return doc
+
+
+def _free_spin(doc: Doc, fs: Mapping[str, Any]) -> None:
+    """The free-spin check (:mod:`capper_tune.identify.free_spin`) of the base and the final model."""
+    doc.h("free spin before contact: the torque the twin lacks, by head speed")
+    rows = []
+    for model, c in fs.items():
+        for b in c["by_speed"]:
+            rows.append([model, b["speed_rad_s"], b["tests"], b["missing_Nm"]])
+    doc.table(["model", "head speed [rad/s]", "tests", "missing torque [Nm]"], rows)
+
+    def iv(d: Mapping[str, float] | None) -> str:
+        return "-" if d is None else f"{fmt(d['value'])} [{fmt(d['lo95'])}, {fmt(d['hi95'])}]"
+
+    doc.table(["model", "dry friction T_c [Nm], 95 %", "viscous drag b [Nm s/rad], 95 %", "reading"],
+              [[m, iv(c["coulomb_Nm"]), iv(c["viscous_Nms_per_rad"]), c["reading"]] for m, c in fs.items()])
 
 
 def diagnose_doc(rep: Mapping[str, Any], plots_note: str = "") -> Doc:

@@ -632,5 +632,9 @@ def campaign_diagnose_command(a: argparse.Namespace) -> int:
         print(f"wrote plot: {p}")
     write_text(report_path, json.dumps(_clean(rep), indent=2))
     print(f"wrote report: {report_path} ({rep['wall_time_s']:.0f} s)")
+    from capper_tune.report_html import write_html
+    from capper_tune.summary import campaign_doc
+
+    print(f"wrote page: {write_html(report_path.with_suffix('.html'), campaign_doc(_clean(rep)), plots)}")
     print(f"studies '{name}-*' in {a.storage or 'sqlite:///studies/capper.db'}")
     return 0

@@ -4,8 +4,9 @@ The report holds issue 13's contract: ``accepted``; ``final_model`` (``base``,
 ``effects``, ``population``, ``samples``); ``uncertainty``; ``tests[i]`` with ``before``
 and ``after`` (the cross-validated predictions of the base and the final model), ``fold``,
 ``measured`` and ``interval90``; ``cv``. Besides: each test's nominal and in-sample
-metrics, ``candidates`` (every round's evidence), ``correlation``, the prior, the study
-and the method. The search itself is :mod:`capper_tune.identify.campaign_diagnose`.
+metrics, ``candidates`` (every round's evidence), ``correlation``, ``free_spin`` (what the
+free spin before contact says the base and the final model lack,
+:mod:`capper_tune.identify.free_spin`), the prior, the study and the method. The search itself is :mod:`capper_tune.identify.campaign_diagnose`.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from capper_tune.identify.campaign_run import (
     summarise_rows,
 )
 from capper_tune.identify.cases import Case
+from capper_tune.identify.free_spin import free_spin_check
 from capper_tune.identify.jackknife import Jackknife
 
 __all__ = ["build_report", "print_summary"]
@@ -84,6 +86,9 @@ def build_report(s: Any, spec: str, model: list[str], full: FitOutcome, jk: Jack
             "alpha": float(pf.alpha[i]),
         })  # fmt: skip
     summary, cover = summarise_rows(rows)
+    speeds = [c.config.recipe.head_speed_rpm * (math.pi / 30.0) for c in cs]
+    spin = {k: free_spin_check([r[src]["free_spin_torque_error_Nm"] for r in rows], speeds)
+            for k, src in (("base", "before"), ("final", "fitted"))}
     unc = jk.intervals(space)
     unc["population.alpha_mean"] = alpha_mean_interval(pf, kappa)
     base, eff = split_params(full.shared)
@@ -104,6 +109,7 @@ def build_report(s: Any, spec: str, model: list[str], full: FitOutcome, jk: Jack
         "tests": rows,
         "summary": summary,
         "interval_coverage": cover,
+        "free_spin": spin,
         "cv": {
             "folds": s.folds,
             "assignment": {str(t): f + 1 for t, f in s.fold_of.items()},
@@ -140,4 +146,6 @@ def print_summary(rep: Mapping[str, Any]) -> None:
     print("accepted: " + (", ".join(rep["accepted"]) or "nothing"))
     for k, u in rep["uncertainty"].items():
         print(f"  {k}: {u['value']:.5g}, 95 % [{u['lo95']:.5g}, {u['hi95']:.5g}]" + ("" if u["identifiable"] else "  not identifiable (reaches its search bound)"))
+    if "free_spin" in rep:
+        print(f"free spin before contact: the final model {rep['free_spin']['final']['reading']}; the base model {rep['free_spin']['base']['reading']}")
     print(f"cv: {rep['cv']['folds']} folds, typical held-out loss before {rep['cv']['heldout_loss_before']:.4g}, after {rep['cv']['heldout_loss_after']:.4g}")
