@@ -147,5 +147,6 @@ def print_summary(rep: Mapping[str, Any]) -> None:
     for k, u in rep["uncertainty"].items():
         print(f"  {k}: {u['value']:.5g}, 95 % [{u['lo95']:.5g}, {u['hi95']:.5g}]" + ("" if u["identifiable"] else "  not identifiable (reaches its search bound)"))
     if "free_spin" in rep:
-        print(f"free spin before contact: the final model {rep['free_spin']['final']['reading']}; the base model {rep['free_spin']['base']['reading']}")
+        print(f"free spin before contact (the torque the twin lacks, by head speed): final model: {rep['free_spin']['final']['reading']}; "
+              f"base model: {rep['free_spin']['base']['reading']}")
     print(f"cv: {rep['cv']['folds']} folds, typical held-out loss before {rep['cv']['heldout_loss_before']:.4g}, after {rep['cv']['heldout_loss_after']:.4g}")
