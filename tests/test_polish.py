@@ -193,3 +193,33 @@ def test_the_final_model_starts_from_its_point_and_the_best_fold_optimum() -> No
     starts, _pf = pol.final_starts(cf, near, [far, own])  # type: ignore[arg-type]
     assert [p for _, p in starts] == [near]  # no fold's optimum scores better: its own point alone
     assert [p for _, p in pol.final_starts(cf, own, [])[0]] == [own]
+
+
+def test_the_accepted_model_is_polished_before_the_next_round(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``polish_full``: the accepted model's fit on all the tests, stuck in the shallow
+    basin, leaves it for the deep one before the next round screens from it (its profile
+    the objective's at the new point); a fit already at the minimum comes back as it is."""
+
+    @dataclasses.dataclass
+    class Fo:  # the fields of FitOutcome that polish_full reads and replaces
+        shared: dict
+        profile: SimpleNamespace
+        cases: list
+
+    cf = TwoBasins()
+    monkeypatch.setattr(pol, "CampaignFit", lambda *a, **k: cf)
+    s = SimpleNamespace(prior_cv=0.1, fidelity="averaged", mean_prior=None, progress=False, log=lambda *_: None)
+    model = ["axial_load", "top_load_friction"]
+    start = {"slowing_torque_Nm": 0.727, "engagement_offset_deg": 17.0, "top_load_friction.mu_r_m": TwoBasins.MU0 * math.exp(-17.0 / 40.0),
+             "axial_load.stiffness_N_per_m": 4e4, "axial_load.preload_N": 50.0}
+    full = Fo(dict(start), cf.profile(start), [])
+    new = pol.polish_full(s, model, full)  # type: ignore[arg-type]
+    assert new.shared["engagement_offset_deg"] == pytest.approx(0.0, abs=1.0)
+    assert new.shared["top_load_friction.mu_r_m"] == pytest.approx(TwoBasins.MU0, rel=0.03)
+    assert new.profile.value < -69.0 and new.profile.value == cf.profile(new.shared).value
+    assert full.shared == start  # the round's own fit is not changed in place
+    again = pol.polish_full(s, model, new)  # type: ignore[arg-type]
+    assert again.profile.value <= new.profile.value and new.profile.value - again.profile.value < pol.CYCLE_GAIN
+    # where the line searches find nothing better, the round's own fit stays, the same object
+    monkeypatch.setattr(pol, "polish", lambda cf, first, space, tick: (dict(first), cf.profile(first), cf.profile(first), 1))
+    assert pol.polish_full(s, model, new) is new  # type: ignore[arg-type]

@@ -13,7 +13,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
    effect moves each alpha_i, the grid follows it past its edges).
 2. **Screening** (each round): every candidate effect not yet in the model (with its
    ``requires`` when the model lacks them) is fitted on all the tests together with the
-   model's effects, warm started from the model's optimum (the candidate's parameters
+   model's effects, warm started from the model's optimum (after round 1, the accepted
+   model's fit after the line searches of step 4a, :func:`~capper_tune.identify.polish.polish_full`) (the candidate's parameters
    traced from the residuals, :meth:`_Search.traced_point`, there also at slowing torques
    of :data:`SLOWING_LINE` times the model's and at the recipe's, and at three points of
    their range, then a Sobol stage, the slowing torque alone searched from the traced point
@@ -101,7 +102,7 @@ from capper_tune.identify.campaign_run import (
 )
 from capper_tune.identify.cases import Case, fit_loss
 from capper_tune.identify.jackknife import Jackknife
-from capper_tune.identify.polish import polish_final
+from capper_tune.identify.polish import polish_final, polish_full
 from capper_tune.identify.screening import best_of_folds, rescore
 from capper_tune.identify.screening import best_point as _best_point
 from capper_tune.identify.screening import line_start as _line
@@ -119,13 +120,16 @@ __all__ = ["DEFAULT_CANDIDATES", "run_campaign_diagnose", "campaign_diagnose_com
 #: ``compression_friction`` is not among them (``--candidates`` takes it): on the lab it
 #: scored best in round 1 but its preload was not identifiable, and on
 #: ../shared/campaigns/topload it took one of the round's CV_TRIES from ``axial_load``
-#: (README, "Campaign diagnose"). Nor is ``thread_speed_weakening``: on the lab, round 1
-#: fitted it at s = 0 (Delta BIC +9.21, its two parameters' penalty) and round 2 at
-#: s = 0.025 (+9.11 against the best model point known), so it only costs a fit a round.
+#: (README, "Campaign diagnose"). ``thread_speed_weakening`` is (session 26): session 12
+#: left it out after round 2 fitted it at s = 0.025 on the lab, from the round-1 fit's
+#: point; from session 25's final model's point, a coordinate search with it reached
+#: -130 against -86 without it, so the rounds now screen from the accepted model's
+#: line-searched point (:func:`polish_full`).
 DEFAULT_CANDIDATES = (
     "axial_load", "top_load_friction", "viscous_friction", "engaged_viscous_friction", "coulomb_friction", "stribeck_friction",
     "engaged_friction",
     "angle_periodic_torque", "engagement_periodic_torque", "slowing_latency", "torque_constant_scale", "inertia_scale",
+    "thread_speed_weakening",
 )
 #: trials of the base fit; of a fit with effects: BASE + PER_DIM per effect parameter
 BASE_TRIALS = 30
@@ -153,7 +157,7 @@ LOSS_VERSION = "fit3+vert+spin"
 #: search (first, it was the Nelder-Mead's start wherever the other start points scored
 #: worse, and the search stayed by it: on ``../shared/campaigns/viscous`` b = 0.0004
 #: against 0.0039 without it)
-SEARCH_VERSION = "+off-last+load-traced+slowing-line+recipe+slowing-brent"
+SEARCH_VERSION = "+off-last+load-traced+slowing-line+recipe+slowing-brent+polished-rounds"
 #: the traced start point is also tried at these multiples of its slowing torque, and at
 #: the recipe's (:meth:`_Search.traced_point`; on ``../shared/campaigns/ripple`` the
 #: engagement-locked ripple lowered the loss only with the slowing torque moved with it,
@@ -585,6 +589,8 @@ def run_campaign_diagnose(lab: Lab, spec: str, *, candidates: Sequence[str] | No
             break
         group, full, pred, per_fold, fits, cur_cv = accepted
         model.extend(group)
+        if rnd + 1 < rounds:  # the next round screens from the model's best point known
+            full = polish_full(s, model, full, fits)
         kappa = dispersion(full.profile.loss, len(full.shared), terms=5)
         centers = list(full.profile.alpha)
         cur_value = full.profile.value

@@ -57,7 +57,8 @@ from capper_tune.identify.campaign import (
 )
 from capper_tune.progress import progress_bar
 
-__all__ = ["CYCLE_GAIN", "GRID_EFFECT_TRIALS", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "final_starts", "polish", "polish_final", "polish_folds"]
+__all__ = ["CYCLE_GAIN", "GRID_EFFECT_TRIALS", "GRID_SLOWING_TRIALS", "MAX_CYCLES", "OFFSET_GRID", "REFINE_TRIALS", "SLOWING_SPAN", "final_starts", "polish", "polish_final", "polish_folds",
+           "polish_full"]
 
 #: points of the engagement offset's grid over its range (every 10 deg on -30..30)
 OFFSET_GRID = 7
@@ -230,6 +231,33 @@ def final_starts(cf: CampaignFit, own: Mapping[str, float], fold_points: Sequenc
     if v0 < own_pf.value:
         starts.append((f"fold {k0 + 1}'s optimum ({v0:.4g})", dict(fold_points[k0])))
     return starts, own_pf
+
+
+def polish_full(s: Any, model: list[str], full: FitOutcome, fold_fits: Sequence[FitOutcome] = ()) -> FitOutcome:
+    """The accepted model's fit on all the tests after the line searches (from its own point
+    and, where one scores better, from the best of ``fold_fits``' optima: :func:`final_starts`),
+    for the next round of the campaign diagnose's search ``s`` to screen from. Why: a
+    round's fit stops in a basin of the offset-alpha valley, and a candidate warm started
+    there is scored against the model at that point. On the bundled lab (session 26) round 1
+    accepted the axial load and its friction at a value of 111 on all the tests, where the
+    line searches after the rounds reach -76; round 2 fitted the thread's speed weakening
+    at s = 0.025 from 111 (session 12), while from the final model's point a coordinate
+    search with it reached -130 against -86 without it. The folds are left as they are
+    (their cross-validation is the round's)."""
+    from capper_tune.identify.campaign import space_for
+
+    cf = CampaignFit(full.cases, s.prior_cv, s.fidelity, centers=list(full.profile.alpha), vert=True, mean_prior=s.mean_prior)
+    starts, own = final_starts(cf, full.shared, [fo.shared for fo in fold_fits])
+    bar = progress_bar(desc="line searches", unit="point", enabled=s.progress, leave=False)
+    ends = []
+    for name, first in starts:
+        point, pf, _start, n_k = polish(cf, first, space_for(model), bar.update)
+        ends.append((float(pf.value), name, point, pf, n_k))
+    bar.close()
+    v_end, name, point, pf, _n = min(ends, key=lambda e: e[0])
+    s.log(f"the model on all the tests before the next round, line searches from {name}: {own.value:.4g} -> {v_end:.4g} "
+          f"({sum(e[4] for e in ends)} points)")
+    return dataclasses.replace(full, shared=point, profile=pf) if pf.value < own.value else full
 
 
 def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutcome], pred: dict[int, dict[str, Any]],
