@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from capper_tune.identify.free_spin import MIN_SPEED_SPREAD, free_spin_check, read_free_spin
 
-LAB = Path(__file__).resolve().parents[2] / "shared" / "lab"
+LAB = Path(__file__).resolve().parents[1] / "python" / "capper_tune" / "data" / "lab"
 
 
 def test_exact_line_is_recovered_with_a_zero_width_interval() -> None:
