@@ -14,7 +14,8 @@ alpha_i from a population N(alpha_mean, alpha_sd)), with effects of the library
 2. **Screening** (each round): every candidate effect not yet in the model (with its
    ``requires`` when the model lacks them) is fitted on all the tests together with the
    model's effects, warm started from the model's optimum (after round 1, the accepted
-   model's fit after the line searches of step 4a, :func:`~capper_tune.identify.polish.polish_full`) (the candidate's parameters
+   model's fit after the line searches of step 4a, :func:`~capper_tune.identify.polish.polish_full`;
+   the candidate's parameters
    traced from the residuals, :meth:`_Search.traced_point`, there also at slowing torques
    of :data:`SLOWING_LINE` times the model's and at the recipe's, and at three points of
    their range, then a Sobol stage, the slowing torque alone searched from the traced point

@@ -249,15 +249,25 @@ def polish_full(s: Any, model: list[str], full: FitOutcome, fold_fits: Sequence[
     cf = CampaignFit(full.cases, s.prior_cv, s.fidelity, centers=list(full.profile.alpha), vert=True, mean_prior=s.mean_prior)
     starts, own = final_starts(cf, full.shared, [fo.shared for fo in fold_fits])
     bar = progress_bar(desc="line searches", unit="point", enabled=s.progress, leave=False)
-    ends = []
-    for name, first in starts:
-        point, pf, _start, n_k = polish(cf, first, space_for(model), bar.update)
-        ends.append((float(pf.value), name, point, pf, n_k))
+    ends = _from_starts(cf, starts, space_for(model), bar.update)
     bar.close()
     v_end, name, point, pf, _n = min(ends, key=lambda e: e[0])
     s.log(f"the model on all the tests before the next round, line searches from {name}: {own.value:.4g} -> {v_end:.4g} "
           f"({sum(e[4] for e in ends)} points)")
     return dataclasses.replace(full, shared=point, profile=pf) if pf.value < own.value else full
+
+
+def _from_starts(cf: CampaignFit, starts: Sequence[tuple[str, dict[str, float]]], space: Mapping[str, tuple[float, float, bool]],
+                 tick: Any, log: Any = None, own_value: float = math.nan) -> list[tuple[float, str, dict[str, float], Any, int]]:
+    """:func:`polish` from each of :func:`final_starts`' starts on ``cf``; each end as (value,
+    start's name, point, profile, points evaluated), logged against ``own_value`` if ``log``."""
+    ends = []
+    for name, first in starts:
+        point, pf, _start, n_k = polish(cf, first, space, tick)
+        ends.append((float(pf.value), name, point, pf, n_k))
+        if log is not None:
+            log(f"  the model on all the tests, from {name}: {own_value:.4g} -> {pf.value:.4g}")
+    return ends
 
 
 def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutcome], pred: dict[int, dict[str, Any]],
@@ -296,15 +306,10 @@ def polish_final(s: Any, model: list[str], full: FitOutcome, fits: list[FitOutco
     # kept (:func:`final_starts`)
     cf = fit_of(full, centers)
     starts, own = final_starts(cf, full.shared, [fo.shared for fo in fits])
-    n_full = len(fits)
-    ends = []
-    for name, first in starts:
-        point, pf, _start, n_k = polish(cf, first, space, tick)
-        n_full += n_k
-        ends.append((float(pf.value), name, point, pf))
-        log(f"  the model on all the tests, from {name}: {own.value:.4g} -> {pf.value:.4g}")
+    ends = _from_starts(cf, starts, space, tick, log, own.value)
+    n_full = len(fits) + sum(e[4] for e in ends)
     bar.close()
-    v_end, name, point, pf = min(ends, key=lambda e: e[0])
+    v_end, name, point, pf, _n = min(ends, key=lambda e: e[0])
     cur_cv = s.heldout(pred)
     s.log(f"  the model on all the tests: {own.value:.4g} -> {v_end:.4g} (from {name}); {n + n_full} points in all; "
           f"typical held-out loss {before:.4g} -> {cur_cv:.4g}")
